@@ -7,7 +7,9 @@ smoothly perturbed copy as the prediction) and the same 100k near-surface querie
   ordering, vs `trimesh.proximity.closest_point`, and vs scipy's KD-tree nearest *vertex* (the
   inexact shortcut some evaluation scripts take);
 * inside tests for sampled IoU: libigl fast winding number vs `trimesh.Trimesh.contains`;
-* whole protocols: `evaluate` under each protocol on the body pair, and exact vs sampled IoU.
+* whole protocols: `evaluate` under each protocol on the body pair, and exact vs sampled IoU;
+* a MetaAvatar depth frame (250 x 250 render, kornia unprojection, 5000 points with normals):
+  the numpy rasteriser vs embree ray casting (scene build included: every frame is a new mesh).
 
 It prints medians over ``repeats`` runs, points per second and our speed-up over each peer.
 """
@@ -108,7 +110,16 @@ def main(repeats: int = 5, quick: bool = False, out=sys.stdout) -> int:
     record("iou body pair", "sampled 100k", _median_seconds(
         lambda: iou(pred, body, method="sampled", n_points=100_000), repeats), None, "peer")
 
+    from avatarbench.datasets.render import depth_frame, metaavatar_camera
+
+    cam = metaavatar_camera(body, view_index=1)
+    label = f"depth frame {body.n_faces // 1000}k faces"
+    record(label, "avatarbench rasteriser", _median_seconds(lambda: depth_frame(body, cam), repeats), 1)
+    record(label, "embree ray casting", _median_seconds(
+        lambda: depth_frame(body, cam, renderer="embree"), repeats), 1, "peer")
+
     _print_table(rows, out)
+    print("points/s of a depth frame row: frames per second", file=out)
     return 0
 
 

@@ -1,4 +1,10 @@
-"""Depth frames as MetaAvatar renders them, and shaded normal images, by embree ray casting.
+"""Depth frames as MetaAvatar renders them, and shaded normal images.
+
+Two renderers give the same image: `raycast` (embree ray casting, the reference) and
+`rasterize` (a vectorised numpy z-buffer, the default). Embree's scene build costs 15-40 ms
+per new mesh in embreex, which cannot update vertices in place, while every frame of a
+sequence is a new mesh; the rasteriser needs no acceleration structure and matches embree's
+hits pixel for pixel (depth to embree's float32 precision, tested).
 
 MetaAvatar's depth inputs: 250 x 250 pixels, focal length 250 px, principal point at the image
 centre, the camera 3 m from the body, the view yawing 45 degrees per test frame (a random yaw
@@ -16,7 +22,7 @@ import numpy as np
 
 from avatarbench.geometry import Mesh
 
-__all__ = ["Camera", "DepthImage", "raycast", "depth_to_points", "depth_frame", "normal_image", "metaavatar_camera"]
+__all__ = ["Camera", "DepthImage", "raycast", "rasterize", "render_depth", "depth_to_points", "depth_frame", "normal_image", "metaavatar_camera"]
 
 
 @dataclass(frozen=True)
@@ -131,6 +137,66 @@ def raycast(mesh: Mesh, camera: Camera) -> DepthImage:
     return DepthImage(depth.reshape(camera.height, camera.width), face.reshape(camera.height, camera.width), camera)
 
 
+def rasterize(mesh: Mesh, camera: Camera) -> DepthImage:
+    """Render the z-depth of ``mesh`` seen by ``camera`` by z-buffering its triangles.
+
+    The same image as `raycast`: a pixel samples the surface at its centre (the ray of
+    `Camera.rays`), edges are inclusive, and the nearest triangle wins. Depth is exact for
+    planar triangles (1/z is affine in screen space), in float64.
+    """
+    mesh.check_content()
+    m = camera.cam_to_world
+    pc = (mesh.vertices - m[:3, 3]) @ m[:3, :3]  # world -> camera
+    f, width, height = camera.focal, camera.width, camera.height
+    in_front = pc[:, 2] > 1e-9
+    z = np.where(in_front, pc[:, 2], 1.0)
+    u = f * pc[:, 0] / z + width / 2
+    v = f * pc[:, 1] / z + height / 2
+    i0, i1, i2 = mesh.faces[:, 0], mesh.faces[:, 1], mesh.faces[:, 2]
+    ua, ub, uc, va, vb, vc = u[i0], u[i1], u[i2], v[i0], v[i1], v[i2]
+    # pixel centres inside each triangle's bounding box (most triangles cover none or one)
+    umin = np.maximum(np.ceil(np.minimum(np.minimum(ua, ub), uc)), 0)
+    umax = np.minimum(np.floor(np.maximum(np.maximum(ua, ub), uc)), width - 1)
+    vmin = np.maximum(np.ceil(np.minimum(np.minimum(va, vb), vc)), 0)
+    vmax = np.minimum(np.floor(np.maximum(np.maximum(va, vb), vc)), height - 1)
+    nu, nv = umax - umin + 1, vmax - vmin + 1
+    faces = np.flatnonzero((nu > 0) & (nv > 0) & in_front[i0] & in_front[i1] & in_front[i2])
+    row = nu[faces].astype(np.int64)
+    count = row * nv[faces].astype(np.int64)
+    fid = np.repeat(faces, count)
+    k = np.arange(fid.size) - np.repeat(np.cumsum(count) - count, count)
+    row = np.repeat(row, count)
+    pu, pv = umin[fid] + k % row, vmin[fid] + k // row
+    ax, ay, bx, by, cx, cy = ua[fid], va[fid], ub[fid], vb[fid], uc[fid], vc[fid]
+    e0 = (cx - bx) * (pv - by) - (cy - by) * (pu - bx)  # twice the signed sub-areas
+    e1 = (ax - cx) * (pv - cy) - (ay - cy) * (pu - cx)
+    e2 = (bx - ax) * (pv - ay) - (by - ay) * (pu - ax)
+    area = e0 + e1 + e2
+    inside = (((e0 >= 0) & (e1 >= 0) & (e2 >= 0)) | ((e0 <= 0) & (e1 <= 0) & (e2 <= 0))) & (area != 0)
+    fid, pu, pv, e0, e1, e2 = fid[inside], pu[inside], pv[inside], e0[inside], e1[inside], e2[inside]
+    inv_z = 1.0 / z
+    depth = area[inside] / (e0 * inv_z[i0[fid]] + e1 * inv_z[i1[fid]] + e2 * inv_z[i2[fid]])
+    pixel = pv.astype(np.int64) * width + pu.astype(np.int64)
+    zbuffer = np.full(width * height, np.inf)
+    np.minimum.at(zbuffer, pixel, depth)
+    nearest = depth == zbuffer[pixel]
+    face = np.full(width * height, -1, np.int64)
+    face[pixel[nearest]] = fid[nearest]
+    zbuffer[face < 0] = 0.0
+    return DepthImage(zbuffer.reshape(height, width), face.reshape(height, width), camera)
+
+
+RENDERERS = {"raster": rasterize, "embree": raycast}
+
+
+def render_depth(mesh: Mesh, camera: Camera, renderer: str = "raster") -> DepthImage:
+    """The depth image of ``mesh`` by the named renderer (``raster`` or ``embree``)."""
+    try:
+        return RENDERERS[renderer](mesh, camera)
+    except KeyError:
+        raise ValueError(f"unknown renderer {renderer!r}; choose one of {sorted(RENDERERS)}") from None
+
+
 def depth_to_points(image: DepthImage) -> tuple[np.ndarray, np.ndarray]:
     """Unproject the hit pixels with kornia to world points (N, 3); also returns their pixel
     indices (N,) into the flattened image."""
@@ -148,7 +214,7 @@ def depth_to_points(image: DepthImage) -> tuple[np.ndarray, np.ndarray]:
 
 
 def depth_frame(
-    mesh: Mesh, camera: Camera, *, n_points: int = 5000, seed: int = 0
+    mesh: Mesh, camera: Camera, *, n_points: int = 5000, seed: int = 0, renderer: str = "raster"
 ) -> tuple[np.ndarray, np.ndarray]:
     """A MetaAvatar-style depth input: exactly ``n_points`` world points (n, 3) from the
     rendered depth, with the unit normals (n, 3) of the triangles they lie on.
@@ -187,7 +253,7 @@ def metaavatar_camera(mesh: Mesh, *, view_index: int | None = None, seed: int | 
 def normal_image(mesh: Mesh, camera: Camera, *, background: int = 255) -> np.ndarray:
     """(H, W, 3) uint8 image of the surface normals in camera space, shaded by the light of
     a head-mounted lamp, for previews and image-input methods."""
-    image = raycast(mesh, camera)
+    image = rasterize(mesh, camera)
     face = image.face.reshape(-1)
     hit = face >= 0
     n_world = mesh.face_normals()[face[hit]]

@@ -10,10 +10,10 @@ from avatarbench.datasets.actions import ACTIONS, JOINT_LIMITS_DEG, action_poses
 from avatarbench.datasets.anny_body import AnnyBody
 from avatarbench.datasets.cloth import CLOTH_TYPES, MAX_OFFSET, MIN_OFFSET, ClothLayer
 from avatarbench.datasets.errors import DatasetError
-from avatarbench.datasets.render import Camera, depth_frame, raycast
+from avatarbench.datasets.render import Camera, depth_frame, rasterize, raycast, render_depth
 from avatarbench.datasets.skeleton import SMPL_PART_NAMES, part_index
 from avatarbench.datasets.synthetic import SyntheticCape, synthesize
-from avatarbench.geometry import Mesh
+from avatarbench.geometry import Mesh, icosphere
 from avatarbench.metrics.distances import point_to_surface
 
 TINY = {"frames_per_action": 6, "interpolation_every": 3, "interpolation_offset": 1}
@@ -160,6 +160,30 @@ def test_depth_points_lie_on_the_visible_surface(dataset):
     hit = image.depth > 0
     assert 2.0 < image.depth[hit].min() < image.depth[hit].max() < 4.0
     assert abs(np.median(image.depth[hit]) - 3.0) < 0.2  # the body is 3 m away
+
+
+@pytest.mark.parametrize("yaw", [0.0, 45.0, 200.0])
+def test_rasteriser_matches_embree_ray_casting(dataset, yaw):
+    mesh = dataset.load(next(dataset.frame_refs())).clothed
+    cam = Camera(yaw_deg=yaw, target=tuple(mesh.bounds().mean(axis=0)))
+    ref, ours = raycast(mesh, cam), rasterize(mesh, cam)
+    np.testing.assert_array_equal(ref.face >= 0, ours.face >= 0)  # same silhouette, pixel for pixel
+    both = ref.face >= 0
+    assert (ref.face[both] == ours.face[both]).mean() > 0.995  # only ties on shared edges differ
+    assert np.abs(ref.depth[both] - ours.depth[both]).max() < 1e-4  # embree is float32
+
+
+def test_rasterised_sphere_depth_is_analytic():
+    sphere = icosphere(radius=0.5, subdivisions=6)
+    cam = Camera(distance=3.0)
+    image = render_depth(sphere, cam)
+    hit = image.depth > 0
+    # silhouette: the tangent cone of half-angle asin(r / d) (the mesh is inscribed: a hair smaller)
+    radius_px = cam.focal * np.tan(np.arcsin(0.5 / 3.0))
+    assert abs(np.sqrt(hit.sum() / np.pi) - radius_px) < 1.0
+    assert abs(image.depth[125, 125] - 2.5) < 1e-3  # the nearest point, 3 m - r
+    with pytest.raises(ValueError, match="unknown renderer 'opengl'"):
+        render_depth(sphere, cam, "opengl")
 
 
 def test_bad_dataset_folders_give_clear_errors(tmp_path, dataset):
