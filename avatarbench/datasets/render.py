@@ -221,9 +221,9 @@ def depth_frame(
 
     With more hit pixels than ``n_points`` they are subsampled without replacement; with
     fewer, duplicated (all pixels once, the rest drawn with replacement). Raises if the body
-    is not in view.
+    is not in view. ``renderer``: see `render_depth`.
     """
-    image = raycast(mesh, camera)
+    image = render_depth(mesh, camera, renderer)
     points, pixels = depth_to_points(image)
     if len(points) == 0:
         raise ValueError(f"{mesh.name}: nothing in view of the camera (yaw {camera.yaw_deg} deg)")
