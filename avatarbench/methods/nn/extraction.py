@@ -1,0 +1,164 @@
+"""Signed distance function -> mesh: grid evaluation (coarse to fine), marching cubes, the
+largest connected component.
+
+The grid spans a box (the normalised canonical cube [-1, 1]^3 by default). With ``coarse``
+factor c, the SDF is first evaluated on a grid c times coarser; only the fine samples of
+coarse cells that straddle the surface, or lie within one coarse cell diagonal of it (with a
+one-cell margin), are evaluated by the network, the rest take the coarse grid's trilinear
+value (whose sign is right away from the surface). Marching cubes is VTK's flying edges
+(pyvista; measured fastest here) or libigl's; the outermost grid layer is clamped positive so
+every surface is closed, and faces are oriented outwards (SDF negative inside). Of the closed
+components, the largest that does not reach the box's border is kept (a learned SDF that is
+negative in a corner of the box would otherwise win as a box-shaped shell).
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+import torch
+
+from avatarbench.geometry import Mesh
+
+__all__ = ["extract_mesh", "evaluate_grid", "marching_cubes", "largest_component", "ExtractionError"]
+
+
+class ExtractionError(ValueError):
+    """The SDF has no surface in the box (or marching cubes found none)."""
+
+
+def _eval_points(sdf: Callable[[torch.Tensor], torch.Tensor], points: np.ndarray, batch: int,
+                 device: str | torch.device) -> np.ndarray:
+    out = np.empty(len(points))
+    with torch.no_grad():
+        for s in range(0, len(points), batch):
+            x = torch.as_tensor(points[s:s + batch], dtype=torch.float32, device=device)
+            out[s:s + batch] = sdf(x).reshape(-1).double().cpu().numpy()
+    return out
+
+
+def _grid_points(lo: np.ndarray, step: np.ndarray, index: np.ndarray) -> np.ndarray:
+    return lo + index * step
+
+
+def evaluate_grid(sdf: Callable[[torch.Tensor], torch.Tensor], *, lo=(-1.0, -1.0, -1.0), hi=(1.0, 1.0, 1.0),
+                  resolution: int = 128, coarse: int = 4, batch: int = 65536,
+                  device: str | torch.device = "cpu") -> tuple[np.ndarray, int]:
+    """SDF values on a ``resolution``^3 grid of samples from ``lo`` to ``hi`` (indexed
+    [x, y, z]), and the number of network queries made. ``coarse`` <= 1 evaluates every
+    sample. ``resolution`` - 1 is rounded up to a multiple of ``coarse``."""
+    from scipy import ndimage
+
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    if coarse <= 1:
+        idx = np.stack(np.meshgrid(*[np.arange(resolution)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        step = (hi - lo) / (resolution - 1)
+        return _eval_points(sdf, _grid_points(lo, step, idx), batch, device).reshape([resolution] * 3), len(idx)
+    nc = -(-(resolution - 1) // coarse) + 1
+    resolution = (nc - 1) * coarse + 1
+    coarse_values, queries = evaluate_grid(sdf, lo=lo, hi=hi, resolution=nc, coarse=1, batch=batch, device=device)
+    step_c = (hi - lo) / (nc - 1)
+    corners = np.stack([coarse_values[i:nc - 1 + i, j:nc - 1 + j, k:nc - 1 + k]
+                        for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    near = np.abs(corners).min(0) < np.linalg.norm(step_c)
+    crossing = (corners.min(0) <= 0) & (corners.max(0) >= 0)
+    active = ndimage.binary_dilation(near | crossing, iterations=1)
+    fine = torch.nn.functional.interpolate(torch.as_tensor(coarse_values)[None, None], size=(resolution,) * 3,
+                                           mode="trilinear", align_corners=True)[0, 0].numpy()
+    # fine samples of active cells, including their far faces
+    mask = np.zeros((resolution,) * 3, dtype=bool)
+    ci = np.argwhere(active)
+    for off in np.stack(np.meshgrid(*[np.arange(coarse + 1)] * 3, indexing="ij"), -1).reshape(-1, 3):
+        mask[tuple((ci * coarse + off).T)] = True
+    idx = np.argwhere(mask)
+    step = (hi - lo) / (resolution - 1)
+    fine[tuple(idx.T)] = _eval_points(sdf, _grid_points(lo, step, idx), batch, device)
+    return fine, queries + len(idx)
+
+
+def marching_cubes(values: np.ndarray, lo, hi, *, level: float = 0.0, backend: str = "vtk") -> tuple[np.ndarray, np.ndarray]:
+    """The ``level`` iso-surface of a grid of values (indexed [x, y, z]) spanning lo..hi;
+    returns vertices (V, 3) and faces (F, 3), oriented to enclose a positive volume (outward
+    normals for a closed surface around the low values)."""
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    shape = np.array(values.shape)
+    step = (hi - lo) / (shape - 1)
+    if backend == "vtk":
+        import pyvista as pv
+
+        grid = pv.ImageData(dimensions=tuple(int(s) for s in shape), spacing=tuple(step), origin=tuple(lo))
+        grid.point_data["sdf"] = values.ravel(order="F")
+        surf = grid.contour([level], scalars="sdf", method="flying_edges", compute_normals=False,
+                            compute_scalars=False)
+        v = np.asarray(surf.points, dtype=np.float64)
+        f = np.asarray(surf.faces).reshape(-1, 4)[:, 1:].astype(np.int64) if surf.n_cells else np.zeros((0, 3), np.int64)
+    elif backend == "igl":
+        import igl
+
+        idx = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1)
+        gv = (lo + idx * step).transpose(2, 1, 0, 3).reshape(-1, 3)  # x fastest, as libigl expects
+        v, f, _ = igl.marching_cubes(values.transpose(2, 1, 0).ravel().astype(np.float64), gv,
+                                     int(shape[0]), int(shape[1]), int(shape[2]), level)
+    else:
+        raise ValueError(f"unknown marching cubes backend {backend!r}; choose 'vtk' or 'igl'")
+    if len(f):
+        tri = v[f]
+        volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0
+        if volume < 0:  # a closed surface with outward normals encloses a positive volume
+            f = f[:, ::-1]
+    return v, np.ascontiguousarray(f)
+
+
+def largest_component(vertices: np.ndarray, faces: np.ndarray, *, avoid: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Keep the connected component (through shared vertices) with the most faces; components
+    with a vertex flagged in ``avoid`` (V,) are taken only if no other exists."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if len(faces) == 0:
+        return vertices, faces
+    n = len(vertices)
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    n_labels, label = connected_components(graph, directed=False)
+    size = np.bincount(label[faces[:, 0]], minlength=n_labels).astype(np.float64)
+    if avoid is not None:
+        flagged = np.zeros(n_labels, dtype=bool)
+        flagged[label[avoid]] = True
+        if not flagged[size > 0].all():
+            size[flagged] = -1
+    keep = faces[label[faces[:, 0]] == size.argmax()]
+    used = np.unique(keep)
+    remap = np.full(n, -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return vertices[used], remap[keep]
+
+
+def extract_mesh(sdf: Callable[[torch.Tensor], torch.Tensor], *, lo=(-1.0, -1.0, -1.0), hi=(1.0, 1.0, 1.0),
+                 resolution: int = 128, coarse: int = 4, level: float = 0.0, batch: int = 65536,
+                 backend: str = "vtk", keep_largest: bool = True, device: str | torch.device = "cpu",
+                 name: str = "extracted") -> Mesh:
+    """The closed ``level`` surface of ``sdf`` (a torch function (N, 3) -> (N,) or (N, 1),
+    negative inside) in the box lo..hi, as a `Mesh` with outward normals.
+
+    Raises `ExtractionError` when the SDF does not change sign in the box.
+    """
+    values, _ = evaluate_grid(sdf, lo=lo, hi=hi, resolution=resolution, coarse=coarse, batch=batch, device=device)
+    if not np.isfinite(values).all():
+        raise ExtractionError(f"{name}: the SDF is not finite on {int((~np.isfinite(values)).sum())} grid samples")
+    for axis in range(3):  # close surfaces that reach the box
+        for end in (0, -1):
+            sl = [slice(None)] * 3
+            sl[axis] = end
+            values[tuple(sl)] = np.maximum(values[tuple(sl)], level + 1e-6)
+    if values.min() >= level:
+        raise ExtractionError(f"{name}: the SDF has no zero crossing in the box (min {values.min():.3g} > {level})")
+    v, f = marching_cubes(values, lo, hi, level=level, backend=backend)
+    if keep_largest:  # ... preferring surfaces that do not reach the box (the object, not a shell)
+        lo_, hi_ = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+        margin = 0.5 * (hi_ - lo_) / (np.array(values.shape) - 1)
+        v, f = largest_component(v, f, avoid=np.flatnonzero(((v < lo_ + margin) | (v > hi_ - margin)).any(1)))
+    if len(f) == 0:
+        raise ExtractionError(f"{name}: marching cubes found no surface")
+    return Mesh(v, f, name=name)
