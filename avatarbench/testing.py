@@ -4,9 +4,12 @@
 >>> check_method(MyMethod)            # raises AssertionError naming the broken promise
 
 It runs the method on a tiny synthetic-cape dataset the way the harness does and checks that
-it honours the contract: `fit` receives only fine-tuning frames; `predict` returns a valid,
-non-empty mesh placed where the query's body is; `predict` does not change the method (the
-same query twice gives the same mesh); and two instances with the same seed agree.
+it honours the contract: `prepare` (when the method has one) trains on the training subjects
+and its checkpoint (`prepared_state` -> `load_prepared_state`) restores the same method; `fit`
+receives only fine-tuning frames; `predict` returns a valid, non-empty mesh placed where the
+query's body is; `predict` does not change the method (the same query twice gives the same
+mesh); and two instances with the same seed agree. Frames carry the observations the spec's
+``inputs`` ask for, as in the harness.
 """
 from __future__ import annotations
 
@@ -21,9 +24,17 @@ TINY_DATASET = {"frames_per_action": 4, "interpolation_every": 2, "interpolation
 
 
 def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | None = None, seed: int = 0,
-                 max_frames: int = 3) -> None:
-    """Run ``method_cls`` (a `Method` subclass) through a tiny protocol and assert the contract."""
+                 max_frames: int = 3, overrides: dict | None = None) -> None:
+    """Run ``method_cls`` (a `Method` subclass) through a tiny protocol and assert the contract.
+
+    ``overrides`` replace preset parameters (e.g. fewer training steps, to keep a test short).
+    """
+    import io
+
     import torch
+
+    from avatarbench.benchmarks.runner import training_data
+    from avatarbench.methods.observations import observe
 
     from avatarbench.datasets.anny_body import AnnyBody
     from avatarbench.datasets.synthetic import SyntheticCape, synthesize
@@ -47,16 +58,28 @@ def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | No
                      if r.cloth_type == cloth][:max_frames]
         assert not set(fit_refs) & set(test_refs), "internal error: fitting and test frames overlap"
         subject_data = SubjectData(subject, cloth, body, torch.tensor([info["shape"]], dtype=torch.float64),
-                                   data.skinning_weights, data.faces, tuple(data.load(r) for r in fit_refs))
+                                   data.skinning_weights, data.faces,
+                                   tuple(observe(data.load(r), spec, seed, test=False) for r in fit_refs))
+        params = {**spec.presets[preset], **(overrides or {})}
+        checkpoint = None
+        if method_cls.needs_prepare():
+            trainer = method_cls(seed=seed, **params)
+            trainer.prepare(training_data(data, body, data.skinning_weights, method_cls, seed,
+                                          cache_dir=Path(tmp) / "cache"))
+            buf = io.BytesIO()
+            torch.save(trainer.prepared_state(), buf)  # the harness's checkpoint round trip
+            checkpoint = buf.getvalue()
 
         def fitted():
-            m = method_cls(seed=seed, **spec.presets[preset])
+            m = method_cls(seed=seed, **params)
+            if checkpoint is not None:
+                m.load_prepared_state(torch.load(io.BytesIO(checkpoint), weights_only=False))
             m.fit(subject_data)
             return m
 
         first, second = fitted(), fitted()
         for ref in test_refs:
-            frame = data.load(ref)
+            frame = observe(data.load(ref), spec, seed, test=True)
             query = Query.from_frame(frame, oracle=not spec.ranked)
             pred = first.predict(query)
             assert isinstance(pred, Mesh), f"{spec.name}.predict returned {type(pred).__name__}, not a Mesh"

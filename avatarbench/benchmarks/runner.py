@@ -119,6 +119,25 @@ def _save_prediction(mesh, path: Path) -> str:
     return hashlib.sha256(buf.getvalue()).hexdigest()
 
 
+def training_data(dataset, body, weights, method_cls, seed: int, cache_dir: Path | None = None):
+    """`TrainData` of a dataset's training subjects (every frame of each subject/cloth type),
+    with the observations the method asks for."""
+    import torch
+
+    from avatarbench.methods.base import SubjectData, TrainData
+    from avatarbench.methods.observations import observe
+
+    subjects = []
+    for sid in dataset.splits["train_subjects"]:
+        info = dataset.subject(sid)
+        for cloth in info["cloth_types"]:
+            refs = [r for r in dataset.split_frames(sid, "train") if r.cloth_type == cloth]
+            frames = tuple(observe(dataset.load(r), method_cls.spec, seed, test=False) for r in refs)
+            subjects.append(SubjectData(sid, cloth, body, torch.tensor([info["shape"]], dtype=torch.float64), weights,
+                                        dataset.faces, frames))
+    return TrainData(tuple(subjects), dataset_version=dataset.version, cache_dir=cache_dir)
+
+
 def _prepare(method, cell: Cell, dataset, body, weights, results_dir: Path, timings: list) -> None:
     """Cross-subject training on the training subjects, once per method config and dataset
     version: the checkpoint is written atomically and later cells load it."""
@@ -127,7 +146,6 @@ def _prepare(method, cell: Cell, dataset, body, weights, results_dir: Path, timi
     import torch
 
     from avatarbench.geometry import atomic_write_bytes
-    from avatarbench.methods.base import SubjectData, TrainData
 
     key = hashlib.sha256(json.dumps({"params": list(cell.params), "method": cell.method, "seed": cell.seed,
                                      "version": method.spec.version, "dataset": cell.dataset_version},
@@ -137,15 +155,9 @@ def _prepare(method, cell: Cell, dataset, body, weights, results_dir: Path, timi
         with _Stage("load-checkpoint", timings):
             method.load_prepared_state(torch.load(path, weights_only=False))
         return
-    subjects = []
-    for sid in dataset.splits["train_subjects"]:
-        info = dataset.subject(sid)
-        for cloth in info["cloth_types"]:
-            refs = [r for r in dataset.split_frames(sid, "train") if r.cloth_type == cloth]
-            subjects.append(SubjectData(sid, cloth, body, torch.tensor([info["shape"]], dtype=torch.float64), weights,
-                                        dataset.faces, tuple(dataset.load(r) for r in refs)))
+    train = training_data(dataset, body, weights, type(method), cell.seed, cache_dir=results_dir / "checkpoints" / "shared")
     with _Stage("prepare", timings):
-        method.prepare(TrainData(tuple(subjects)))
+        method.prepare(train)
     buf = io.BytesIO()
     torch.save(method.prepared_state(), buf)
     atomic_write_bytes(path, buf.getvalue())
@@ -160,6 +172,7 @@ def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, e
     from avatarbench.datasets.synthetic import SyntheticCape
     from avatarbench.leaderboard.store import ResultsStore, provenance
     from avatarbench.methods.base import Query, SubjectData
+    from avatarbench.methods.observations import observe
     from avatarbench.methods.registry import get_method
     from avatarbench.metrics.protocols import evaluate, get_protocol
 
@@ -183,7 +196,7 @@ def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, e
 
         def subject_data(refs):
             return SubjectData(cell.subject, cell.cloth_type, body, shape, weights, dataset.faces,
-                               tuple(dataset.load(r) for r in refs))
+                               tuple(observe(dataset.load(r), cls.spec, cell.seed, test=False) for r in refs))
 
         if cls.needs_prepare():
             _prepare(method, cell, dataset, body, weights, Path(results_dir), timings)
@@ -197,7 +210,7 @@ def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, e
             for ref in dataset.split_frames(cell.subject, split):
                 if ref.cloth_type != cell.cloth_type:
                     continue
-                frame = dataset.load(ref)
+                frame = observe(dataset.load(ref), cls.spec, cell.seed, test=True)
                 query = Query.from_frame(frame, oracle=not cls.spec.ranked)
                 w, c = time.perf_counter(), time.process_time()
                 try:

@@ -22,7 +22,8 @@ import numpy as np
 
 from avatarbench.geometry import Mesh
 
-__all__ = ["Camera", "DepthImage", "raycast", "rasterize", "render_depth", "depth_to_points", "depth_frame", "normal_image", "metaavatar_camera"]
+__all__ = ["Camera", "DepthImage", "raycast", "rasterize", "render_depth", "depth_to_points", "depth_frame", "normal_image", "metaavatar_camera",
+           "frame_with_depth"]
 
 
 @dataclass(frozen=True)
@@ -262,3 +263,14 @@ def normal_image(mesh: Mesh, camera: Camera, *, background: int = 255) -> np.nda
     rgb = np.full((face.size, 3), float(background))
     rgb[hit] = (0.5 * (n_cam * np.array([1, -1, -1]) + 1.0)) * (80 + 175 * shade)
     return np.clip(rgb, 0, 255).astype(np.uint8).reshape(camera.height, camera.width, 3)
+
+
+def frame_with_depth(frame, *, view_index: int | None = None, seed: int | None = None, n_points: int = 5000):
+    """``frame`` with MetaAvatar's depth observation of its clothed mesh attached
+    (``depth_points``, ``depth_normals``): a test frame's view yaws 45 degrees per
+    ``view_index``; a training frame's yaw is random from ``seed`` (see `metaavatar_camera`)."""
+    from dataclasses import replace
+
+    cam = metaavatar_camera(frame.clothed, view_index=view_index, seed=seed)
+    points, normals = depth_frame(frame.clothed, cam, n_points=n_points, seed=0 if seed is None else seed)
+    return replace(frame, depth_points=points, depth_normals=normals)

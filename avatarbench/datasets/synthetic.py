@@ -312,6 +312,11 @@ class SyntheticCape:
         self.faces = np.load(self.path / self.manifest["faces"], allow_pickle=False)
 
     @property
+    def version(self) -> str:
+        """The dataset version (hash of the generator version and parameters)."""
+        return self.manifest["version"]
+
+    @property
     def skinning_weights(self) -> np.ndarray:
         return np.load(self.path / self.manifest["skinning_weights"], allow_pickle=False)
 

@@ -7,6 +7,7 @@ class with a declarative `MethodSpec`, parameters in its constructor, heavy work
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
@@ -25,6 +26,9 @@ class MethodSpec:
     ``status`` is ``"complete"``, ``"partial"`` or ``"reference"`` (a sanity baseline);
     ``ranked=False`` keeps a method (the ground-truth oracle) out of rankings; ``reported``
     holds numbers the paper prints, by table, for display beside reproduced ones.
+    ``inputs`` names observations the harness must render for the method's frames and
+    queries: ``"depth"`` gives every fitting / training frame and every query MetaAvatar's
+    depth points (`avatarbench.datasets.render.frame_with_depth`).
     """
 
     name: str
@@ -35,6 +39,7 @@ class MethodSpec:
     status: str = "complete"
     ranked: bool = True
     reported: dict[str, Any] = field(default_factory=dict)
+    inputs: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,9 +66,16 @@ class SubjectData:
 
 @dataclass(frozen=True, eq=False)
 class TrainData:
-    """What `Method.prepare` sees: the training subjects' data (all their frames)."""
+    """What `Method.prepare` sees: the training subjects' data (all their frames).
+
+    ``dataset_version`` identifies the data; ``cache_dir``, when set, is a folder where a
+    method may keep artefacts shared across methods and configs (e.g. skinning networks
+    several methods train identically), keyed by what they depend on.
+    """
 
     subjects: tuple[SubjectData, ...]
+    dataset_version: str = ""
+    cache_dir: Path | None = None
 
 
 @dataclass(frozen=True, eq=False)

@@ -13,7 +13,7 @@ from torch import nn
 from avatarbench.methods.nn.mlp import MLP
 from avatarbench.methods.nn.siren import LayerWeights
 
-__all__ = ["HyperNetwork"]
+__all__ = ["HyperNetwork", "PoseHyperSiren"]
 
 
 class HyperNetwork(nn.Module):
@@ -32,6 +32,13 @@ class HyperNetwork(nn.Module):
         self.heads = nn.ModuleList(
             MLP(code_dim, hidden, n_hidden, o * i + o, layer_norm=True, zero_last=True) for o, i in self.shapes)
 
+    def set_base(self, base: LayerWeights) -> None:
+        """Replace the base weights (e.g. by a newly meta-learned static SDF)."""
+        with torch.no_grad():
+            for i, (w, b) in enumerate(base):
+                getattr(self, f"base_w{i}").copy_(w)
+                getattr(self, f"base_b{i}").copy_(b)
+
     def base(self) -> LayerWeights:
         return [(getattr(self, f"base_w{i}"), getattr(self, f"base_b{i}")) for i in range(len(self.shapes))]
 
@@ -41,3 +48,22 @@ class HyperNetwork(nn.Module):
             flat = head(code)
             out.append((w0 + flat[:, : o * i].reshape(-1, o, i), b0 + flat[:, o * i:]))
         return out
+
+
+class PoseHyperSiren(nn.Module):
+    """MetaAvatar's model: a static SIREN (the meta-learned base), the hierarchical pose
+    encoder, and a hypernetwork mapping the pose code to residual SIREN weights."""
+
+    def __init__(self, width: int = 256, hidden: int = 5, hyper_hidden: int = 256, hyper_layers: int = 2,
+                 pose_features: int = 6):
+        super().__init__()
+        from avatarbench.methods.nn.pose import HierarchicalPoseEncoder
+        from avatarbench.methods.nn.siren import Siren
+
+        self.static = Siren(3, width, hidden, 1)
+        self.pose_encoder = HierarchicalPoseEncoder(pose_features)
+        self.hyper = HyperNetwork(self.static.weights(), self.pose_encoder.out_features, hyper_hidden, hyper_layers)
+
+    def weights(self, pose: torch.Tensor, rest_joints: torch.Tensor) -> LayerWeights:
+        """Per-sample SIREN weights for poses (B, 24, 3) and rest joints (B, 24, 3)."""
+        return self.hyper(self.pose_encoder(pose, rest_joints))

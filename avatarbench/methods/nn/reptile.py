@@ -18,14 +18,24 @@ import torch
 
 __all__ = ["reptile_step", "modified_reptile_step", "inner_loop"]
 
-TaskLoss = Callable[[], torch.Tensor]  # computes a task's loss with the current parameters
+Params = Sequence[torch.nn.Parameter] | Sequence[dict]  # tensors, or Adam parameter groups
 
 
-def inner_loop(params: Sequence[torch.nn.Parameter], loss: Callable[[int], torch.Tensor], steps: int,
-               lr: float) -> list[float]:
+def _flat(params: Params) -> list[torch.nn.Parameter]:
+    params = list(params)
+    if params and isinstance(params[0], dict):
+        return [p for group in params for p in group["params"]]
+    return params
+
+
+def inner_loop(params: Params, loss: Callable[[int], torch.Tensor], steps: int, lr: float) -> list[float]:
     """``steps`` Adam steps from the parameters' current values (a fresh Adam per task, as
-    Reptile restarts its inner optimiser); ``loss(k)`` computes the loss of step k. Returns
-    the losses."""
+    Reptile restarts its inner optimiser); ``loss(k)`` computes the loss of step k. ``params``
+    may be Adam parameter groups with their own ``lr`` (``lr`` is the default). Returns the
+    losses."""
+    params = list(params)
+    if params and isinstance(params[0], dict):
+        params = [{**g, "params": list(g["params"])} for g in params]
     opt = torch.optim.Adam(params, lr=lr)
     history = []
     for k in range(steps):
@@ -48,13 +58,13 @@ def _outer_update(params: Sequence[torch.nn.Parameter], start: list[torch.Tensor
         p.grad = None
 
 
-def reptile_step(params: Sequence[torch.nn.Parameter], tasks: Sequence[Callable[[int], torch.Tensor]], *,
+def reptile_step(params: Params, tasks: Sequence[Callable[[int], torch.Tensor]], *,
                  inner_steps: int, inner_lr: float, outer_optimizer: torch.optim.Optimizer) -> float:
     """One outer iteration of Alg. 1 over ``tasks`` (M task losses, each ``loss(step)``).
 
     Returns the mean final inner loss. The parameters end at the outer-updated phi.
     """
-    params = list(params)
+    groups, params = params, _flat(params)
     start = [p.detach().clone() for p in params]
     delta = [torch.zeros_like(p) for p in params]
     finals = []
@@ -62,7 +72,7 @@ def reptile_step(params: Sequence[torch.nn.Parameter], tasks: Sequence[Callable[
         with torch.no_grad():
             for p, p0 in zip(params, start):
                 p.copy_(p0)
-        finals.append(inner_loop(params, task, inner_steps, inner_lr)[-1])
+        finals.append(inner_loop(groups, task, inner_steps, inner_lr)[-1])
         with torch.no_grad():
             for d, p, p0 in zip(delta, params, start):
                 d += (p - p0) / len(tasks)
@@ -70,13 +80,13 @@ def reptile_step(params: Sequence[torch.nn.Parameter], tasks: Sequence[Callable[
     return sum(finals) / len(finals)
 
 
-def modified_reptile_step(params: Sequence[torch.nn.Parameter], task: Callable[[int], torch.Tensor], *,
+def modified_reptile_step(params: Params, task: Callable[[int], torch.Tensor], *,
                           inner_steps: int, inner_lr: float, outer_optimizer: torch.optim.Optimizer) -> float:
     """One outer iteration of Alg. 2: ``inner_steps`` Adam steps on one task's mean loss from
     psi_0, then psi <- psi_0 + outer step towards psi_m. Returns the final inner loss."""
-    params = list(params)
+    groups, params = params, _flat(params)
     start = [p.detach().clone() for p in params]
-    final = inner_loop(params, task, inner_steps, inner_lr)[-1]
+    final = inner_loop(groups, task, inner_steps, inner_lr)[-1]
     with torch.no_grad():
         delta = [p - p0 for p, p0 in zip(params, start)]
     _outer_update(params, start, delta, outer_optimizer)

@@ -1,0 +1,360 @@
+"""The pipeline MetaAvatar and its ablations share: a pose-conditioned SDF in the canonical pose.
+
+* ``prepare``: skinning networks on the training subjects (shared by every method of the
+  family with the same skinning settings, through `TrainData.cache_dir`), then the method's
+  meta-learning of its pose-conditioned SDF on ground-truth canonical frames;
+* ``fit``: canonicalise the subject's depth points with the inverse skinning network, drop
+  points whose re-projection is farther than the threshold, fine-tune on the rest;
+* ``predict``: the SDF for the query pose -> marching cubes in the canonical cube -> forward
+  skinning weights -> posed by LBS with the query's bone transforms.
+
+Canonical points are normalised per subject to the cube [-1, 1]^3 by the bounding box of the
+subject's rest (canonical, unclothed) body, padded by 10 % (MetaAvatar normalises by the
+registered body too). A subclass supplies the network (`build`, `field`, `adapt_groups`) and
+may replace the meta-learning (`meta_learn`).
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable
+
+import numpy as np
+
+from avatarbench.geometry import Mesh, sample_surface
+from avatarbench.methods.base import Method, Query, SubjectData, TrainData
+
+if TYPE_CHECKING:
+    import torch
+
+__all__ = ["CanonicalBox", "CanonicalSDFAvatar", "load_presets"]
+
+Field = Callable[["torch.Tensor"], "torch.Tensor"]  # (B, N, 3) normalised canonical points -> (B, N) SDF
+
+
+def load_presets(method: str) -> dict[str, dict[str, Any]]:
+    """The ``smoke`` / ``paper`` presets of a method from ``methods/presets/metaavatar.yaml``."""
+    import yaml
+
+    with open(Path(__file__).parent / "presets" / "metaavatar.yaml") as f:
+        return {k: dict(v) for k, v in yaml.safe_load(f)[method].items()}
+
+
+@dataclass(frozen=True)
+class CanonicalBox:
+    """Normalisation of a subject's canonical space: x_n = (x - centre) / scale."""
+
+    centre: np.ndarray
+    scale: float
+
+    @classmethod
+    def of_body(cls, rest_vertices: np.ndarray, pad: float = 1.1) -> "CanonicalBox":
+        lo, hi = rest_vertices.min(0), rest_vertices.max(0)
+        return cls(0.5 * (lo + hi), float(pad * 0.5 * (hi - lo).max()))
+
+    def normalise(self, x: np.ndarray) -> np.ndarray:
+        return (x - self.centre) / self.scale
+
+    def denormalise(self, x: np.ndarray) -> np.ndarray:
+        return x * self.scale + self.centre
+
+
+@dataclass(frozen=True, eq=False)
+class _SubjectFrame:
+    """A frame as the SDF training sees it: the task it belongs to, its pose, the subject's
+    normalised rest joints, the ground-truth canonical mesh and the subject's box."""
+
+    task: str
+    pose: np.ndarray
+    joints: np.ndarray
+    canonical: Mesh
+    box: CanonicalBox
+
+
+class CanonicalSDFAvatar(Method):
+    """Base of MetaAvatar-style adapters (see the module docstring). Parameters: the keys of
+    ``methods/presets/metaavatar.yaml``."""
+
+    REQUIRED = ("n_surface", "n_off", "finetune_epochs", "finetune_batch", "finetune_lr",
+                "reprojection_threshold_m", "resolution", "coarse", "skinning_width", "skinning_steps",
+                "skinning_batch", "skinning_points", "skinning_lr", "sdf_width", "sdf_hidden")
+
+    def __init__(self, seed: int = 0, device: str = "cpu", **params: Any):
+        import torch
+
+        super().__init__(seed=seed, device=device, **params)
+        missing = [k for k in self.REQUIRED if k not in params]
+        if missing:
+            raise ValueError(f"{self.spec.name}: missing parameter(s) {missing}; start from a preset "
+                             f"({sorted(self.spec.presets)})")
+        self.p = dict(params)
+        self.torch_device = torch.device(device)
+        self.skinning = None
+        self.model: torch.nn.Module | None = None
+
+    # ----- what a subclass provides -------------------------------------------------------
+
+    def build(self) -> torch.nn.Module:
+        """Create the SDF model (all trainable and buffer state in one module)."""
+        raise NotImplementedError
+
+    def field(self, pose: torch.Tensor, joints: torch.Tensor) -> Field:
+        """The SDF for poses (B, 24, 3) of subjects with normalised rest joints (B, 24, 3)."""
+        raise NotImplementedError
+
+    def adapt_groups(self, lr: float) -> list[dict]:
+        """Adam parameter groups adapted by Alg. 2 and fine-tuning (``lr`` where not overridden)."""
+        raise NotImplementedError
+
+    def meta_learn(self, frames: list[_SubjectFrame], rng: np.random.Generator) -> None:
+        """Cross-subject learning of the SDF model: by default Alg. 2 (modified Reptile)."""
+        self.modified_reptile(frames, rng, epochs=self.p["meta_epochs"], inner_lr=self.p["inner_lr"],
+                              outer_lr=self.p["outer_lr"])
+
+    # ----- prepare ------------------------------------------------------------------------
+
+    def prepare(self, train: TrainData) -> None:
+        import torch
+
+        torch.manual_seed(self.seed)
+        rng = np.random.default_rng(self.seed)
+        self.skinning = self._skinning_for(train)
+        frames = []
+        for subject in train.subjects:
+            box, joints = self._subject_frame_info(subject)
+            task = f"{subject.subject_id}/{subject.cloth_type}"
+            frames += [_SubjectFrame(task, f.pose, joints, f.canonical, box) for f in subject.frames]
+        if not frames:
+            raise ValueError(f"{self.spec.name}: no training frames")
+        self.model = self.build().to(self.torch_device)
+        self.meta_learn(frames, rng)
+        self._remember_meta_state()
+
+    def prepared_state(self) -> dict:
+        return {"skinning": self.skinning.state_dict(), "model": self.model.state_dict()}
+
+    def load_prepared_state(self, state: dict) -> None:
+        self.skinning = self._new_skinning()
+        self.skinning.load_state_dict(state["skinning"])
+        self.model = self.build().to(self.torch_device)
+        self.model.load_state_dict(state["model"])
+        self._remember_meta_state()
+
+    def _remember_meta_state(self) -> None:
+        self._meta_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+
+    def _new_skinning(self):
+        from avatarbench.methods.nn.skinning import SkinningModel
+
+        return SkinningModel(width=self.p["skinning_width"]).to(self.torch_device)
+
+    def _skinning_for(self, train: TrainData):
+        """Train the skinning networks, or load them from the shared cache when another method
+        (or an earlier run) trained them with the same settings on the same data."""
+        import torch
+
+        from avatarbench.geometry import atomic_write_bytes
+
+        config = {k: self.p[k] for k in self.p if k.startswith("skinning_")}
+        key = hashlib.sha256(json.dumps({"config": config, "dataset": train.dataset_version, "seed": self.seed,
+                                         "subjects": [(s.subject_id, s.cloth_type, len(s.frames)) for s in train.subjects],
+                                         "version": "1"}, sort_keys=True).encode()).hexdigest()[:20]
+        path = Path(train.cache_dir) / f"skinning-{key}.pt" if train.cache_dir and train.dataset_version else None
+        model = self._new_skinning()
+        if path is not None and path.exists():
+            model.load_state_dict(torch.load(path, map_location=self.torch_device, weights_only=True))
+            model.eval()
+            return model
+        from avatarbench.methods.nn.skinning import train_skinning
+
+        train_skinning(model, _skinning_samples(train, self.p["skinning_points"], self.seed), steps=self.p["skinning_steps"],
+                       lr=self.p["skinning_lr"], batch_frames=self.p["skinning_batch"],
+                       n_points=self.p["skinning_points"], seed=self.seed, device=self.device)
+        if path is not None:
+            buf = io.BytesIO()
+            torch.save(model.state_dict(), buf)
+            atomic_write_bytes(path, buf.getvalue())
+        return model
+
+    @staticmethod
+    def _subject_frame_info(subject: SubjectData) -> tuple[CanonicalBox, np.ndarray]:
+        import torch
+
+        with torch.no_grad():
+            rest_v, rest_j = subject.body.rest_state(torch.as_tensor(subject.shape))
+        box = CanonicalBox.of_body(rest_v[0].double().numpy())
+        return box, box.normalise(rest_j[0].double().numpy())
+
+    # ----- the SDF losses -----------------------------------------------------------------
+
+    def _tensor(self, a) -> torch.Tensor:
+        import torch
+
+        return torch.as_tensor(np.array(a, dtype=np.float32), device=self.torch_device)
+
+    def _off_surface(self, batch: int, rng: np.random.Generator) -> np.ndarray:
+        return rng.uniform(-1.0, 1.0, size=(batch, self.p["n_off"], 3))
+
+    def ground_truth_loss(self, frames: list[_SubjectFrame], rng: np.random.Generator) -> torch.Tensor:
+        """IGR loss (with normals) on surface samples of ground-truth canonical frames."""
+        import torch
+
+        from avatarbench.methods.nn.sdf_loss import sdf_and_gradient, sdf_loss
+
+        on, normals = [], []
+        for fr in frames:
+            pts, face = sample_surface(fr.canonical, self.p["n_surface"], seed=rng)
+            on.append(fr.box.normalise(pts))
+            normals.append(fr.canonical.face_normals()[face])
+        n_on = self.p["n_surface"]
+        x = self._tensor(np.concatenate([np.stack(on), self._off_surface(len(frames), rng)], axis=1))
+        normals = self._tensor(np.concatenate([np.stack(normals), np.zeros((len(frames), self.p["n_off"], 3))], axis=1))
+        f, g = sdf_and_gradient(self.field(self._tensor(np.stack([fr.pose for fr in frames])),
+                                           self._tensor(np.stack([fr.joints for fr in frames]))), x)
+        on_mask = (torch.arange(x.shape[1], device=x.device) < n_on).expand(len(frames), -1)
+        return sdf_loss(f, g, on_mask, normals=normals)["total"]
+
+    def modified_reptile(self, frames: list[_SubjectFrame], rng: np.random.Generator, *, epochs: int,
+                         inner_lr: float, outer_lr: float) -> list[float]:
+        """Alg. 2: per outer iteration a random subject/cloth-type task, a random number M of its
+        frames, ``inner_steps`` Adam steps on their mean loss (mini-batches of at most
+        ``finetune_batch`` frames, cycling), then the outer Adam step towards the result. An
+        epoch is as many iterations as it takes to draw as many frames as there are."""
+        import torch
+
+        from avatarbench.methods.nn.reptile import modified_reptile_step
+
+        tasks: dict[str, list[_SubjectFrame]] = {}
+        for fr in frames:
+            tasks.setdefault(fr.task, []).append(fr)
+        names = sorted(tasks)
+        groups = self.adapt_groups(inner_lr)
+        outer = torch.optim.Adam([p for g in groups for p in g["params"]], lr=outer_lr)
+        history = []
+        for _ in range(epochs):
+            drawn = 0
+            while drawn < len(frames):
+                task = tasks[names[rng.integers(len(names))]]
+                m = int(rng.integers(1, len(task) + 1))
+                chosen = [task[i] for i in rng.choice(len(task), size=m, replace=False)]
+                drawn += m
+                batch = self.p["finetune_batch"]
+                n_batches = -(-m // batch)
+
+                def loss(k, chosen=chosen, batch=batch, n_batches=n_batches):
+                    b = k % n_batches
+                    return self.ground_truth_loss(chosen[b * batch:(b + 1) * batch], rng)
+
+                history.append(modified_reptile_step(groups, loss, inner_steps=self.p["inner_steps"],
+                                                     inner_lr=inner_lr, outer_optimizer=outer))
+        return history
+
+    # ----- fit ----------------------------------------------------------------------------
+
+    def fit(self, subject: SubjectData) -> None:
+        import torch
+
+        from avatarbench.methods.nn.sdf_loss import sdf_and_gradient, sdf_loss
+
+        if self.model is None:
+            raise RuntimeError(f"{self.spec.name}: fit before prepare (no meta-learned model)")
+        if not subject.frames:
+            raise ValueError(f"{subject.subject_id}: no fitting frames")
+        if any(f.depth_points is None for f in subject.frames):
+            raise ValueError(f"{self.spec.name} fits depth frames: frames without depth_points were given")
+        torch.manual_seed(self.seed)
+        rng = np.random.default_rng(self.seed)
+        self.model.load_state_dict(self._meta_state)  # every subject starts from the meta-learned model
+        self.box, self.joints = self._subject_frame_info(subject)
+        self.weights_rest = subject.skinning_weights
+        canonical, valid = self.canonicalize(subject.frames)
+        self.kept_share = float(valid.mean())
+        if not valid.any(axis=1).all():
+            raise ValueError(f"{subject.subject_id}: a frame has no depth point that re-projects within "
+                             f"{self.p['reprojection_threshold_m']} m")
+        poses = np.stack([f.pose for f in subject.frames])
+        opt = torch.optim.Adam(self.adapt_groups(self.p["finetune_lr"]))
+        n, batch, n_on = len(subject.frames), self.p["finetune_batch"], self.p["n_surface"]
+        self.finetune_losses = []
+        for _ in range(self.p["finetune_epochs"]):
+            order = rng.permutation(n)
+            for s in range(0, n, batch):
+                idx = order[s:s + batch]
+                pick = np.stack([rng.choice(canonical.shape[1], n_on, replace=canonical.shape[1] < n_on) for _ in idx])
+                on = canonical[idx[:, None], pick]
+                x = self._tensor(np.concatenate([self.box.normalise(on), self._off_surface(len(idx), rng)], axis=1))
+                keep = np.concatenate([valid[idx[:, None], pick], np.ones((len(idx), self.p["n_off"]), bool)], axis=1)
+                on_mask = (torch.arange(x.shape[1], device=x.device) < n_on).expand(len(idx), -1)
+                f, g = sdf_and_gradient(self.field(self._tensor(poses[idx]),
+                                                   self._tensor(np.repeat(self.joints[None], len(idx), 0))), x)
+                loss = sdf_loss(f, g, on_mask, valid=torch.as_tensor(keep, device=x.device))["total"]
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                self.finetune_losses.append(float(loss.detach()))
+
+    def canonicalize(self, frames) -> tuple[np.ndarray, np.ndarray]:
+        """Depth points of each frame in canonical space (F, N, 3) metres, and whether each
+        re-projects within the threshold (F, N)."""
+        import torch
+
+        out, valid = [], []
+        with torch.no_grad():
+            for f in frames:
+                canonical, dist = self.skinning.reprojection_distance(self._tensor(f.depth_points)[None],
+                                                                      self._tensor(f.bone_transforms)[None])
+                out.append(canonical[0].double().cpu().numpy())
+                valid.append(dist[0].cpu().numpy() <= self.p["reprojection_threshold_m"])
+        return np.stack(out), np.stack(valid)
+
+    # ----- predict ------------------------------------------------------------------------
+
+    def canonical_mesh(self, pose: np.ndarray) -> Mesh:
+        """The SDF's surface for ``pose`` in the subject's canonical space (metres)."""
+        import torch
+
+        from avatarbench.methods.nn.extraction import extract_mesh
+
+        with torch.no_grad():
+            sdf = self.field(self._tensor(pose)[None], self._tensor(self.joints)[None])
+            mesh = extract_mesh(lambda x: sdf(x[None])[0], resolution=self.p["resolution"], coarse=self.p["coarse"],
+                                device=self.torch_device, name=f"{self.spec.name} canonical")
+        return Mesh(self.box.denormalise(mesh.vertices), mesh.faces, name=mesh.name)
+
+    def predict(self, query: Query) -> Mesh:
+        import torch
+
+        from avatarbench.datasets.lbs import skin
+
+        canonical = self.canonical_mesh(query.pose)
+        v = self._tensor(canonical.vertices)[None]
+        rng = np.random.default_rng(0)
+        cloud = v[:, rng.choice(v.shape[1], size=min(v.shape[1], 5000), replace=False)]
+        with torch.no_grad():
+            w = self.skinning.forward_weights(v, cloud)
+            posed = skin(v, w, self._tensor(query.bone_transforms)[None])[0]
+        return Mesh(posed.double().cpu().numpy(), canonical.faces, name=self.spec.name)
+
+
+def _skinning_samples(train: TrainData, n_points: int, seed: int, max_frames: int = 400):
+    """Skinning-network training data: for up to ``max_frames`` training frames, the depth
+    points (when rendered) and surface samples of the posed clothed mesh, with the weights of
+    the nearest posed-body point."""
+    from avatarbench.methods.nn.skinning import SkinningSample, nearest_body_weights
+
+    rng = np.random.default_rng(seed)
+    frames = [(s, f) for s in train.subjects for f in s.frames]
+    if len(frames) > max_frames:
+        frames = [frames[i] for i in np.sort(rng.choice(len(frames), max_frames, replace=False))]
+    samples = []
+    for subject, f in frames:
+        clouds = [sample_surface(f.clothed, max(n_points, 2048), seed=rng)[0]]
+        if f.depth_points is not None:
+            clouds.append(f.depth_points)
+        for pts in clouds:
+            w = nearest_body_weights(pts, f.body.vertices, f.body.faces, subject.skinning_weights)
+            samples.append(SkinningSample(pts.astype(np.float32), w.astype(np.float32), f.bone_transforms.astype(np.float32)))
+    return samples

@@ -1,0 +1,76 @@
+"""`metaavatar`: MetaAvatar (Wang et al., NeurIPS 2021), meta-learned hypernetwork SDFs.
+
+A static SIREN SDF is meta-learned over ground-truth canonical frames of the training subjects
+with Reptile (Alg. 1); a hypernetwork conditioned on the hierarchical pose encoding of the 23
+relative joint rotations then adds pose-dependent residuals to its weights, meta-learned with
+the modified Reptile of Alg. 2. A new subject is fitted by fine-tuning the hypernetwork (and
+pose encoder) on its canonicalised depth points; the rest of the pipeline is
+`avatarbench.methods.canonical_sdf`.
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from avatarbench.methods.base import MethodSpec
+from avatarbench.methods.canonical_sdf import CanonicalSDFAvatar, Field, load_presets
+
+if TYPE_CHECKING:
+    import numpy as np
+    import torch
+
+__all__ = ["MetaAvatar"]
+
+
+class MetaAvatar(CanonicalSDFAvatar):
+    spec = MethodSpec(
+        name="metaavatar", title="MetaAvatar", version="1", inputs=("depth",),
+        paper="Wang, Mihajlovic, Ma, Geiger, Tang. MetaAvatar: Learning Animatable Clothed Human Models "
+              "from Few Depth Images. NeurIPS 2021",
+        presets=load_presets("metaavatar"),
+    )
+    REQUIRED = CanonicalSDFAvatar.REQUIRED + (
+        "static_iterations", "static_batch", "static_inner_steps", "static_inner_lr", "static_outer_lr",
+        "meta_epochs", "inner_steps", "inner_lr", "outer_lr", "hyper_hidden", "hyper_layers", "pose_features", "pose_lr")
+
+    def build(self) -> "torch.nn.Module":
+        from avatarbench.methods.nn.hypernetwork import PoseHyperSiren
+
+        p = self.p
+        return PoseHyperSiren(p["sdf_width"], p["sdf_hidden"], p["hyper_hidden"], p["hyper_layers"], p["pose_features"])
+
+    def field(self, pose: "torch.Tensor", joints: "torch.Tensor") -> Field:
+        from avatarbench.methods.nn.siren import siren_forward
+
+        weights = self.model.weights(pose, joints)
+        return lambda x: siren_forward(x, weights)[..., 0]
+
+    def static_field(self, pose: "torch.Tensor", joints: "torch.Tensor") -> Field:
+        """Alg. 1's SDF: the static SIREN, the same for every pose."""
+        return lambda x: self.model.static(x)[..., 0]
+
+    def adapt_groups(self, lr: float) -> list[dict]:
+        return [{"params": list(self.model.hyper.parameters()), "lr": lr},
+                {"params": list(self.model.pose_encoder.parameters()), "lr": self.p["pose_lr"]}]
+
+    def meta_learn(self, frames, rng: "np.random.Generator") -> None:
+        import torch
+
+        from avatarbench.methods.nn.reptile import reptile_step
+
+        p = self.p
+        static_params = list(self.model.static.parameters())
+        outer = torch.optim.Adam(static_params, lr=p["static_outer_lr"])
+        field, self.field = self.field, self.static_field  # Alg. 1 trains the static SDF alone
+        try:
+            self.static_losses = []
+            for _ in range(p["static_iterations"]):
+                batch = [frames[i] for i in rng.choice(len(frames), size=min(p["static_batch"], len(frames)),
+                                                       replace=False)]
+                tasks = [lambda k, fr=fr: self.ground_truth_loss([fr], rng) for fr in batch]
+                self.static_losses.append(reptile_step(static_params, tasks, inner_steps=p["static_inner_steps"],
+                                                       inner_lr=p["static_inner_lr"], outer_optimizer=outer))
+        finally:
+            self.field = field
+        self.model.hyper.set_base(self.model.static.weights())
+        self.meta_losses = self.modified_reptile(frames, rng, epochs=p["meta_epochs"], inner_lr=p["inner_lr"],
+                                                 outer_lr=p["outer_lr"])

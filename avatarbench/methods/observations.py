@@ -1,0 +1,31 @@
+"""The observations the harness renders for a method, as its spec's ``inputs`` ask.
+
+``"depth"``: MetaAvatar's depth points of the clothed mesh. A test frame's camera yaws 45
+degrees per frame index; a fitting / training frame's yaw is random, seeded by the frame and
+the cell's seed only, so every method of a suite sees the same observation.
+"""
+from __future__ import annotations
+
+import zlib
+
+__all__ = ["observe", "training_view_seed"]
+
+
+def training_view_seed(seed: int, subject: str, cloth_type: str, action: str, index: int) -> int:
+    """The camera seed of a fitting / training frame."""
+    return zlib.crc32(f"{seed}/{subject}/{cloth_type}/{action}/{index}".encode())
+
+
+def observe(frame, spec, seed: int, *, test: bool):
+    """``frame`` with the observations ``spec.inputs`` names attached."""
+    unknown = set(spec.inputs) - {"depth"}
+    if unknown:
+        raise ValueError(f"{spec.name}: unknown input(s) {sorted(unknown)}; the harness renders 'depth'")
+    if "depth" not in spec.inputs:
+        return frame
+    from avatarbench.datasets.render import frame_with_depth
+
+    if test:
+        return frame_with_depth(frame, view_index=frame.index)
+    return frame_with_depth(frame, seed=training_view_seed(seed, frame.subject, frame.cloth_type, frame.action,
+                                                           frame.index))

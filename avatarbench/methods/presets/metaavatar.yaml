@@ -1,0 +1,113 @@
+# Hyperparameter presets of MetaAvatar and its ablations (MLP / PosEnc / SIREN).
+#
+# `paper`: the values of the MetaAvatar supplementary (Sec. 1, 2 and 4) and, where it is silent,
+# of the official code (taconite/MetaAvatar-release): SIREN 5 x 256 static SDF; hypernetwork heads
+# of two 256-wide LayerNorm layers; 6 features per joint in the pose encoder (144 in all);
+# fine-tuning 12 frames per step with the pose encoder at 1e-4. The official skinning networks use
+# 200k Adam iterations of 12 frames; the grid is 256^3.
+#
+# `smoke`: sized for a 2-core CPU (the whole smoke suite with the four methods in under 10
+# minutes): narrower networks, far fewer iterations, and learning rates raised so that so few
+# steps move the weights at all (the paper's 1e-6 would leave the meta-learned weights unchanged
+# in a few dozen steps). Numbers from `smoke` are a check that the pipeline learns, not a
+# reproduction.
+#
+# Keys shared by all four methods:
+#   sdf_width, sdf_hidden       the SDF network (hidden width, number of hidden layers)
+#   skinning_*                  skinning networks: width, Adam steps, frames and points per step, lr
+#   n_surface, n_off            depth / surface points and uniform off-surface points per frame
+#   meta_epochs, inner_steps, inner_lr, outer_lr   Alg. 2 (modified Reptile), Adam inner and outer
+#   finetune_epochs, finetune_batch, finetune_lr    per-subject fine-tuning (Adam)
+#   reprojection_threshold_m    drop depth points whose canonicalisation re-projects farther
+#   resolution, coarse          extraction grid over the normalised canonical cube, coarse-to-fine factor
+# MetaAvatar only:
+#   static_iterations, static_batch, static_inner_steps, static_inner_lr, static_outer_lr   Alg. 1
+#   hyper_hidden, hyper_layers, pose_features, pose_lr    hypernetwork and pose encoder
+
+common:
+  paper: &common_paper
+    skinning_width: 256
+    skinning_steps: 200000
+    skinning_batch: 12
+    skinning_points: 2048
+    skinning_lr: 1.0e-4
+    n_surface: 5000
+    n_off: 5000
+    inner_steps: 24
+    finetune_epochs: 256
+    finetune_batch: 12
+    reprojection_threshold_m: 0.02
+    resolution: 257
+    coarse: 4
+  smoke: &common_smoke
+    skinning_width: 128
+    skinning_steps: 300
+    skinning_batch: 8
+    skinning_points: 1024
+    skinning_lr: 1.0e-3
+    n_surface: 1500
+    n_off: 1500
+    inner_steps: 4
+    finetune_epochs: 24
+    finetune_batch: 12
+    reprojection_threshold_m: 0.02
+    resolution: 129
+    coarse: 4
+
+metaavatar:
+  paper:
+    <<: *common_paper
+    sdf_width: 256
+    sdf_hidden: 5
+    static_iterations: 160000
+    static_batch: 3
+    static_inner_steps: 24
+    static_inner_lr: 1.0e-4
+    static_outer_lr: 1.0e-5
+    meta_epochs: 50
+    inner_lr: 1.0e-6
+    outer_lr: 1.0e-6
+    hyper_hidden: 256
+    hyper_layers: 2
+    pose_features: 6
+    pose_lr: 1.0e-4
+    finetune_lr: 1.0e-6
+  smoke:
+    <<: *common_smoke
+    sdf_width: 64
+    sdf_hidden: 2
+    static_iterations: 60
+    static_batch: 3
+    static_inner_steps: 6
+    static_inner_lr: 1.0e-4
+    static_outer_lr: 1.0e-3
+    meta_epochs: 2
+    inner_lr: 1.0e-5
+    outer_lr: 1.0e-4
+    hyper_hidden: 32
+    hyper_layers: 2
+    pose_features: 6
+    pose_lr: 1.0e-4
+    finetune_lr: 1.0e-5
+
+# The ablations: Alg. 2 with phi* = 0 (no static initialisation), beta 1e-5, alpha 1e-4, 100 epochs.
+# Their depth and width are not given by the paper or the official code; the SDF's (5 x 256) is used.
+mlp: &ablation
+  paper:
+    <<: *common_paper
+    sdf_width: 256
+    sdf_hidden: 5
+    meta_epochs: 100
+    inner_lr: 1.0e-4
+    outer_lr: 1.0e-5
+    finetune_lr: 1.0e-4
+  smoke:
+    <<: *common_smoke
+    sdf_width: 64
+    sdf_hidden: 2
+    meta_epochs: 4
+    inner_lr: 1.0e-4
+    outer_lr: 1.0e-3
+    finetune_lr: 1.0e-4
+posenc: *ablation
+siren: *ablation
