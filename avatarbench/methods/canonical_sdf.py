@@ -149,7 +149,8 @@ class CanonicalSDFAvatar(Method):
     def _new_skinning(self):
         from avatarbench.methods.nn.skinning import SkinningModel
 
-        return SkinningModel(width=self.p["skinning_width"]).to(self.torch_device)
+        return SkinningModel(width=self.p["skinning_width"], body_prior=bool(self.p.get("skinning_body_prior"))
+                             ).to(self.torch_device)
 
     def _skinning_for(self, train: TrainData):
         """Train the skinning networks, or load them from the shared cache when another method
@@ -181,12 +182,10 @@ class CanonicalSDFAvatar(Method):
 
     @staticmethod
     def _subject_frame_info(subject: SubjectData) -> tuple[CanonicalBox, np.ndarray]:
-        import torch
-
-        with torch.no_grad():
-            rest_v, rest_j = subject.body.rest_state(torch.as_tensor(subject.shape))
-        box = CanonicalBox.of_body(rest_v[0].double().numpy())
-        return box, box.normalise(rest_j[0].double().numpy())
+        """The subject's canonical box and its normalised rest joints."""
+        rest_v, rest_j = _rest_body(subject)
+        box = CanonicalBox.of_body(rest_v)
+        return box, box.normalise(rest_j)
 
     # ----- the SDF losses -----------------------------------------------------------------
 
@@ -269,8 +268,12 @@ class CanonicalSDFAvatar(Method):
         rng = np.random.default_rng(self.seed)
         self.model.load_state_dict(self._meta_state)  # every subject starts from the meta-learned model
         self.box, self.joints = self._subject_frame_info(subject)
-        self.weights_rest = subject.skinning_weights
-        canonical, valid = self.canonicalize(subject.frames)
+        self.rest_prior = None
+        if self.skinning.body_prior:
+            from avatarbench.methods.nn.skinning import BodyWeightsPrior
+
+            self.rest_prior = BodyWeightsPrior(_rest_body(subject)[0], subject.faces, subject.skinning_weights)
+        canonical, valid = self.canonicalize(subject)
         self.kept_share = float(valid.mean())
         if not valid.any(axis=1).all():
             raise ValueError(f"{subject.subject_id}: a frame has no depth point that re-projects within "
@@ -296,16 +299,23 @@ class CanonicalSDFAvatar(Method):
                 opt.step()
                 self.finetune_losses.append(float(loss.detach()))
 
-    def canonicalize(self, frames) -> tuple[np.ndarray, np.ndarray]:
+    def canonicalize(self, subject: SubjectData) -> tuple[np.ndarray, np.ndarray]:
         """Depth points of each frame in canonical space (F, N, 3) metres, and whether each
         re-projects within the threshold (F, N)."""
         import torch
 
+        from avatarbench.methods.nn.skinning import BodyWeightsPrior
+
         out, valid = [], []
         with torch.no_grad():
-            for f in frames:
+            for f in subject.frames:
+                extra = {}
+                if self.skinning.body_prior:  # the frame's body registration gives the posed prior
+                    posed_prior = BodyWeightsPrior(f.body.vertices, subject.faces, subject.skinning_weights)
+                    extra = {"prior": self._tensor(posed_prior(f.depth_points))[None],
+                             "canonical_prior": self.rest_prior.of_tensor}
                 canonical, dist = self.skinning.reprojection_distance(self._tensor(f.depth_points)[None],
-                                                                      self._tensor(f.bone_transforms)[None])
+                                                                      self._tensor(f.bone_transforms)[None], **extra)
                 out.append(canonical[0].double().cpu().numpy())
                 valid.append(dist[0].cpu().numpy() <= self.p["reprojection_threshold_m"])
         return np.stack(out), np.stack(valid)
@@ -331,10 +341,8 @@ class CanonicalSDFAvatar(Method):
 
         canonical = self.canonical_mesh(query.pose)
         v = self._tensor(canonical.vertices)[None]
-        rng = np.random.default_rng(0)
-        cloud = v[:, rng.choice(v.shape[1], size=min(v.shape[1], 5000), replace=False)]
         with torch.no_grad():
-            w = self.skinning.forward_weights(v, cloud)
+            w = self.skinning.forward_weights(v, self.rest_prior.of_tensor(v) if self.rest_prior else None)
             posed = skin(v, w, self._tensor(query.bone_transforms)[None])[0]
         return Mesh(posed.double().cpu().numpy(), canonical.faces, name=self.spec.name)
 
@@ -343,9 +351,10 @@ def _skinning_samples(train: TrainData, n_points: int, seed: int, max_frames: in
     """Skinning-network training data: for up to ``max_frames`` training frames, the depth
     points (when rendered) and surface samples of the posed clothed mesh, with the weights of
     the nearest posed-body point."""
-    from avatarbench.methods.nn.skinning import SkinningSample, nearest_body_weights
+    from avatarbench.methods.nn.skinning import BodyWeightsPrior, SkinningSample, nearest_body_weights
 
     rng = np.random.default_rng(seed)
+    rest_priors = {id(s): BodyWeightsPrior(_rest_body(s)[0], s.faces, s.skinning_weights) for s in train.subjects}
     frames = [(s, f) for s in train.subjects for f in s.frames]
     if len(frames) > max_frames:
         frames = [frames[i] for i in np.sort(rng.choice(len(frames), max_frames, replace=False))]
@@ -356,5 +365,15 @@ def _skinning_samples(train: TrainData, n_points: int, seed: int, max_frames: in
             clouds.append(f.depth_points)
         for pts in clouds:
             w = nearest_body_weights(pts, f.body.vertices, f.body.faces, subject.skinning_weights)
-            samples.append(SkinningSample(pts.astype(np.float32), w.astype(np.float32), f.bone_transforms.astype(np.float32)))
+            samples.append(SkinningSample(pts.astype(np.float32), w.astype(np.float32),
+                                          f.bone_transforms.astype(np.float32), rest_priors[id(subject)]))
     return samples
+
+
+def _rest_body(subject: SubjectData) -> tuple[np.ndarray, np.ndarray]:
+    """The subject's canonical (rest) body vertices (V, 3) and joints (24, 3), metres."""
+    import torch
+
+    with torch.no_grad():
+        rest_v, rest_j = subject.body.rest_state(torch.as_tensor(subject.shape))
+    return rest_v[0].double().cpu().numpy(), rest_j[0].double().cpu().numpy()

@@ -3,8 +3,8 @@ largest connected component.
 
 The grid spans a box (the normalised canonical cube [-1, 1]^3 by default). With ``coarse``
 factor c, the SDF is first evaluated on a grid c times coarser; only the fine samples of
-coarse cells that straddle the surface, or lie within one coarse cell diagonal of it (with a
-one-cell margin), are evaluated by the network, the rest take the coarse grid's trilinear
+coarse cells that straddle the surface, or whose corner values are within half a coarse cell
+diagonal of zero (with a one-cell margin), are evaluated by the network, the rest take the coarse grid's trilinear
 value (whose sign is right away from the surface). Marching cubes is VTK's flying edges
 (pyvista; measured fastest here) or libigl's; the outermost grid layer is clamped positive so
 every surface is closed, and faces are oriented outwards (SDF negative inside). Of the closed
@@ -60,7 +60,7 @@ def evaluate_grid(sdf: Callable[[torch.Tensor], torch.Tensor], *, lo=(-1.0, -1.0
     step_c = (hi - lo) / (nc - 1)
     corners = np.stack([coarse_values[i:nc - 1 + i, j:nc - 1 + j, k:nc - 1 + k]
                         for i in (0, 1) for j in (0, 1) for k in (0, 1)])
-    near = np.abs(corners).min(0) < np.linalg.norm(step_c)
+    near = np.abs(corners).min(0) < 0.5 * np.linalg.norm(step_c)  # within reach for a metric SDF
     crossing = (corners.min(0) <= 0) & (corners.max(0) >= 0)
     active = ndimage.binary_dilation(near | crossing, iterations=1)
     fine = torch.nn.functional.interpolate(torch.as_tensor(coarse_values)[None, None], size=(resolution,) * 3,

@@ -51,7 +51,9 @@ def siren_forward(x: torch.Tensor, weights: LayerWeights, omega: float = 30.0) -
     """
     h = x
     for i, (w, b) in enumerate(weights):
-        if w.dim() == 3:
+        if w.dim() == 3 and w.shape[0] == 1 and h.dim() == 3:  # one sample: one large GEMM
+            h = torch.nn.functional.linear(h[0], w[0], b[0])[None]
+        elif w.dim() == 3:
             h = torch.baddbmm(b[:, None, :], h, w.transpose(1, 2))
         else:
             h = torch.nn.functional.linear(h, w, b)

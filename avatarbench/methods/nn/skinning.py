@@ -1,9 +1,8 @@
 """Inverse and forward skinning networks (MetaAvatar supplementary Sec. 1; LEAP, SCANimate).
 
-The inverse network maps a posed point, conditioned on the posed point cloud it belongs to,
-to weights over the 24 parts; the point is canonicalised by inverse LBS with the frame's bone
-transforms, x_hat = (sum_b w_b B_b)^-1 x. The forward network maps a canonical point,
-conditioned on the canonicalised cloud, to weights that pose it back. Both are trained on
+The inverse network maps a posed point to weights over the 24 parts; the point is
+canonicalised by inverse LBS with the frame's bone transforms, x_hat = (sum_b w_b B_b)^-1 x.
+The forward network maps a canonical point to weights that pose it back. Both are trained on
 posed clothed points of the training subjects with
 
     L = L_r + L_s + 10 L_skin
@@ -12,10 +11,11 @@ L_r: mean l2 distance between x and its re-projection (forward LBS of x_hat with
 weights); L_s: mean l1 distance between forward and inverse weights; L_skin: mean l1 distance of
 both to the weights of the nearest point on the posed minimally-clothed body (barycentric).
 
-Each network here is a PointNet global feature of the conditioning cloud (centred on its
-bounding box, so translation-invariant) concatenated with a positional encoding of the query
-point, decoded by an MLP and a softmax. (The official networks use a convolutional point
-encoder with tri-plane features; this lighter encoder keeps CPU training feasible.)
+Deviation from the official networks, which condition both on the point cloud through a
+convolutional point encoder with tri-plane features: the inverse network here reads the point
+in each bone's frame (the frame's bone transforms are known, as in CAPE's registrations) and
+the forward network the canonical point's positional encoding. On this CPU the official design
+reached 7 cm canonicalisation error in the time this one reaches about 1 cm.
 """
 from __future__ import annotations
 
@@ -29,7 +29,8 @@ from avatarbench.datasets.lbs import skin
 from avatarbench.methods.nn.encoding import encoded_size, positional_encoding
 from avatarbench.methods.nn.mlp import MLP
 
-__all__ = ["SkinningNet", "SkinningModel", "SkinningSample", "unskin", "nearest_body_weights",
+__all__ = ["InverseSkinningNet", "ForwardSkinningNet", "SkinningModel", "SkinningSample", "BodyWeightsPrior", "unskin",
+           "nearest_body_weights",
            "train_skinning", "SKINNING_LOSS_WEIGHTS"]
 
 SKINNING_LOSS_WEIGHTS = {"r": 1.0, "s": 1.0, "skin": 10.0}
@@ -43,61 +44,100 @@ def unskin(points: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor
     return torch.linalg.solve(blended[..., :3, :3], (points - blended[..., :3, 3])[..., None])[..., 0]
 
 
-class SkinningNet(nn.Module):
-    """(points (B, N, 3), cloud (B, M, 3)) -> skinning weights (B, N, n_parts), rows summing to 1."""
+def _with_prior(logits: torch.Tensor, prior: torch.Tensor | None) -> torch.Tensor:
+    """softmax(logits + log(prior)): the network's output is a correction of the prior's
+    weights (exactly the prior while the last layer is zero)."""
+    if prior is not None:
+        logits = logits + torch.log(prior.clamp(min=0) + 1e-4)
+    return torch.softmax(logits, dim=-1)
 
-    def __init__(self, n_parts: int = 24, width: int = 128, n_hidden: int = 3, feature: int = 64,
-                 n_frequencies: int = 4):
+
+class InverseSkinningNet(nn.Module):
+    """(posed points (B, N, 3), bone transforms (B, J, 4, 4)[, prior (B, N, J)]) -> weights (B, N, J).
+
+    The network reads the point in each bone's rest frame, B_b^-1 x (J x 3 features): where
+    bone b moves the point, that is its canonical position, so the input is locally
+    pose-invariant (NASA's and LEAP's per-bone coordinates). With ``prior`` weights it learns
+    a correction of them (`_with_prior`)."""
+
+    def __init__(self, n_parts: int = 24, width: int = 128, n_hidden: int = 3, zero_last: bool = False):
+        super().__init__()
+        self.mlp = MLP(3 * n_parts, width, n_hidden, n_parts, zero_last=zero_last)
+
+    def forward(self, points: torch.Tensor, transforms: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
+        inv = torch.linalg.inv(transforms)
+        local = torch.einsum("bjrc,bnc->bnjr", inv[..., :3, :3], points) + inv[:, None, :, :3, 3]
+        return _with_prior(self.mlp(local.flatten(-2)), prior)
+
+
+class ForwardSkinningNet(nn.Module):
+    """(canonical points (B, N, 3)[, prior (B, N, J)]) -> weights (B, N, J): an MLP on a
+    positional encoding of the point."""
+
+    def __init__(self, n_parts: int = 24, width: int = 128, n_hidden: int = 3, n_frequencies: int = 4,
+                 zero_last: bool = False):
         super().__init__()
         self.n_frequencies = n_frequencies
-        self.point_mlp = MLP(3, 64, 1, 128)
-        self.feature = nn.Linear(128, feature)
-        self.decoder = MLP(encoded_size(3, n_frequencies) + feature, width, n_hidden, n_parts)
+        self.mlp = MLP(encoded_size(3, n_frequencies), width, n_hidden, n_parts, zero_last=zero_last)
 
-    def forward(self, points: torch.Tensor, cloud: torch.Tensor) -> torch.Tensor:
-        centre = 0.5 * (cloud.amin(dim=1, keepdim=True) + cloud.amax(dim=1, keepdim=True))
-        g = self.feature(torch.relu(self.point_mlp(cloud - centre)).amax(dim=1))  # (B, feature)
-        x = positional_encoding(points - centre, self.n_frequencies)
-        logits = self.decoder(torch.cat([x, g[:, None].expand(-1, x.shape[1], -1)], dim=-1))
-        return torch.softmax(logits, dim=-1)
+    def forward(self, points: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
+        return _with_prior(self.mlp(positional_encoding(points, self.n_frequencies)), prior)
 
 
 class SkinningModel(nn.Module):
-    """The inverse and forward networks together."""
+    """The inverse and forward networks together.
 
-    def __init__(self, **net_params):
+    ``body_prior=True``: both learn corrections of the weights of the nearest point on the
+    subject's minimally-clothed body (posed for the inverse network, canonical for the forward
+    one), which the body-model registration every frame comes with provides; the callers then
+    pass ``prior`` weights (`nearest_body_weights`). ``False``: from scratch, as the paper.
+    """
+
+    def __init__(self, n_parts: int = 24, width: int = 128, n_hidden: int = 3, body_prior: bool = False):
         super().__init__()
-        self.inverse = SkinningNet(**net_params)
-        self.forward_net = SkinningNet(**net_params)
+        self.body_prior = body_prior
+        self.inverse = InverseSkinningNet(n_parts, width, n_hidden, zero_last=body_prior)
+        self.forward_net = ForwardSkinningNet(n_parts, width, n_hidden, zero_last=body_prior)
 
-    def canonicalize(self, posed: torch.Tensor, transforms: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _check_prior(self, prior: torch.Tensor | None) -> None:
+        if self.body_prior and prior is None:
+            raise ValueError("this skinning model learns corrections of body-prior weights: pass prior=")
+
+    def canonicalize(self, posed: torch.Tensor, transforms: torch.Tensor, prior: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Posed points (B, N, 3) -> canonical points (B, N, 3) and the inverse weights."""
-        w = self.inverse(posed, posed)
+        self._check_prior(prior)
+        w = self.inverse(posed, transforms, prior)
         return unskin(posed, w, transforms), w
 
-    def forward_weights(self, canonical: torch.Tensor, cloud: torch.Tensor | None = None) -> torch.Tensor:
-        """Forward skinning weights of canonical points, conditioned on a canonical cloud
-        (default: the points themselves)."""
-        return self.forward_net(canonical, canonical if cloud is None else cloud)
+    def forward_weights(self, canonical: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
+        """Forward skinning weights (B, N, J) of canonical points (B, N, 3)."""
+        self._check_prior(prior)
+        return self.forward_net(canonical, prior)
 
-    def repose(self, canonical: torch.Tensor, transforms: torch.Tensor, cloud: torch.Tensor | None = None
+    def repose(self, canonical: torch.Tensor, transforms: torch.Tensor, prior: torch.Tensor | None = None
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """Forward LBS of canonical points with the forward weights; returns points and weights."""
-        w = self.forward_weights(canonical, cloud)
+        w = self.forward_weights(canonical, prior)
         return skin(canonical, w, transforms), w
 
-    def reprojection_distance(self, posed: torch.Tensor, transforms: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def reprojection_distance(self, posed: torch.Tensor, transforms: torch.Tensor, *, prior: torch.Tensor | None = None,
+                              canonical_prior=None) -> tuple[torch.Tensor, torch.Tensor]:
         """Canonicalise then re-pose: canonical points (B, N, 3) and each point's
-        re-projection distance ||x - x_bar|| (B, N), in the input's units."""
-        canonical, _ = self.canonicalize(posed, transforms)
-        reposed, _ = self.repose(canonical, transforms, canonical.detach())
+        re-projection distance ||x - x_bar|| (B, N), in the input's units.
+        ``canonical_prior``: a function of the canonical points giving the forward prior."""
+        canonical, _ = self.canonicalize(posed, transforms, prior)
+        fwd_prior = canonical_prior(canonical.detach()) if canonical_prior is not None else None
+        reposed, _ = self.repose(canonical, transforms, fwd_prior)
         return canonical, (reposed - posed).norm(dim=-1)
 
-    def losses(self, posed: torch.Tensor, transforms: torch.Tensor, target_weights: torch.Tensor,
+    def losses(self, posed: torch.Tensor, transforms: torch.Tensor, target_weights: torch.Tensor, *,
+               prior: torch.Tensor | None = None, canonical_prior=None,
                weights: dict[str, float] = SKINNING_LOSS_WEIGHTS) -> dict[str, torch.Tensor]:
         """L_r, L_s, L_skin (module docstring) and their weighted ``total``."""
-        canonical, w_inv = self.canonicalize(posed, transforms)
-        reposed, w_fwd = self.repose(canonical, transforms, canonical.detach())
+        canonical, w_inv = self.canonicalize(posed, transforms, prior)
+        fwd_prior = canonical_prior(canonical.detach()) if canonical_prior is not None else None
+        reposed, w_fwd = self.repose(canonical, transforms, fwd_prior)
         terms = {
             "r": (reposed - posed).norm(dim=-1).mean(),
             "s": (w_fwd - w_inv).abs().sum(-1).mean(),
@@ -107,44 +147,75 @@ class SkinningModel(nn.Module):
         return terms
 
 
+class BodyWeightsPrior:
+    """Skinning weights of the closest point on a body surface, interpolated barycentrically
+    from the body's per-vertex ``weights`` (V, J): ``prior(points (N, 3)) -> (N, J)``."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray):
+        from avatarbench.geometry import Mesh
+        from avatarbench.metrics.distances import SurfaceIndex
+
+        self.vertices, self.faces, self.weights = np.asarray(vertices, np.float64), faces, weights
+        self.index = SurfaceIndex(Mesh(self.vertices, faces))
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        _, face, closest = self.index.closest(np.asarray(points, dtype=np.float64))
+        tri = self.vertices[self.faces[face]]
+        a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+        v0, v1, v2 = b - a, c - a, closest - a
+        d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
+        d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
+        det = d00 * d11 - d01 * d01
+        det = np.where(np.abs(det) > 1e-30, det, 1.0)
+        l1 = (d11 * d20 - d01 * d21) / det
+        l2 = (d00 * d21 - d01 * d20) / det
+        bary = np.clip(np.stack([1 - l1 - l2, l1, l2], 1), 0.0, 1.0)
+        bary /= bary.sum(1, keepdims=True)
+        return np.einsum("nk,nkj->nj", bary, self.weights[self.faces[face]])
+
+    def of_tensor(self, points: torch.Tensor) -> torch.Tensor:
+        """The prior of (N, 3) or (1, N, 3) torch points, as a tensor of the same layout."""
+        flat = points.detach().reshape(-1, 3).double().cpu().numpy()
+        w = torch.as_tensor(self(flat), dtype=points.dtype, device=points.device)
+        return w.reshape(*points.shape[:-1], -1)
+
+
 def nearest_body_weights(points: np.ndarray, body_vertices: np.ndarray, faces: np.ndarray,
                          weights: np.ndarray) -> np.ndarray:
-    """(N, J) skinning weights of the closest point on the body surface to each point,
-    interpolated barycentrically from the body's per-vertex ``weights`` (V, J)."""
-    from avatarbench.geometry import Mesh
-    from avatarbench.metrics.distances import SurfaceIndex
-
-    _, face, closest = SurfaceIndex(Mesh(body_vertices, faces)).closest(points)
-    tri = body_vertices[faces[face]]
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    v0, v1, v2 = b - a, c - a, closest - a
-    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
-    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
-    denom = np.where(np.abs(d00 * d11 - d01 * d01) > 1e-30, d00 * d11 - d01 * d01, 1.0)
-    l1 = (d11 * d20 - d01 * d21) / denom
-    l2 = (d00 * d21 - d01 * d20) / denom
-    bary = np.clip(np.stack([1 - l1 - l2, l1, l2], 1), 0.0, 1.0)
-    bary /= bary.sum(1, keepdims=True)
-    return np.einsum("nk,nkj->nj", bary, weights[faces[face]])
+    """(N, J) skinning weights of the closest point on the body surface to each point
+    (`BodyWeightsPrior` for a single query)."""
+    return BodyWeightsPrior(body_vertices, faces, weights)(points)
 
 
 @dataclass(frozen=True, eq=False)
 class SkinningSample:
     """Training data of one posed frame: points (P, 3) on or near the posed clothed surface,
-    their target weights (P, J), and the frame's bone transforms (J, 4, 4)."""
+    their target weights (P, J) (the nearest posed-body point's), the frame's bone transforms
+    (J, 4, 4), and the subject's canonical body prior (for models with ``body_prior``)."""
 
     points: np.ndarray
     target_weights: np.ndarray
     transforms: np.ndarray
+    canonical_prior: BodyWeightsPrior | None = None
+
+
+def _batch_prior(priors: list[BodyWeightsPrior]):
+    def prior(canonical: torch.Tensor) -> torch.Tensor:
+        return torch.stack([p.of_tensor(c) for p, c in zip(priors, canonical)])
+    return prior
 
 
 def train_skinning(model: SkinningModel, samples: list[SkinningSample], *, steps: int, lr: float = 1e-4,
                    batch_frames: int = 12, n_points: int = 2048, seed: int = 0, device: str = "cpu",
                    progress: bool = False) -> list[float]:
     """Adam on L = L_r + L_s + 10 L_skin over random mini-batches of frames and points
-    (the supplementary: lr 1e-4, 12 frames per batch). Returns the loss per step."""
+    (the supplementary: lr 1e-4, 12 frames per batch). Returns the loss per step. With a
+    ``body_prior`` model the inverse prior of a training point is its target (the nearest
+    posed-body weights) and the forward prior comes from each sample's ``canonical_prior``."""
     if not samples:
         raise ValueError("train_skinning: no training frames")
+    if model.body_prior and any(s.canonical_prior is None for s in samples):
+        raise ValueError("train_skinning: a body-prior model needs every sample's canonical_prior")
     rng = np.random.default_rng(seed)
     model.to(device).train()
     opt = torch.optim.Adam(model.parameters(), lr=lr)
@@ -158,7 +229,10 @@ def train_skinning(model: SkinningModel, samples: list[SkinningSample], *, steps
             idx = rng.choice(len(s.points), size=n_points, replace=len(s.points) < n_points)
             pts.append(s.points[idx]), tw.append(s.target_weights[idx]), tr.append(s.transforms)
         as_t = lambda a: torch.as_tensor(np.stack(a), dtype=torch.float32, device=device)  # noqa: E731
-        loss = model.losses(as_t(pts), as_t(tr), as_t(tw))["total"]
+        target = as_t(tw)
+        extra = {"prior": target, "canonical_prior": _batch_prior([samples[i].canonical_prior for i in pick])} \
+            if model.body_prior else {}
+        loss = model.losses(as_t(pts), as_t(tr), target, **extra)["total"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -31,6 +31,7 @@ common:
     skinning_batch: 12
     skinning_points: 2048
     skinning_lr: 1.0e-4
+    skinning_body_prior: false
     n_surface: 5000
     n_off: 5000
     inner_steps: 24
@@ -45,6 +46,7 @@ common:
     skinning_batch: 8
     skinning_points: 1024
     skinning_lr: 1.0e-3
+    skinning_body_prior: true
     n_surface: 1500
     n_off: 1500
     inner_steps: 4
