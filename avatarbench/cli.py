@@ -189,17 +189,35 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 1 if summary.failed else 0
 
 
-def _print_suite_tables(suite, results: str, fmt: str) -> None:
+def _print_suite_tables(suite, results: str, fmt: str, plot_dir: str | None = None) -> None:
+    from dataclasses import replace
+
+    from avatarbench.geometry import atomic_write_bytes
     from avatarbench.leaderboard.store import ResultsStore
-    from avatarbench.leaderboard.tables import aggregate, render_table
+    from avatarbench.leaderboard.tables import aggregate, budget_plot, render_table, table_rows
     from avatarbench.methods.registry import get_method
 
-    scores = ResultsStore(results).read("scores")
+    store = ResultsStore(results)
+    names = [m["name"] for m in suite.methods]
+    scores, runs, timings = store.read("scores"), store.read("runs"), store.read("timings")
     if not scores.empty:
-        scores = scores[scores["method"].isin([m["name"] for m in suite.methods])]
+        scores = scores[scores["method"].isin(names)]
+    if not runs.empty:
+        runs = runs[runs["method"].isin(names)]
     ranked = {m["name"] for m in suite.methods if get_method(m["name"]).spec.ranked}
     for spec in suite.tables:
-        print(render_table(aggregate(scores, spec), spec, fmt=fmt, ranked=ranked))
+        title = spec.title
+        if spec.source == "timings" and "device" in runs.columns and len(runs):
+            devices = sorted(set(runs["device"].dropna().astype(str)))
+            cpu = runs["cpu"].dropna().iloc[0] if "cpu" in runs.columns and runs["cpu"].notna().any() else ""
+            title = f"{spec.title} (device: {', '.join(devices)}{'; ' + cpu if cpu else ''})"
+        print(render_table(aggregate(table_rows(spec, scores, runs, timings), spec), replace(spec, title=title),
+                           fmt=fmt, ranked=ranked))
+        if plot_dir and spec.plot == "budget" and not scores.empty:
+            for metric in spec.metrics:
+                path = Path(plot_dir) / f"{suite.name}-{spec.name}-{metric}.png"
+                atomic_write_bytes(path, budget_plot(scores, runs, spec, metric))
+                print(f"plot: {path}")
 
 
 def cmd_table(args: argparse.Namespace) -> int:
@@ -220,7 +238,7 @@ def cmd_table(args: argparse.Namespace) -> int:
         raise CommandError("give a suite (or --reported for the papers' own numbers)")
     try:
         suite = load_suite(args.suite)
-        _print_suite_tables(suite, args.results, args.format)
+        _print_suite_tables(suite, args.results, args.format, args.plots)
     except (SuiteError, StoreError, ValueError) as exc:
         raise CommandError(str(exc)) from None
     return 0
@@ -306,6 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--results", default="avatarbench-results")
     t.add_argument("--format", default="md", choices=["md", "tex", "html", "csv"])
     t.add_argument("--reported", action="store_true", help="print the numbers the papers report, with sources")
+    t.add_argument("--plots", metavar="DIR", help="also write the suite's plots (e.g. metric vs fitting frames) here")
     t.set_defaults(func=cmd_table)
 
     rs = sub.add_parser("rescore", help="recompute metrics from stored predicted meshes (no method re-run)")

@@ -181,7 +181,7 @@ def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, e
     t0 = time.perf_counter()
     timings: list[dict] = []
     rows: list[dict] = []
-    status, error, method_version = "ok", None, None
+    status, error, method_version, n_fit_frames = "ok", None, None, None
     torch.manual_seed(cell.seed)
     np.random.seed(cell.seed)
     try:
@@ -201,6 +201,7 @@ def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, e
         if cls.needs_prepare():
             _prepare(method, cell, dataset, body, weights, Path(results_dir), timings)
         fit_refs = [r for r in dataset.split_frames(cell.subject, "finetune", cell.budget) if r.cloth_type == cell.cloth_type]
+        n_fit_frames = len(fit_refs)
         with _Stage("fit", timings):
             method.fit(subject_data(fit_refs))
         protocol = get_protocol(cell.protocol)
@@ -244,7 +245,8 @@ def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, e
         "subject": cell.subject, "cloth_type": cell.cloth_type, "budget": str(cell.budget), "seed": cell.seed,
         "dataset": "synthetic-cape", "dataset_version": cell.dataset_version, "protocol": cell.protocol,
         "suite": suite_name, "suite_source": suite_source, "dataset_path": dataset_path,
-        "status": status, "error": error, "started": started.isoformat(),
+        "status": status, "error": error, "started": started.isoformat(), "device": device,
+        "n_fit_frames": n_fit_frames,
         "duration_s": time.perf_counter() - t0, **provenance(),
     }
     scores = pd.DataFrame(rows, columns=["method", "subject", "cloth_type", "budget", "seed", "split", "action", "frame",

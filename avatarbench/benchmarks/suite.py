@@ -20,7 +20,13 @@ class SuiteError(ValueError):
 @dataclass(frozen=True)
 class TableSpec:
     """A table: ``rows`` and ``columns`` are score fields (method, split, budget, ...);
-    one block of columns per metric; ``where`` filters rows first."""
+    one block of columns per metric; ``where`` filters rows first.
+
+    ``source: timings`` tabulates a harness stage's wall time instead of scores (metric
+    ``<stage>_s``, e.g. ``fit_s``; the column ``subject_cloth`` is "subject-cloth type"), as
+    MetaAvatar's per-subject fine-tuning-time table. ``plot: budget`` also draws each metric
+    against the number of fitting frames, one line per method (`avatarbench table --plots`).
+    """
 
     name: str
     title: str
@@ -28,6 +34,8 @@ class TableSpec:
     columns: str
     metrics: tuple[str, ...]
     where: dict = field(default_factory=dict)
+    source: str = "scores"
+    plot: str | None = None
 
 
 @dataclass(frozen=True)
@@ -90,9 +98,12 @@ def load_suite(name_or_path: str | Path) -> Suite:
         try:
             tables.append(TableSpec(name=t["name"], title=t.get("title", t["name"]), rows=t.get("rows", "method"),
                                     columns=t.get("columns", "split"), metrics=tuple(t["metrics"]),
-                                    where={k: str(v) for k, v in (t.get("where") or {}).items()}))
+                                    where={k: str(v) for k, v in (t.get("where") or {}).items()},
+                                    source=t.get("source", "scores"), plot=t.get("plot")))
         except (KeyError, TypeError) as exc:
             raise SuiteError(f"{source}: bad table {t!r} ({exc})") from exc
+        if tables[-1].source not in ("scores", "timings") or tables[-1].plot not in (None, "budget"):
+            raise SuiteError(f"{source}: table {t['name']!r}: source is 'scores' or 'timings', plot is 'budget' or absent")
     budgets = tuple(b if b == "one" else int(b) for b in data.get("budgets", [1]))
     return Suite(name=data["name"], description=data.get("description", ""), dataset=data["dataset"],
                  protocol=data["protocol"], methods=tuple(methods), budgets=budgets,

@@ -7,7 +7,7 @@ import pandas as pd
 
 from avatarbench.benchmarks.suite import TableSpec
 
-__all__ = ["aggregate", "render_table", "bootstrap_interval", "FORMATS"]
+__all__ = ["aggregate", "render_table", "bootstrap_interval", "stage_times", "table_rows", "budget_plot", "FORMATS"]
 
 FORMATS = ("md", "tex", "html", "csv")
 
@@ -98,3 +98,62 @@ def render_table(agg: pd.DataFrame, spec: TableSpec, *, fmt: str = "md", ranked:
 
     table = shown.to_html(index=False, escape=False, border=0, classes="results")
     return table.replace(">", f"><caption>{html.escape(spec.title)}</caption>", 1)
+
+
+def stage_times(runs: pd.DataFrame, timings: pd.DataFrame) -> pd.DataFrame:
+    """Harness stage timings as score-like rows: metric ``<stage>_s`` (wall seconds) per cell,
+    with the cell's method, subject, cloth type, budget, seed, device and a ``subject_cloth``
+    column, for tables in the layout of MetaAvatar's fine-tuning-time table."""
+    cols = ["method", "subject", "cloth_type", "budget", "seed", "device", "subject_cloth", "split", "metric", "value",
+            "unit", "higher_is_better"]
+    if runs.empty or timings.empty:
+        return pd.DataFrame(columns=cols)
+    ok = runs[runs["status"] == "ok"]
+    keep = [c for c in ("cell", "method", "subject", "cloth_type", "budget", "seed", "device") if c in ok.columns]
+    df = timings.merge(ok[keep], on="cell")
+    if "device" not in df.columns:
+        df["device"] = "cpu"
+    return df.assign(subject_cloth=df["subject"] + "-" + df["cloth_type"], split="all", metric=df["stage"] + "_s",
+                     value=df["wall_s"], unit="s", higher_is_better=False)[cols]
+
+
+def table_rows(spec: TableSpec, scores: pd.DataFrame, runs: pd.DataFrame, timings: pd.DataFrame) -> pd.DataFrame:
+    """The rows a table aggregates: scores, or stage timings for ``source: timings``."""
+    return stage_times(runs, timings) if spec.source == "timings" else scores
+
+
+def budget_plot(scores: pd.DataFrame, runs: pd.DataFrame, spec: TableSpec, metric: str) -> bytes:
+    """PNG: ``metric`` (mean over subjects) against the number of fitting frames, one line per
+    method; a table's ``where`` filter applies (e.g. one evaluation split)."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    df = scores[scores["metric"] == metric]
+    for key, value in spec.where.items():
+        if key != "budget":
+            df = df[df[key].astype(str) == value]
+    frames = runs[runs["status"] == "ok"][["cell", "n_fit_frames"]] if "n_fit_frames" in runs.columns else None
+    if frames is None or df.empty:
+        raise ValueError(f"{spec.name}: no scores of {metric!r} with fitting-frame counts to plot")
+    df = df.merge(frames, on="cell")
+    per_subject = df.groupby(["method", "n_fit_frames", "subject"])["value"].mean().reset_index()
+    mean = per_subject.groupby(["method", "n_fit_frames"])["value"].mean().reset_index()
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100)
+    for method, g in mean.groupby("method", sort=False):
+        g = g.sort_values("n_fit_frames")
+        ax.plot(g["n_fit_frames"], g["value"], marker="o", label=method)
+    ax.set_xscale("log")
+    ax.set_xlabel("fitting frames per subject/cloth type")
+    unit = df["unit"].iloc[0]
+    ax.set_ylabel(f"{metric} [{unit}]" if unit else metric)
+    ax.set_title(spec.title, fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()

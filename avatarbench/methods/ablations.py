@@ -4,8 +4,10 @@ Each reads the canonical point and the 23 relative joint rotations as unit quate
 features), concatenated: `mlp` with raw xyz, `posenc` with the 8-frequency positional encoding
 of xyz, `siren` a SIREN with SIREN's initialisation. All are meta-learned with Alg. 2 with
 phi* = 0 (no static initialisation) and fine-tuned like MetaAvatar (supplementary Sec. 4).
-The MLPs use softplus (beta 100) rather than ReLU, as IGR does, so the SDF's gradient (the
-eikonal and normal terms) is smooth; their depth and width are not in the paper.
+The MLPs use ReLU (``activation: softplus`` gives IGR's softplus with beta 100, smoother
+gradients but about 4x slower on CPU) and may start from IGR's geometric (sphere)
+initialisation (``geometric_init``; the smoke preset uses it, as so few steps cannot grow a
+surface from PyTorch's default init). Their depth and width are not in the paper.
 """
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ from avatarbench.methods.canonical_sdf import CanonicalSDFAvatar, Field, load_pr
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["PoseMLP", "PosEncMLP", "PoseSiren"]
+__all__ = ["PoseMLP", "PosEncMLP", "PoseSiren", "geometric_init"]
 
 _PAPER = ("Wang et al. MetaAvatar (NeurIPS 2021), ablation of Sec. 5.2: pose-conditioned {} trained with "
           "modified Reptile (Alg. 2) with phi* = 0")
@@ -38,7 +40,11 @@ class _PoseConditioned(CanonicalSDFAvatar):
 
         from avatarbench.methods.nn.mlp import MLP
 
-        return MLP(in_features, self.p["sdf_width"], self.p["sdf_hidden"] + 1, 1, activation=partial(nn.Softplus, beta=100.0))
+        activation = {"relu": nn.ReLU, "softplus": partial(nn.Softplus, beta=100.0)}[self.p.get("activation", "relu")]
+        net = MLP(in_features, self.p["sdf_width"], self.p["sdf_hidden"] + 1, 1, activation=activation)
+        if self.p.get("geometric_init", False):
+            geometric_init(net, xyz_features=3)
+        return net
 
     def build(self) -> "torch.nn.Module":
         return self.build_network(self.point_features + _N_POSE)
@@ -58,6 +64,28 @@ class _PoseConditioned(CanonicalSDFAvatar):
 
     def adapt_groups(self, lr: float) -> list[dict]:
         return [{"params": list(self.model.parameters()), "lr": lr}]
+
+
+def geometric_init(net, xyz_features: int = 3, radius: float = 0.5) -> None:
+    """IGR's geometric initialisation of a softplus MLP: the SDF starts as that of a sphere of
+    ``radius`` (normal hidden weights of std sqrt(2 / width), last layer mean sqrt(pi / width),
+    bias -radius). Inputs after the first ``xyz_features`` (pose, encoding frequencies) start
+    with zero weights, so the initial SDF is the sphere for every pose."""
+    import math
+
+    import torch
+
+    linears = [m for m in net if isinstance(m, torch.nn.Linear)]
+    with torch.no_grad():
+        for i, layer in enumerate(linears):
+            if i == len(linears) - 1:
+                layer.weight.normal_(math.sqrt(math.pi) / math.sqrt(layer.in_features), 1e-4)
+                layer.bias.fill_(-radius)
+            else:
+                layer.weight.normal_(0.0, math.sqrt(2.0) / math.sqrt(layer.out_features))
+                layer.bias.zero_()
+                if i == 0:
+                    layer.weight[:, xyz_features:] = 0.0
 
 
 class PoseMLP(_PoseConditioned):

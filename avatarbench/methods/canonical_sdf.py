@@ -220,7 +220,7 @@ class CanonicalSDFAvatar(Method):
                          inner_lr: float, outer_lr: float) -> list[float]:
         """Alg. 2: per outer iteration a random subject/cloth-type task, a random number M of its
         frames, ``inner_steps`` Adam steps on their mean loss (mini-batches of at most
-        ``finetune_batch`` frames, cycling), then the outer Adam step towards the result. An
+        ``meta_batch`` frames, default ``finetune_batch``, cycling), then the outer Adam step towards the result. An
         epoch is as many iterations as it takes to draw as many frames as there are."""
         import torch
 
@@ -240,7 +240,7 @@ class CanonicalSDFAvatar(Method):
                 m = int(rng.integers(1, len(task) + 1))
                 chosen = [task[i] for i in rng.choice(len(task), size=m, replace=False)]
                 drawn += m
-                batch = self.p["finetune_batch"]
+                batch = self.p.get("meta_batch", self.p["finetune_batch"])
                 n_batches = -(-m // batch)
 
                 def loss(k, chosen=chosen, batch=batch, n_batches=n_batches):

@@ -1,13 +1,18 @@
-# The smoke benchmark: reference baselines on the smoke synthetic-cape data, under MetaAvatar's
-# CAPE protocol. Runs in well under a minute on two CPU cores once the data are cached.
+# The smoke benchmark: reference baselines and MetaAvatar with its three ablations (smoke
+# presets: sized for two CPU cores) on the smoke synthetic-cape data, under MetaAvatar's CAPE
+# protocol. The learned methods' shared skinning networks are trained once and cached.
 name: smoke
-description: Reference baselines (oracle, unclothed body, nearest frame) on synthetic-cape smoke.
+description: Reference baselines, MetaAvatar and its MLP / PosEnc / SIREN ablations on synthetic-cape smoke.
 dataset: {name: synthetic-cape, preset: smoke, seed: 0}
 protocol: metaavatar-cape-v1
 methods:
   - {name: gt-oracle, preset: smoke}
   - {name: body-lbs, preset: smoke}
   - {name: nearest-frame, preset: smoke}
+  - {name: metaavatar, preset: smoke}
+  - {name: mlp, preset: smoke}
+  - {name: posenc, preset: smoke}
+  - {name: siren, preset: smoke}
 budgets: [1, one]
 seeds: [0]
 eval_splits: [interpolation, extrapolation]
@@ -24,3 +29,11 @@ tables:
     columns: budget
     metrics: [chamfer_cm]
     where: {split: interpolation}
+    plot: budget
+  - name: timing
+    title: Fine-tuning time (s) per subject/cloth type, every frame
+    source: timings
+    rows: method
+    columns: subject_cloth
+    metrics: [fit_s]
+    where: {budget: "1"}

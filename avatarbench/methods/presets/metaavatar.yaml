@@ -17,6 +17,7 @@
 #   skinning_*                  skinning networks: width, Adam steps, frames and points per step, lr
 #   n_surface, n_off            depth / surface points and uniform off-surface points per frame
 #   meta_epochs, inner_steps, inner_lr, outer_lr   Alg. 2 (modified Reptile), Adam inner and outer
+#   meta_batch                  frames per inner step of Alg. 2 (default: finetune_batch)
 #   finetune_epochs, finetune_batch, finetune_lr    per-subject fine-tuning (Adam)
 #   reprojection_threshold_m    drop depth points whose canonicalisation re-projects farther
 #   resolution, coarse          extraction grid over the normalised canonical cube, coarse-to-fine factor
@@ -78,38 +79,78 @@ metaavatar:
     <<: *common_smoke
     sdf_width: 64
     sdf_hidden: 2
-    static_iterations: 60
+    static_iterations: 120
     static_batch: 3
     static_inner_steps: 6
     static_inner_lr: 1.0e-4
     static_outer_lr: 1.0e-3
     meta_epochs: 2
-    inner_lr: 1.0e-5
-    outer_lr: 1.0e-4
+    inner_lr: 1.0e-6       # as the paper: the hypernetwork's many outputs move together
+    outer_lr: 1.0e-6
     hyper_hidden: 32
     hyper_layers: 2
     pose_features: 6
     pose_lr: 1.0e-4
+    finetune_epochs: 48
     finetune_lr: 1.0e-5
 
 # The ablations: Alg. 2 with phi* = 0 (no static initialisation), beta 1e-5, alpha 1e-4, 100 epochs.
 # Their depth and width are not given by the paper or the official code; the SDF's (5 x 256) is used.
-mlp: &ablation
-  paper:
-    <<: *common_paper
-    sdf_width: 256
-    sdf_hidden: 5
-    meta_epochs: 100
-    inner_lr: 1.0e-4
-    outer_lr: 1.0e-5
-    finetune_lr: 1.0e-4
+# activation (MLP, PosEnc): relu (default) or softplus (IGR's, beta 100; smooth but slower).
+# geometric_init: IGR's sphere initialisation of the MLP / PosEnc networks (not SIREN).
+# smoke: Alg. 2 with Adam as the outer optimiser moves each weight by about outer_lr per
+# iteration, so from scratch it needs many short iterations (meta_batch frames per inner step).
+ablation_paper: &ablation_paper
+  <<: *common_paper
+  sdf_width: 256
+  sdf_hidden: 5
+  meta_epochs: 100
+  inner_lr: 1.0e-4
+  outer_lr: 1.0e-5
+  finetune_lr: 1.0e-4
+
+mlp:
+  paper: *ablation_paper
   smoke:
     <<: *common_smoke
     sdf_width: 64
     sdf_hidden: 2
-    meta_epochs: 4
+    activation: softplus
+    geometric_init: true
+    meta_epochs: 20
+    meta_batch: 3
+    inner_steps: 6
     inner_lr: 1.0e-4
-    outer_lr: 1.0e-3
+    outer_lr: 2.0e-3
+    finetune_epochs: 24
     finetune_lr: 1.0e-4
-posenc: *ablation
-siren: *ablation
+
+posenc:
+  paper: *ablation_paper
+  smoke:
+    <<: *common_smoke
+    sdf_width: 64
+    sdf_hidden: 2
+    activation: softplus
+    geometric_init: true
+    meta_epochs: 20
+    meta_batch: 3
+    inner_steps: 6
+    inner_lr: 1.0e-4
+    outer_lr: 2.0e-3
+    finetune_epochs: 48
+    finetune_lr: 3.0e-4
+
+siren:
+  paper: *ablation_paper
+  smoke:
+    <<: *common_smoke
+    sdf_width: 64
+    sdf_hidden: 2
+    meta_epochs: 100
+    meta_batch: 2
+    inner_steps: 3
+    inner_lr: 5.0e-5
+    outer_lr: 2.0e-4
+    finetune_epochs: 48
+    finetune_lr: 5.0e-5
