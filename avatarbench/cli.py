@@ -212,7 +212,7 @@ def _print_suite_tables(suite, results: str, fmt: str, plot_dir: str | None = No
             cpu = runs["cpu"].dropna().iloc[0] if "cpu" in runs.columns and runs["cpu"].notna().any() else ""
             title = f"{spec.title} (device: {', '.join(devices)}{'; ' + cpu if cpu else ''})"
         print(render_table(aggregate(table_rows(spec, scores, runs, timings), spec), replace(spec, title=title),
-                           fmt=fmt, ranked=ranked))
+                           fmt=fmt, ranked=ranked, row_order=names))
         if plot_dir and spec.plot == "budget" and not scores.empty:
             for metric in spec.metrics:
                 path = Path(plot_dir) / f"{suite.name}-{spec.name}-{metric}.png"

@@ -46,9 +46,11 @@ def aggregate(scores: pd.DataFrame, spec: TableSpec) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
-def _wide(agg: pd.DataFrame, spec: TableSpec, ranked: set[str], digits: int) -> tuple[pd.DataFrame, pd.DataFrame]:
+def _wide(agg: pd.DataFrame, spec: TableSpec, ranked: set[str], digits: int,
+          row_order: list | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Formatted cells and a same-shaped mask of the best ranked cells."""
-    rows = list(dict.fromkeys(agg["row"]))
+    present = list(dict.fromkeys(agg["row"]))
+    rows = [r for r in (row_order or []) if r in present] + [r for r in present if r not in (row_order or [])]
     cols = [(m, c) for m in spec.metrics for c in dict.fromkeys(agg["column"])]
     text = pd.DataFrame("", index=rows, columns=pd.MultiIndex.from_tuples(cols))
     best = pd.DataFrame(False, index=rows, columns=text.columns)
@@ -67,14 +69,15 @@ def _wide(agg: pd.DataFrame, spec: TableSpec, ranked: set[str], digits: int) -> 
 
 
 def render_table(agg: pd.DataFrame, spec: TableSpec, *, fmt: str = "md", ranked: set[str] | None = None,
-                 digits: int = 3) -> str:
-    """Render an aggregated table; ``ranked`` names the rows that may be marked best."""
+                 digits: int = 3, row_order: list | None = None) -> str:
+    """Render an aggregated table; ``ranked`` names the rows that may be marked best;
+    ``row_order`` (e.g. the suite's method order) orders the rows it names first."""
     if fmt not in FORMATS:
         raise ValueError(f"unknown table format {fmt!r}; use one of {', '.join(FORMATS)}")
     if agg.empty:
         return f"{spec.title}: no results yet\n"
     ranked = set(agg["row"]) if ranked is None else ranked
-    text, best = _wide(agg, spec, ranked, digits)
+    text, best = _wide(agg, spec, ranked, digits, row_order)
     arrows = {m: ("↑" if agg[agg["metric"] == m]["higher_is_better"].iloc[0] else "↓")
               for m in spec.metrics if (agg["metric"] == m).any()}
     headers = [f"{m} {arrows.get(m, '')} {c}".strip() if m != "n" else "n" for m, c in text.columns]
@@ -147,6 +150,9 @@ def budget_plot(scores: pd.DataFrame, runs: pd.DataFrame, spec: TableSpec, metri
         g = g.sort_values("n_fit_frames")
         ax.plot(g["n_fit_frames"], g["value"], marker="o", label=method)
     ax.set_xscale("log")
+    ticks = sorted(set(mean["n_fit_frames"].astype(int)))
+    ax.set_xticks(ticks, [str(t) for t in ticks])
+    ax.minorticks_off()
     ax.set_xlabel("fitting frames per subject/cloth type")
     unit = df["unit"].iloc[0]
     ax.set_ylabel(f"{metric} [{unit}]" if unit else metric)

@@ -9,8 +9,9 @@
   skinning weights -> posed by LBS with the query's bone transforms.
 
 Canonical points are normalised per subject to the cube [-1, 1]^3 by the bounding box of the
-subject's rest (canonical, unclothed) body, padded by 10 % (MetaAvatar normalises by the
-registered body too). A subclass supplies the network (`build`, `field`, `adapt_groups`) and
+subject's rest (canonical, unclothed) body, padded by 25 % so that clothing and an
+imperfect SDF stay clear of the cube's border (MetaAvatar normalises by the registered body
+too). A subclass supplies the network (`build`, `field`, `adapt_groups`) and
 may replace the meta-learning (`meta_learn`).
 """
 from __future__ import annotations
@@ -51,7 +52,7 @@ class CanonicalBox:
     scale: float
 
     @classmethod
-    def of_body(cls, rest_vertices: np.ndarray, pad: float = 1.1) -> "CanonicalBox":
+    def of_body(cls, rest_vertices: np.ndarray, pad: float = 1.25) -> "CanonicalBox":
         lo, hi = rest_vertices.min(0), rest_vertices.max(0)
         return cls(0.5 * (lo + hi), float(pad * 0.5 * (hi - lo).max()))
 

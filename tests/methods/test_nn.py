@@ -196,5 +196,12 @@ def test_extraction_of_an_analytic_sdf_is_watertight_and_in_place():
     sparse, n_sparse = evaluate_grid(sdf, resolution=65, coarse=4)
     np.testing.assert_array_equal(np.sign(dense), np.sign(sparse))
     assert n_sparse < 0.5 * n_dense
+    # a learned SDF negative at the box's edge closes against the border into a larger surface: the object wins
+    corner = torch.tensor([1.0, 1.0, 1.0])
+    shelled = extract_mesh(lambda x: torch.minimum(x.norm(dim=-1) - 0.4, (x - corner).norm(dim=-1) - 0.9), resolution=65)
+    assert np.abs(np.linalg.norm(shelled.vertices, axis=1) - 0.4).max() < 5e-3
+    # ... while a surface that merely grazes the border is kept
+    grazing = extract_mesh(lambda x: (x - torch.tensor([0.0, 0.0, 0.5])).norm(dim=-1) - 0.55, resolution=65)
+    assert grazing.vertices[:, 2].max() > 0.97 and grazing.validate().is_watertight
     with pytest.raises(ExtractionError, match="no zero crossing"):
         extract_mesh(lambda x: x.norm(dim=-1) + 1.0, resolution=17)

@@ -8,7 +8,7 @@ diagonal of zero (with a one-cell margin), are evaluated by the network, the res
 value (whose sign is right away from the surface). Marching cubes is VTK's flying edges
 (pyvista; measured fastest here) or libigl's; the outermost grid layer is clamped positive so
 every surface is closed, and faces are oriented outwards (SDF negative inside). Of the closed
-components, the largest that does not reach the box's border is kept (a learned SDF that is
+components, the largest that is not mostly on the box's border is kept (a learned SDF that is
 negative in a corner of the box would otherwise win as a box-shaped shell).
 """
 from __future__ import annotations
@@ -109,10 +109,13 @@ def marching_cubes(values: np.ndarray, lo, hi, *, level: float = 0.0, backend: s
     return v, np.ascontiguousarray(f)
 
 
-def largest_component(vertices: np.ndarray, faces: np.ndarray, *, avoid: np.ndarray | None = None
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """Keep the connected component (through shared vertices) with the most faces; components
-    with a vertex flagged in ``avoid`` (V,) are taken only if no other exists."""
+def largest_component(vertices: np.ndarray, faces: np.ndarray, *, on_border: np.ndarray | None = None,
+                      max_border_share: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Keep the connected component (through shared vertices) with the most faces. With
+    ``on_border`` (V,) flags, components more than ``max_border_share`` of whose vertices lie
+    on the grid's border are taken only if nothing else exists: those are surfaces closed by
+    the border clamp (a shell around SDF values that are negative at the box's edge), while a
+    body that merely grazes the border keeps it."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -123,11 +126,12 @@ def largest_component(vertices: np.ndarray, faces: np.ndarray, *, avoid: np.ndar
     graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
     n_labels, label = connected_components(graph, directed=False)
     size = np.bincount(label[faces[:, 0]], minlength=n_labels).astype(np.float64)
-    if avoid is not None:
-        flagged = np.zeros(n_labels, dtype=bool)
-        flagged[label[avoid]] = True
-        if not flagged[size > 0].all():
-            size[flagged] = -1
+    if on_border is not None:
+        share = np.bincount(label, weights=on_border.astype(np.float64), minlength=n_labels) / \
+            np.maximum(np.bincount(label, minlength=n_labels), 1)
+        shell = share > max_border_share
+        if (size[~shell] > 0).any():
+            size[shell] = -1
     keep = faces[label[faces[:, 0]] == size.argmax()]
     used = np.unique(keep)
     remap = np.full(n, -1, dtype=np.int64)
@@ -158,7 +162,7 @@ def extract_mesh(sdf: Callable[[torch.Tensor], torch.Tensor], *, lo=(-1.0, -1.0,
     if keep_largest:  # ... preferring surfaces that do not reach the box (the object, not a shell)
         lo_, hi_ = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
         margin = 0.5 * (hi_ - lo_) / (np.array(values.shape) - 1)
-        v, f = largest_component(v, f, avoid=np.flatnonzero(((v < lo_ + margin) | (v > hi_ - margin)).any(1)))
+        v, f = largest_component(v, f, on_border=((v < lo_ + margin) | (v > hi_ - margin)).any(1))
     if len(f) == 0:
         raise ExtractionError(f"{name}: marching cubes found no surface")
     return Mesh(v, f, name=name)
