@@ -44,14 +44,11 @@ def _png(array: np.ndarray) -> bytes:
 
 
 def _plot(agg: pd.DataFrame, metric: str, title: str) -> bytes:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from avatarbench.leaderboard.figures import figure_png, new_figure
 
     d = agg[agg["metric"] == metric]
     rows, cols = list(dict.fromkeys(d["row"])), list(dict.fromkeys(d["column"]))
-    fig, ax = plt.subplots(figsize=(7, 3.2), dpi=100)
+    fig, ax = new_figure(7, 3.2)
     width = 0.8 / max(len(cols), 1)
     for k, col in enumerate(cols):
         sub = d[d["column"] == col].set_index("row").reindex(rows)
@@ -60,14 +57,7 @@ def _plot(agg: pd.DataFrame, metric: str, title: str) -> bytes:
         ax.bar(x, sub["mean"], width, yerr=err, capsize=3, label=str(col))
     ax.set_xticks(np.arange(len(rows)) + width * (len(cols) - 1) / 2, rows)
     unit = d["unit"].iloc[0] if len(d) else ""
-    ax.set_ylabel(f"{metric}" + (f" [{unit}]" if unit else ""))
-    ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    return buf.getvalue()
+    return figure_png(fig, ax, f"{metric}" + (f" [{unit}]" if unit else ""), title)
 
 
 def _thumbnails(runs: pd.DataFrame, scores: pd.DataFrame, results_dir: Path, img_dir: Path) -> list[tuple[str, str]]:

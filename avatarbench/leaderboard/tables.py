@@ -128,12 +128,7 @@ def table_rows(spec: TableSpec, scores: pd.DataFrame, runs: pd.DataFrame, timing
 def budget_plot(scores: pd.DataFrame, runs: pd.DataFrame, spec: TableSpec, metric: str) -> bytes:
     """PNG: ``metric`` (mean over subjects) against the number of fitting frames, one line per
     method; a table's ``where`` filter applies (e.g. one evaluation split)."""
-    import io
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from avatarbench.leaderboard.figures import figure_png, new_figure
 
     df = scores[scores["metric"] == metric]
     for key, value in spec.where.items():
@@ -145,7 +140,7 @@ def budget_plot(scores: pd.DataFrame, runs: pd.DataFrame, spec: TableSpec, metri
     df = df.merge(frames, on="cell")
     per_subject = df.groupby(["method", "n_fit_frames", "subject"])["value"].mean().reset_index()
     mean = per_subject.groupby(["method", "n_fit_frames"])["value"].mean().reset_index()
-    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100)
+    fig, ax = new_figure(6, 3.6)
     for method, g in mean.groupby("method", sort=False):
         g = g.sort_values("n_fit_frames")
         ax.plot(g["n_fit_frames"], g["value"], marker="o", label=method)
@@ -155,11 +150,4 @@ def budget_plot(scores: pd.DataFrame, runs: pd.DataFrame, spec: TableSpec, metri
     ax.minorticks_off()
     ax.set_xlabel("fitting frames per subject/cloth type")
     unit = df["unit"].iloc[0]
-    ax.set_ylabel(f"{metric} [{unit}]" if unit else metric)
-    ax.set_title(spec.title, fontsize=9)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    return buf.getvalue()
+    return figure_png(fig, ax, f"{metric} [{unit}]" if unit else metric, spec.title, title_size=9)

@@ -246,3 +246,39 @@ def test_prepare_runs_once_on_training_subjects_and_its_checkpoint_is_reused(plu
     assert "prepare" not in set(timings.stage) and "load-checkpoint" in set(timings.stage)
     runs = ResultsStore(tmp_path / "res").read("runs")
     assert runs.method_version.notna().all()
+
+
+def test_timing_table_and_budget_plot_from_stored_runs(smoke_run, tmp_path):
+    from PIL import Image
+
+    from avatarbench.benchmarks.suite import TableSpec
+    from avatarbench.leaderboard.tables import aggregate, budget_plot, render_table, stage_times
+
+    _, root, _ = smoke_run
+    store = ResultsStore(root / "results")
+    runs, timings, scores = store.read("runs"), store.read("timings"), store.read("scores")
+    assert set(runs.device) == {"cpu"} and set(runs.n_fit_frames[runs.budget == "one"]) < set(runs.n_fit_frames[runs.budget == "1"])
+    rows = stage_times(runs, timings)
+    fit = rows[rows.metric == "fit_s"]
+    assert len(fit) == len(runs) and (fit.value >= 0).all()
+    spec = TableSpec("timing", "Fine-tuning time", rows="method", columns="subject_cloth", metrics=("fit_s",),
+                     where={"budget": "1"}, source="timings")
+    text = render_table(aggregate(rows, spec), spec, row_order=BASELINES)
+    lines = [line for line in text.splitlines() if line.startswith("| ")][1:]
+    assert [line.split(" | ")[0].strip("| ") for line in lines] == BASELINES  # in the suite's order
+    subject = runs.subject.iloc[0]
+    assert f"{subject}-{runs.cloth_type.iloc[0]}" in text
+    plot = tmp_path / "budget.png"
+    plot.write_bytes(budget_plot(scores, runs, TableSpec("b", "b", "method", "budget", ("chamfer_cm",),
+                                                         {"split": "interpolation"}, plot="budget"), "chamfer_cm"))
+    assert Image.open(plot).size == (600, 360)
+
+
+def test_shipped_suites_load_and_name_known_methods_and_presets():
+    for name in ("smoke", "metaavatar"):
+        suite = load_suite(name)
+        for m in suite.methods:
+            assert m["preset"] in get_method(m["name"]).spec.presets, (name, m)
+    assert {m["name"] for m in load_suite("smoke").methods} >= {"metaavatar", "mlp", "posenc", "siren", "body-lbs"}
+    assert load_suite("metaavatar").budgets == (1, 2, 5, 10, 20, "one")
+    assert [t.source for t in load_suite("metaavatar").tables][-1] == "timings"
