@@ -131,7 +131,7 @@ def test_third_party_method_via_entry_point_and_a_failing_method(plugin_path, sm
 
 
 def test_bad_suites_and_methods_give_clear_errors(tmp_path):
-    with pytest.raises(SuiteError, match="unknown suite 'nope'; shipped: smoke"):
+    with pytest.raises(SuiteError, match="unknown suite 'nope'; shipped: metaavatar, smoke"):
         load_suite("nope")
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: x\nprotocol: occnet-v1\nmethods: [body-lbs]\ndataset: {name: synthetic-cape}\ncolour: red\n")
@@ -257,7 +257,8 @@ def test_timing_table_and_budget_plot_from_stored_runs(smoke_run, tmp_path):
     _, root, _ = smoke_run
     store = ResultsStore(root / "results")
     runs, timings, scores = store.read("runs"), store.read("timings"), store.read("scores")
-    assert set(runs.device) == {"cpu"} and set(runs.n_fit_frames[runs.budget == "one"]) < set(runs.n_fit_frames[runs.budget == "1"])
+    assert set(runs.device) == {"cpu"}
+    assert runs.n_fit_frames[runs.budget == "one"].max() < runs.n_fit_frames[runs.budget == "1"].min()
     rows = stage_times(runs, timings)
     fit = rows[rows.metric == "fit_s"]
     assert len(fit) == len(runs) and (fit.value >= 0).all()
