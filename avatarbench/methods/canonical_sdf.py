@@ -198,8 +198,10 @@ class CanonicalSDFAvatar(Method):
     def _off_surface(self, batch: int, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(-1.0, 1.0, size=(batch, self.p["n_off"], 3))
 
-    def ground_truth_loss(self, frames: list[_SubjectFrame], rng: np.random.Generator) -> torch.Tensor:
-        """IGR loss (with normals) on surface samples of ground-truth canonical frames."""
+    def ground_truth_loss(self, frames: list[_SubjectFrame], rng: np.random.Generator,
+                          field: Callable | None = None) -> torch.Tensor:
+        """IGR loss (with normals) on surface samples of ground-truth canonical frames, for the
+        method's `field` or another one with its signature."""
         import torch
 
         from avatarbench.methods.nn.sdf_loss import sdf_and_gradient, sdf_loss
@@ -212,8 +214,9 @@ class CanonicalSDFAvatar(Method):
         n_on = self.p["n_surface"]
         x = self._tensor(np.concatenate([np.stack(on), self._off_surface(len(frames), rng)], axis=1))
         normals = self._tensor(np.concatenate([np.stack(normals), np.zeros((len(frames), self.p["n_off"], 3))], axis=1))
-        f, g = sdf_and_gradient(self.field(self._tensor(np.stack([fr.pose for fr in frames])),
-                                           self._tensor(np.stack([fr.joints for fr in frames]))), x)
+        field = field or self.field
+        f, g = sdf_and_gradient(field(self._tensor(np.stack([fr.pose for fr in frames])),
+                                      self._tensor(np.stack([fr.joints for fr in frames]))), x)
         on_mask = (torch.arange(x.shape[1], device=x.device) < n_on).expand(len(frames), -1)
         return sdf_loss(f, g, on_mask, normals=normals)["total"]
 

@@ -60,17 +60,12 @@ class MetaAvatar(CanonicalSDFAvatar):
         p = self.p
         static_params = list(self.model.static.parameters())
         outer = torch.optim.Adam(static_params, lr=p["static_outer_lr"])
-        field, self.field = self.field, self.static_field  # Alg. 1 trains the static SDF alone
-        try:
-            self.static_losses = []
-            for _ in range(p["static_iterations"]):
-                batch = [frames[i] for i in rng.choice(len(frames), size=min(p["static_batch"], len(frames)),
-                                                       replace=False)]
-                tasks = [lambda k, fr=fr: self.ground_truth_loss([fr], rng) for fr in batch]
-                self.static_losses.append(reptile_step(static_params, tasks, inner_steps=p["static_inner_steps"],
-                                                       inner_lr=p["static_inner_lr"], outer_optimizer=outer))
-        finally:
-            self.field = field
+        self.static_losses = []
+        for _ in range(p["static_iterations"]):  # Alg. 1: the static SDF alone, one frame per task
+            batch = [frames[i] for i in rng.choice(len(frames), size=min(p["static_batch"], len(frames)), replace=False)]
+            tasks = [lambda k, fr=fr: self.ground_truth_loss([fr], rng, field=self.static_field) for fr in batch]
+            self.static_losses.append(reptile_step(static_params, tasks, inner_steps=p["static_inner_steps"],
+                                                   inner_lr=p["static_inner_lr"], outer_optimizer=outer))
         self.model.hyper.set_base(self.model.static.weights())
         self.meta_losses = self.modified_reptile(frames, rng, epochs=p["meta_epochs"], inner_lr=p["inner_lr"],
                                                  outer_lr=p["outer_lr"])
