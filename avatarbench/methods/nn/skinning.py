@@ -14,8 +14,10 @@ both to the weights of the nearest point on the posed minimally-clothed body (ba
 Deviation from the official networks, which condition both on the point cloud through a
 convolutional point encoder with tri-plane features: the inverse network here reads the point
 in each bone's frame (the frame's bone transforms are known, as in CAPE's registrations) and
-the forward network the canonical point's positional encoding. On this CPU the official design
-reached 7 cm canonicalisation error in the time this one reaches about 1 cm.
+the forward network the canonical point's positional encoding, which is cheaper to evaluate.
+Trained from scratch for 300 CPU steps, both this and a PointNet-conditioned variant still
+left about 7 cm mean canonicalisation error on held-out poses; learning corrections of the
+nearest body point's weights (``body_prior``) gives about 0.02 cm in the same steps.
 """
 from __future__ import annotations
 

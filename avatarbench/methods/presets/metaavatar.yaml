@@ -6,15 +6,17 @@
 # fine-tuning 12 frames per step with the pose encoder at 1e-4. The official skinning networks use
 # 200k Adam iterations of 12 frames; the grid is 256^3.
 #
-# `smoke`: sized for a 2-core CPU (the whole smoke suite with the four methods in under 10
-# minutes): narrower networks, far fewer iterations, and learning rates raised so that so few
-# steps move the weights at all (the paper's 1e-6 would leave the meta-learned weights unchanged
-# in a few dozen steps). Numbers from `smoke` are a check that the pipeline learns, not a
-# reproduction.
+# `smoke`: sized for a 2-core CPU (the whole smoke suite with the four methods in about 6
+# minutes): narrower networks, far fewer iterations, skinning networks that correct the nearest
+# body point's weights (`skinning_body_prior`), and, except for MetaAvatar's hypernetwork (whose
+# many outputs per weight move together, so it keeps the paper's 1e-6), learning rates raised so
+# that so few steps move the weights at all. Numbers from `smoke` are a check that the pipeline
+# learns, not a reproduction.
 #
 # Keys shared by all four methods:
 #   sdf_width, sdf_hidden       the SDF network (hidden width, number of hidden layers)
-#   skinning_*                  skinning networks: width, Adam steps, frames and points per step, lr
+#   skinning_*                  skinning networks: width, Adam steps, frames and points per step, lr,
+#                               body_prior (learn corrections of the nearest body point's weights)
 #   n_surface, n_off            depth / surface points and uniform off-surface points per frame
 #   meta_epochs, inner_steps, inner_lr, outer_lr   Alg. 2 (modified Reptile), Adam inner and outer
 #   meta_batch                  frames per inner step of Alg. 2 (default: finetune_batch)
