@@ -155,7 +155,8 @@ def _prepare(method, cell: Cell, dataset, body, weights, results_dir: Path, timi
         with _Stage("load-checkpoint", timings):
             method.load_prepared_state(torch.load(path, weights_only=False))
         return
-    train = training_data(dataset, body, weights, type(method), cell.seed, cache_dir=results_dir / "checkpoints" / "shared")
+    train = training_data(dataset, body, weights, type(method), cell.seed,
+                          cache_dir=results_dir / "checkpoints" / "shared")
     with _Stage("prepare", timings):
         method.prepare(train)
     buf = io.BytesIO()

@@ -103,7 +103,8 @@ def load_suite(name_or_path: str | Path) -> Suite:
         except (KeyError, TypeError) as exc:
             raise SuiteError(f"{source}: bad table {t!r} ({exc})") from exc
         if tables[-1].source not in ("scores", "timings") or tables[-1].plot not in (None, "budget"):
-            raise SuiteError(f"{source}: table {t['name']!r}: source is 'scores' or 'timings', plot is 'budget' or absent")
+            raise SuiteError(f"{source}: table {t['name']!r}: source is 'scores' or 'timings', "
+                             "plot is 'budget' or absent")
     budgets = tuple(b if b == "one" else int(b) for b in data.get("budgets", [1]))
     return Suite(name=data["name"], description=data.get("description", ""), dataset=data["dataset"],
                  protocol=data["protocol"], methods=tuple(methods), budgets=budgets,

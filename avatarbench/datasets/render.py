@@ -22,7 +22,8 @@ import numpy as np
 
 from avatarbench.geometry import Mesh
 
-__all__ = ["Camera", "DepthImage", "raycast", "rasterize", "render_depth", "depth_to_points", "depth_frame", "normal_image", "metaavatar_camera",
+__all__ = ["Camera", "DepthImage", "raycast", "rasterize", "render_depth", "depth_to_points", "depth_frame",
+           "normal_image", "metaavatar_camera",
            "frame_with_depth"]
 
 

@@ -31,9 +31,19 @@ from avatarbench.methods.base import Method, Query, SubjectData, TrainData
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["CanonicalBox", "CanonicalSDFAvatar", "load_presets"]
+__all__ = ["CanonicalBox", "CanonicalSDFAvatar", "load_presets", "progress"]
 
 Field = Callable[["torch.Tensor"], "torch.Tensor"]  # (B, N, 3) normalised canonical points -> (B, N) SDF
+
+
+def progress(iterable, desc: str, total: int | None = None):
+    """A transient progress bar on an interactive terminal (training stages take minutes);
+    silent in logs, CI and worker processes without a terminal."""
+    import sys
+
+    from tqdm.auto import tqdm
+
+    return tqdm(iterable, desc=desc, total=total, leave=False, disable=not sys.stderr.isatty())
 
 
 def load_presets(method: str) -> dict[str, dict[str, Any]]:
@@ -161,20 +171,23 @@ class CanonicalSDFAvatar(Method):
         from avatarbench.geometry import atomic_write_bytes
 
         config = {k: self.p[k] for k in self.p if k.startswith("skinning_")}
+        subjects = [(s.subject_id, s.cloth_type, len(s.frames)) for s in train.subjects]
         key = hashlib.sha256(json.dumps({"config": config, "dataset": train.dataset_version, "seed": self.seed,
-                                         "subjects": [(s.subject_id, s.cloth_type, len(s.frames)) for s in train.subjects],
-                                         "version": "1"}, sort_keys=True).encode()).hexdigest()[:20]
+                                         "subjects": subjects, "version": "1"}, sort_keys=True).encode()).hexdigest()[:20]
         path = Path(train.cache_dir) / f"skinning-{key}.pt" if train.cache_dir and train.dataset_version else None
         model = self._new_skinning()
         if path is not None and path.exists():
             model.load_state_dict(torch.load(path, map_location=self.torch_device, weights_only=True))
             model.eval()
             return model
+        import sys
+
         from avatarbench.methods.nn.skinning import train_skinning
 
-        train_skinning(model, _skinning_samples(train, self.p["skinning_points"], self.seed), steps=self.p["skinning_steps"],
-                       lr=self.p["skinning_lr"], batch_frames=self.p["skinning_batch"],
-                       n_points=self.p["skinning_points"], seed=self.seed, device=self.device)
+        samples = _skinning_samples(train, self.p["skinning_points"], self.seed)
+        train_skinning(model, samples, steps=self.p["skinning_steps"], lr=self.p["skinning_lr"],
+                       batch_frames=self.p["skinning_batch"], n_points=self.p["skinning_points"], seed=self.seed,
+                       device=self.device, progress=sys.stderr.isatty())
         if path is not None:
             buf = io.BytesIO()
             torch.save(model.state_dict(), buf)
@@ -237,7 +250,7 @@ class CanonicalSDFAvatar(Method):
         groups = self.adapt_groups(inner_lr)
         outer = torch.optim.Adam([p for g in groups for p in g["params"]], lr=outer_lr)
         history = []
-        for _ in range(epochs):
+        for _ in progress(range(epochs), f"{self.spec.name}: Alg. 2 epochs"):
             drawn = 0
             while drawn < len(frames):
                 task = tasks[names[rng.integers(len(names))]]
@@ -286,7 +299,7 @@ class CanonicalSDFAvatar(Method):
         opt = torch.optim.Adam(self.adapt_groups(self.p["finetune_lr"]))
         n, batch, n_on = len(subject.frames), self.p["finetune_batch"], self.p["n_surface"]
         self.finetune_losses = []
-        for _ in range(self.p["finetune_epochs"]):
+        for _ in progress(range(self.p["finetune_epochs"]), f"{self.spec.name}: fine-tuning epochs"):
             order = rng.permutation(n)
             for s in range(0, n, batch):
                 idx = order[s:s + batch]

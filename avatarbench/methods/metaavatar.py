@@ -12,7 +12,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from avatarbench.methods.base import MethodSpec
-from avatarbench.methods.canonical_sdf import CanonicalSDFAvatar, Field, load_presets
+from avatarbench.methods.canonical_sdf import CanonicalSDFAvatar, Field, load_presets, progress
 
 if TYPE_CHECKING:
     import numpy as np
@@ -30,7 +30,8 @@ class MetaAvatar(CanonicalSDFAvatar):
     )
     REQUIRED = CanonicalSDFAvatar.REQUIRED + (
         "static_iterations", "static_batch", "static_inner_steps", "static_inner_lr", "static_outer_lr",
-        "meta_epochs", "inner_steps", "inner_lr", "outer_lr", "hyper_hidden", "hyper_layers", "pose_features", "pose_lr")
+        "meta_epochs", "inner_steps", "inner_lr", "outer_lr", "hyper_hidden", "hyper_layers", "pose_features",
+        "pose_lr")
 
     def build(self) -> "torch.nn.Module":
         from avatarbench.methods.nn.hypernetwork import PoseHyperSiren
@@ -61,8 +62,9 @@ class MetaAvatar(CanonicalSDFAvatar):
         static_params = list(self.model.static.parameters())
         outer = torch.optim.Adam(static_params, lr=p["static_outer_lr"])
         self.static_losses = []
-        for _ in range(p["static_iterations"]):  # Alg. 1: the static SDF alone, one frame per task
-            batch = [frames[i] for i in rng.choice(len(frames), size=min(p["static_batch"], len(frames)), replace=False)]
+        for _ in progress(range(p["static_iterations"]), "metaavatar: Alg. 1 iterations"):  # the static SDF alone
+            pick = rng.choice(len(frames), size=min(p["static_batch"], len(frames)), replace=False)
+            batch = [frames[i] for i in pick]
             tasks = [lambda k, fr=fr: self.ground_truth_loss([fr], rng, field=self.static_field) for fr in batch]
             self.static_losses.append(reptile_step(static_params, tasks, inner_steps=p["static_inner_steps"],
                                                    inner_lr=p["static_inner_lr"], outer_optimizer=outer))

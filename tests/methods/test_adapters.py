@@ -57,8 +57,8 @@ def test_presets_name_every_parameter_and_bad_params_are_named():
 
 
 def _posed_body_points(frames):
-    return [(torch.tensor(f.body.vertices, dtype=torch.float32)[None], torch.tensor(f.bone_transforms, dtype=torch.float32)[None], f)
-            for f in frames]
+    as_t = lambda a: torch.tensor(a, dtype=torch.float32)[None]  # noqa: E731
+    return [(as_t(f.body.vertices), as_t(f.bone_transforms), f) for f in frames]
 
 
 def test_skinning_networks_learn_weights_and_round_trip_body_vertices(tiny):

@@ -39,7 +39,8 @@ def test_siren_initialisation_bounds():
 def test_batched_functional_forward_matches_per_sample():
     torch.manual_seed(0)
     net = Siren(3, 16, 2, 1)
-    w = [(wi[None].repeat(2, 1, 1) * torch.tensor([1.0, 0.5])[:, None, None], bi[None].repeat(2, 1)) for wi, bi in net.weights()]
+    scale = torch.tensor([1.0, 0.5])[:, None, None]
+    w = [(wi[None].repeat(2, 1, 1) * scale, bi[None].repeat(2, 1)) for wi, bi in net.weights()]
     x = torch.randn(2, 7, 3)
     out = siren_forward(x, w)
     for s in range(2):
@@ -198,7 +199,8 @@ def test_extraction_of_an_analytic_sdf_is_watertight_and_in_place():
     assert n_sparse < 0.5 * n_dense
     # a learned SDF negative at the box's edge closes against the border into a larger surface: the object wins
     corner = torch.tensor([1.0, 1.0, 1.0])
-    shelled = extract_mesh(lambda x: torch.minimum(x.norm(dim=-1) - 0.4, (x - corner).norm(dim=-1) - 0.9), resolution=65)
+    shelled = extract_mesh(lambda x: torch.minimum(x.norm(dim=-1) - 0.4, (x - corner).norm(dim=-1) - 0.9),
+                           resolution=65)
     assert np.abs(np.linalg.norm(shelled.vertices, axis=1) - 0.4).max() < 5e-3
     # ... while a surface that merely grazes the border is kept
     grazing = extract_mesh(lambda x: (x - torch.tensor([0.0, 0.0, 0.5])).norm(dim=-1) - 0.55, resolution=65)

@@ -76,7 +76,8 @@ def evaluate_grid(sdf: Callable[[torch.Tensor], torch.Tensor], *, lo=(-1.0, -1.0
     return fine, queries + len(idx)
 
 
-def marching_cubes(values: np.ndarray, lo, hi, *, level: float = 0.0, backend: str = "vtk") -> tuple[np.ndarray, np.ndarray]:
+def marching_cubes(values: np.ndarray, lo, hi, *, level: float = 0.0,
+                   backend: str = "vtk") -> tuple[np.ndarray, np.ndarray]:
     """The ``level`` iso-surface of a grid of values (indexed [x, y, z]) spanning lo..hi;
     returns vertices (V, 3) and faces (F, 3), oriented to enclose a positive volume (outward
     normals for a closed surface around the low values)."""
@@ -91,7 +92,8 @@ def marching_cubes(values: np.ndarray, lo, hi, *, level: float = 0.0, backend: s
         surf = grid.contour([level], scalars="sdf", method="flying_edges", compute_normals=False,
                             compute_scalars=False)
         v = np.asarray(surf.points, dtype=np.float64)
-        f = np.asarray(surf.faces).reshape(-1, 4)[:, 1:].astype(np.int64) if surf.n_cells else np.zeros((0, 3), np.int64)
+        f = np.asarray(surf.faces).reshape(-1, 4)[:, 1:].astype(np.int64) if surf.n_cells else \
+            np.zeros((0, 3), np.int64)
     elif backend == "igl":
         import igl
 

@@ -44,7 +44,8 @@ class HierarchicalPoseEncoder(nn.Module):
         self.global_feature = nn.Linear(n * 12, feature_dim)
         per_joint = 9 + 3 + 1 + feature_dim
         self.joint_mlps = nn.ModuleList(
-            nn.Sequential(nn.Linear(per_joint, per_joint), nn.ReLU(), nn.Linear(per_joint, feature_dim)) for _ in parents)
+            nn.Sequential(nn.Linear(per_joint, per_joint), nn.ReLU(), nn.Linear(per_joint, feature_dim))
+            for _ in parents)
 
     @property
     def out_features(self) -> int:

@@ -66,7 +66,8 @@ class InverseSkinningNet(nn.Module):
         super().__init__()
         self.mlp = MLP(3 * n_parts, width, n_hidden, n_parts, zero_last=zero_last)
 
-    def forward(self, points: torch.Tensor, transforms: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, points: torch.Tensor, transforms: torch.Tensor,
+                prior: torch.Tensor | None = None) -> torch.Tensor:
         inv = torch.linalg.inv(transforms)
         local = torch.einsum("bjrc,bnc->bnjr", inv[..., :3, :3], points) + inv[:, None, :, :3, 3]
         return _with_prior(self.mlp(local.flatten(-2)), prior)
