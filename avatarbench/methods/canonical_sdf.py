@@ -27,23 +27,14 @@ import numpy as np
 
 from avatarbench.geometry import Mesh, sample_surface
 from avatarbench.methods.base import Method, Query, SubjectData, TrainData
+from avatarbench.methods.nn.progress import progress
 
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["CanonicalBox", "CanonicalSDFAvatar", "load_presets", "progress"]
+__all__ = ["CanonicalBox", "CanonicalSDFAvatar", "load_presets"]
 
 Field = Callable[["torch.Tensor"], "torch.Tensor"]  # (B, N, 3) normalised canonical points -> (B, N) SDF
-
-
-def progress(iterable, desc: str, total: int | None = None):
-    """A transient progress bar on an interactive terminal (training stages take minutes);
-    silent in logs, CI and worker processes without a terminal."""
-    import sys
-
-    from tqdm.auto import tqdm
-
-    return tqdm(iterable, desc=desc, total=total, leave=False, disable=not sys.stderr.isatty())
 
 
 def load_presets(method: str) -> dict[str, dict[str, Any]]:
@@ -180,14 +171,12 @@ class CanonicalSDFAvatar(Method):
             model.load_state_dict(torch.load(path, map_location=self.torch_device, weights_only=True))
             model.eval()
             return model
-        import sys
-
         from avatarbench.methods.nn.skinning import train_skinning
 
         samples = _skinning_samples(train, self.p["skinning_points"], self.seed)
         train_skinning(model, samples, steps=self.p["skinning_steps"], lr=self.p["skinning_lr"],
                        batch_frames=self.p["skinning_batch"], n_points=self.p["skinning_points"], seed=self.seed,
-                       device=self.device, progress=sys.stderr.isatty())
+                       device=self.device)
         if path is not None:
             buf = io.BytesIO()
             torch.save(model.state_dict(), buf)
@@ -195,9 +184,11 @@ class CanonicalSDFAvatar(Method):
         return model
 
     @staticmethod
-    def _subject_frame_info(subject: SubjectData) -> tuple[CanonicalBox, np.ndarray]:
-        """The subject's canonical box and its normalised rest joints."""
-        rest_v, rest_j = _rest_body(subject)
+    def _subject_frame_info(subject: SubjectData, rest: tuple[np.ndarray, np.ndarray] | None = None
+                            ) -> tuple[CanonicalBox, np.ndarray]:
+        """The subject's canonical box and its normalised rest joints (``rest``: its rest body,
+        when already computed)."""
+        rest_v, rest_j = rest if rest is not None else _rest_body(subject)
         box = CanonicalBox.of_body(rest_v)
         return box, box.normalise(rest_j)
 
@@ -284,12 +275,13 @@ class CanonicalSDFAvatar(Method):
         torch.manual_seed(self.seed)
         rng = np.random.default_rng(self.seed)
         self.model.load_state_dict(self._meta_state)  # every subject starts from the meta-learned model
-        self.box, self.joints = self._subject_frame_info(subject)
+        rest = _rest_body(subject)
+        self.box, self.joints = self._subject_frame_info(subject, rest)
         self.rest_prior = None
         if self.skinning.body_prior:
             from avatarbench.methods.nn.skinning import BodyWeightsPrior
 
-            self.rest_prior = BodyWeightsPrior(_rest_body(subject)[0], subject.faces, subject.skinning_weights)
+            self.rest_prior = BodyWeightsPrior(rest[0], subject.faces, subject.skinning_weights)
         canonical, valid = self.canonicalize(subject)
         self.kept_share = float(valid.mean())
         if not valid.any(axis=1).all():
@@ -368,7 +360,7 @@ def _skinning_samples(train: TrainData, n_points: int, seed: int, max_frames: in
     """Skinning-network training data: for up to ``max_frames`` training frames, the depth
     points (when rendered) and surface samples of the posed clothed mesh, with the weights of
     the nearest posed-body point."""
-    from avatarbench.methods.nn.skinning import BodyWeightsPrior, SkinningSample, nearest_body_weights
+    from avatarbench.methods.nn.skinning import BodyWeightsPrior, SkinningSample
 
     rng = np.random.default_rng(seed)
     rest_priors = {id(s): BodyWeightsPrior(_rest_body(s)[0], s.faces, s.skinning_weights) for s in train.subjects}
@@ -380,8 +372,9 @@ def _skinning_samples(train: TrainData, n_points: int, seed: int, max_frames: in
         clouds = [sample_surface(f.clothed, max(n_points, 2048), seed=rng)[0]]
         if f.depth_points is not None:
             clouds.append(f.depth_points)
+        posed_prior = BodyWeightsPrior(f.body.vertices, f.body.faces, subject.skinning_weights)  # one tree per frame
         for pts in clouds:
-            w = nearest_body_weights(pts, f.body.vertices, f.body.faces, subject.skinning_weights)
+            w = posed_prior(pts)
             samples.append(SkinningSample(pts.astype(np.float32), w.astype(np.float32),
                                           f.bone_transforms.astype(np.float32), rest_priors[id(subject)]))
     return samples

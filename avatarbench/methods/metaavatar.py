@@ -12,7 +12,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from avatarbench.methods.base import MethodSpec
-from avatarbench.methods.canonical_sdf import CanonicalSDFAvatar, Field, load_presets, progress
+from avatarbench.methods.canonical_sdf import CanonicalSDFAvatar, Field, load_presets
+from avatarbench.methods.nn.progress import progress
 
 if TYPE_CHECKING:
     import numpy as np

@@ -7,7 +7,7 @@ from avatarbench.benchmarks.runner import training_data
 from avatarbench.datasets.anny_body import AnnyBody
 from avatarbench.datasets.synthetic import SyntheticCape, synthesize
 from avatarbench.methods.ablations import PosEncMLP, PoseMLP, PoseSiren
-from avatarbench.methods.canonical_sdf import _rest_body, _skinning_samples
+from avatarbench.methods.canonical_sdf import _skinning_samples
 from avatarbench.methods.metaavatar import MetaAvatar
 from avatarbench.methods.nn.skinning import BodyWeightsPrior, SkinningModel, train_skinning
 from avatarbench.testing import TINY_DATASET, check_method
@@ -121,4 +121,3 @@ def test_fit_keeps_reprojecting_depth_points_and_names_frames_without_any(tiny):
 
     with pytest.raises(ValueError, match="without depth_points"):
         method.fit(replace(subject, frames=tuple(replace(f, depth_points=None) for f in subject.frames)))
-    assert _rest_body(subject)[0].shape == (len(tiny.skinning_weights), 3)

@@ -37,10 +37,6 @@ def _eval_points(sdf: Callable[[torch.Tensor], torch.Tensor], points: np.ndarray
     return out
 
 
-def _grid_points(lo: np.ndarray, step: np.ndarray, index: np.ndarray) -> np.ndarray:
-    return lo + index * step
-
-
 def evaluate_grid(sdf: Callable[[torch.Tensor], torch.Tensor], *, lo=(-1.0, -1.0, -1.0), hi=(1.0, 1.0, 1.0),
                   resolution: int = 128, coarse: int = 4, batch: int = 65536,
                   device: str | torch.device = "cpu") -> tuple[np.ndarray, int]:
@@ -53,7 +49,7 @@ def evaluate_grid(sdf: Callable[[torch.Tensor], torch.Tensor], *, lo=(-1.0, -1.0
     if coarse <= 1:
         idx = np.stack(np.meshgrid(*[np.arange(resolution)] * 3, indexing="ij"), -1).reshape(-1, 3)
         step = (hi - lo) / (resolution - 1)
-        return _eval_points(sdf, _grid_points(lo, step, idx), batch, device).reshape([resolution] * 3), len(idx)
+        return _eval_points(sdf, lo + idx * step, batch, device).reshape([resolution] * 3), len(idx)
     nc = -(-(resolution - 1) // coarse) + 1
     resolution = (nc - 1) * coarse + 1
     coarse_values, queries = evaluate_grid(sdf, lo=lo, hi=hi, resolution=nc, coarse=1, batch=batch, device=device)
@@ -72,7 +68,7 @@ def evaluate_grid(sdf: Callable[[torch.Tensor], torch.Tensor], *, lo=(-1.0, -1.0
         mask[tuple((ci * coarse + off).T)] = True
     idx = np.argwhere(mask)
     step = (hi - lo) / (resolution - 1)
-    fine[tuple(idx.T)] = _eval_points(sdf, _grid_points(lo, step, idx), batch, device)
+    fine[tuple(idx.T)] = _eval_points(sdf, lo + idx * step, batch, device)
     return fine, queries + len(idx)
 
 

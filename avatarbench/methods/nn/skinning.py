@@ -30,9 +30,9 @@ from torch import nn
 from avatarbench.datasets.lbs import skin
 from avatarbench.methods.nn.encoding import encoded_size, positional_encoding
 from avatarbench.methods.nn.mlp import MLP
+from avatarbench.methods.nn.progress import progress as progress_bar
 
 __all__ = ["InverseSkinningNet", "ForwardSkinningNet", "SkinningModel", "SkinningSample", "BodyWeightsPrior", "unskin",
-           "nearest_body_weights",
            "train_skinning", "SKINNING_LOSS_WEIGHTS"]
 
 SKINNING_LOSS_WEIGHTS = {"r": 1.0, "s": 1.0, "skin": 10.0}
@@ -93,7 +93,7 @@ class SkinningModel(nn.Module):
     ``body_prior=True``: both learn corrections of the weights of the nearest point on the
     subject's minimally-clothed body (posed for the inverse network, canonical for the forward
     one), which the body-model registration every frame comes with provides; the callers then
-    pass ``prior`` weights (`nearest_body_weights`). ``False``: from scratch, as the paper.
+    pass ``prior`` weights (`BodyWeightsPrior`). ``False``: from scratch, as the paper.
     """
 
     def __init__(self, n_parts: int = 24, width: int = 128, n_hidden: int = 3, body_prior: bool = False):
@@ -124,23 +124,28 @@ class SkinningModel(nn.Module):
         w = self.forward_weights(canonical, prior)
         return skin(canonical, w, transforms), w
 
+    def cycle(self, posed: torch.Tensor, transforms: torch.Tensor, prior: torch.Tensor | None = None,
+              canonical_prior=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Canonicalise then re-pose: canonical points, inverse weights, re-posed points and
+        forward weights. ``canonical_prior``: a function of the canonical points giving the
+        forward prior (for ``body_prior`` models)."""
+        canonical, w_inv = self.canonicalize(posed, transforms, prior)
+        fwd_prior = canonical_prior(canonical.detach()) if canonical_prior is not None else None
+        reposed, w_fwd = self.repose(canonical, transforms, fwd_prior)
+        return canonical, w_inv, reposed, w_fwd
+
     def reprojection_distance(self, posed: torch.Tensor, transforms: torch.Tensor, *, prior: torch.Tensor | None = None,
                               canonical_prior=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Canonicalise then re-pose: canonical points (B, N, 3) and each point's
-        re-projection distance ||x - x_bar|| (B, N), in the input's units.
-        ``canonical_prior``: a function of the canonical points giving the forward prior."""
-        canonical, _ = self.canonicalize(posed, transforms, prior)
-        fwd_prior = canonical_prior(canonical.detach()) if canonical_prior is not None else None
-        reposed, _ = self.repose(canonical, transforms, fwd_prior)
+        """Canonical points (B, N, 3) and each point's re-projection distance ||x - x_bar||
+        (B, N), in the input's units (see `cycle`)."""
+        canonical, _, reposed, _ = self.cycle(posed, transforms, prior, canonical_prior)
         return canonical, (reposed - posed).norm(dim=-1)
 
     def losses(self, posed: torch.Tensor, transforms: torch.Tensor, target_weights: torch.Tensor, *,
                prior: torch.Tensor | None = None, canonical_prior=None,
                weights: dict[str, float] = SKINNING_LOSS_WEIGHTS) -> dict[str, torch.Tensor]:
         """L_r, L_s, L_skin (module docstring) and their weighted ``total``."""
-        canonical, w_inv = self.canonicalize(posed, transforms, prior)
-        fwd_prior = canonical_prior(canonical.detach()) if canonical_prior is not None else None
-        reposed, w_fwd = self.repose(canonical, transforms, fwd_prior)
+        _, w_inv, reposed, w_fwd = self.cycle(posed, transforms, prior, canonical_prior)
         terms = {
             "r": (reposed - posed).norm(dim=-1).mean(),
             "s": (w_fwd - w_inv).abs().sum(-1).mean(),
@@ -183,13 +188,6 @@ class BodyWeightsPrior:
         return w.reshape(*points.shape[:-1], -1)
 
 
-def nearest_body_weights(points: np.ndarray, body_vertices: np.ndarray, faces: np.ndarray,
-                         weights: np.ndarray) -> np.ndarray:
-    """(N, J) skinning weights of the closest point on the body surface to each point
-    (`BodyWeightsPrior` for a single query)."""
-    return BodyWeightsPrior(body_vertices, faces, weights)(points)
-
-
 @dataclass(frozen=True, eq=False)
 class SkinningSample:
     """Training data of one posed frame: points (P, 3) on or near the posed clothed surface,
@@ -210,11 +208,12 @@ def _batch_prior(priors: list[BodyWeightsPrior]):
 
 def train_skinning(model: SkinningModel, samples: list[SkinningSample], *, steps: int, lr: float = 1e-4,
                    batch_frames: int = 12, n_points: int = 2048, seed: int = 0, device: str = "cpu",
-                   progress: bool = False) -> list[float]:
+                   progress: bool | None = None) -> list[float]:
     """Adam on L = L_r + L_s + 10 L_skin over random mini-batches of frames and points
     (the supplementary: lr 1e-4, 12 frames per batch). Returns the loss per step. With a
     ``body_prior`` model the inverse prior of a training point is its target (the nearest
-    posed-body weights) and the forward prior comes from each sample's ``canonical_prior``."""
+    posed-body weights) and the forward prior comes from each sample's ``canonical_prior``.
+    ``progress``: show a bar (default: on an interactive terminal)."""
     if not samples:
         raise ValueError("train_skinning: no training frames")
     if model.body_prior and any(s.canonical_prior is None for s in samples):
@@ -223,8 +222,7 @@ def train_skinning(model: SkinningModel, samples: list[SkinningSample], *, steps
     model.to(device).train()
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     history = []
-    bar = _progress(steps, "skinning networks", progress)
-    for _ in range(steps):
+    for _ in progress_bar(range(steps), "skinning networks", enabled=progress):
         pick = rng.choice(len(samples), size=min(batch_frames, len(samples)), replace=False)
         pts, tw, tr = [], [], []
         for i in pick:
@@ -240,13 +238,5 @@ def train_skinning(model: SkinningModel, samples: list[SkinningSample], *, steps
         loss.backward()
         opt.step()
         history.append(float(loss.detach()))
-        bar.update(1)
-    bar.close()
     model.eval()
     return history
-
-
-def _progress(total: int, desc: str, enabled: bool):
-    from tqdm.auto import tqdm
-
-    return tqdm(total=total, desc=desc, disable=not enabled, leave=False)
