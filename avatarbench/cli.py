@@ -194,7 +194,7 @@ def _print_suite_tables(suite, results: str, fmt: str, plot_dir: str | None = No
 
     from avatarbench.geometry import atomic_write_bytes
     from avatarbench.leaderboard.store import ResultsStore
-    from avatarbench.leaderboard.tables import aggregate, budget_plot, render_table, table_rows
+    from avatarbench.leaderboard.tables import aggregate, render_table, suite_plots, table_rows
     from avatarbench.methods.registry import get_method
 
     store = ResultsStore(results)
@@ -213,10 +213,10 @@ def _print_suite_tables(suite, results: str, fmt: str, plot_dir: str | None = No
             title = f"{spec.title} (device: {', '.join(devices)}{'; ' + cpu if cpu else ''})"
         print(render_table(aggregate(table_rows(spec, scores, runs, timings), spec), replace(spec, title=title),
                            fmt=fmt, ranked=ranked, row_order=names))
-        if plot_dir and spec.plot == "budget" and not scores.empty:
-            for metric in spec.metrics:
-                path = Path(plot_dir) / f"{suite.name}-{spec.name}-{metric}.png"
-                atomic_write_bytes(path, budget_plot(scores, runs, spec, metric))
+        if plot_dir:
+            for name, png in suite_plots(spec, scores, runs):
+                path = Path(plot_dir) / f"{suite.name}-{name}.png"
+                atomic_write_bytes(path, png)
                 print(f"plot: {path}")
 
 
@@ -344,7 +344,7 @@ def build_parser() -> argparse.ArgumentParser:
     dsub = d.add_subparsers(dest="data_command", metavar="DATA_COMMAND")
     dsub.required = True
     synth = dsub.add_parser("synth", help="generate the synthetic CAPE-like dataset (or reuse it)")
-    synth.add_argument("--preset", default="smoke", help="smoke (seconds) or default (CAPE-like size)")
+    synth.add_argument("--preset", default="smoke", help="smoke (seconds), default (CAPE-like size) or fitting (body fitting: many widely spread shapes in random poses)")
     synth.add_argument("--seed", type=int, default=0, help="generation seed (default 0)")
     synth.add_argument("--data-dir", help="data directory (default $AVATARBENCH_DATA or ~/.cache/avatarbench/data)")
     synth.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -9,7 +9,9 @@ and its checkpoint (`prepared_state` -> `load_prepared_state`) restores the same
 receives only fine-tuning frames; `predict` returns a valid, non-empty mesh placed where the
 query's body is; `predict` does not change the method (the same query twice gives the same
 mesh); and two instances with the same seed agree. Frames carry the observations the spec's
-``inputs`` ask for, as in the harness.
+``inputs`` ask for, as in the harness. A registration method (``spec.task ==
+"registration"``) gets scan queries and must return a `Registration` whose every stage is a
+valid mesh on the body topology, placed where the frame's body is.
 """
 from __future__ import annotations
 
@@ -38,7 +40,7 @@ def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | No
 
     from avatarbench.datasets.anny_body import AnnyBody
     from avatarbench.datasets.synthetic import SyntheticCape, synthesize
-    from avatarbench.geometry import Mesh, MeshError
+    from avatarbench.geometry import MeshError
     from avatarbench.methods.base import Method, Query, SubjectData
 
     assert isinstance(method_cls, type) and issubclass(method_cls, Method), \
@@ -77,23 +79,43 @@ def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | No
             m.fit(subject_data)
             return m
 
+        registration = spec.task == "registration"
         first, second = fitted(), fitted()
         for ref in test_refs:
             frame = observe(data.load(ref), spec, seed, test=True)
-            query = Query.from_frame(frame, oracle=not spec.ranked)
-            pred = first.predict(query)
-            assert isinstance(pred, Mesh), f"{spec.name}.predict returned {type(pred).__name__}, not a Mesh"
-            try:
-                pred.validate()
-            except MeshError as exc:
-                raise AssertionError(f"{spec.name}.predict returned an invalid mesh: {exc}") from None
-            gt_centre = frame.clothed.bounds().mean(axis=0)
-            offset = float(np.linalg.norm(pred.bounds().mean(axis=0) - gt_centre))
-            assert offset < 0.2, (f"{spec.name}: prediction for {ref.action}/{ref.index} is centred {offset:.2f} m "
-                                  "from the query's body; is the pose or translation applied?")
-            again = first.predict(query)
-            assert np.array_equal(again.vertices, pred.vertices), \
+            query = Query.scan_of_frame(frame, body) if registration else Query.from_frame(frame, oracle=not spec.ranked)
+            meshes = _predicted_meshes(spec, first.predict(query), registration, body.n_vertices)
+            for stage, pred in meshes.items():
+                try:
+                    pred.validate()
+                except MeshError as exc:
+                    raise AssertionError(f"{spec.name}.predict returned an invalid {stage} mesh: {exc}") from None
+                if registration:  # a body on the body's topology: its vertex centroid (robust to strays)
+                    offset = float(np.linalg.norm(pred.vertices.mean(0) - frame.body.vertices.mean(0)))
+                else:
+                    offset = float(np.linalg.norm(pred.bounds().mean(axis=0) - frame.clothed.bounds().mean(axis=0)))
+                assert offset < 0.2, (f"{spec.name}: {stage} prediction for {ref.action}/{ref.index} is centred "
+                                      f"{offset:.2f} m from the query's body; is the pose or translation applied?")
+            again = _predicted_meshes(spec, first.predict(query), registration, body.n_vertices)
+            assert all(np.array_equal(again[k].vertices, m.vertices) for k, m in meshes.items()), \
                 f"{spec.name}.predict is not pure: the same query gave a different mesh the second time"
-            other = second.predict(query)
-            assert np.array_equal(other.vertices, pred.vertices), \
+            other = _predicted_meshes(spec, second.predict(query), registration, body.n_vertices)
+            assert all(np.array_equal(other[k].vertices, m.vertices) for k, m in meshes.items()), \
                 f"{spec.name} is not deterministic: two instances with seed {seed} disagree"
+
+
+def _predicted_meshes(spec, pred, registration: bool, n_vertices: int) -> dict:
+    """A prediction as {stage: mesh}, asserting its type (a Mesh, or a Registration on the
+    body topology for registration methods)."""
+    from avatarbench.geometry import Mesh
+    from avatarbench.methods.base import Registration
+
+    if not registration:
+        assert isinstance(pred, Mesh), f"{spec.name}.predict returned {type(pred).__name__}, not a Mesh"
+        return {"mesh": pred}
+    assert isinstance(pred, Registration), f"{spec.name}.predict returned {type(pred).__name__}, not a Registration"
+    for stage, mesh in pred.stages.items():
+        assert isinstance(mesh, Mesh), f"{spec.name}: stage {stage} is a {type(mesh).__name__}, not a Mesh"
+        assert mesh.n_vertices == n_vertices, (f"{spec.name}: stage {stage} has {mesh.n_vertices} vertices, the body "
+                                               f"topology {n_vertices}")
+    return dict(pred.stages)

@@ -15,6 +15,8 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
     """Rescore every finished cell; returns how many cells were written.
 
     A stored mesh whose sha256 no longer matches its score row is an error (the file changed).
+    Registration cells are rescored stage by stage under registration protocols only; their
+    descent and spread rows are kept as they are.
     """
     from avatarbench.datasets.synthetic import FrameRef, SyntheticCape
     from avatarbench.geometry import Mesh
@@ -26,16 +28,34 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
     runs, scores, timings = store.read("runs"), store.read("scores"), store.read("timings")
     if runs.empty:
         raise StoreError(f"{results_dir}: no runs to rescore")
+    if "stage" not in scores.columns:  # stored before registration existed
+        scores = scores.assign(stage="", iteration=-1)
     written = 0
     for _, run in runs[runs["status"] == "ok"].iterrows():
+        registration = get_protocol(run["protocol"]).needs_body
         proto = get_protocol(protocol or run["protocol"])
+        if proto.needs_body != registration:
+            continue  # avatar cells and body registrations are scored by different protocols
         dataset = SyntheticCape(run["dataset_path"])
         weights = dataset.skinning_weights
         cell_scores = scores[scores["cell"] == run["cell"]]
-        frames = cell_scores.drop_duplicates(["split", "action", "frame"])
-        rows = []
+        scored = cell_scores["metric"].isin(get_protocol(run["protocol"]).keys)
+        frames = cell_scores[scored].drop_duplicates(["split", "stage", "action", "frame"])
+        rows = cell_scores[~scored].drop(columns=["cell"]).to_dict("records") if registration else []
+        context = {}
+        if registration:
+            import torch
+
+            from avatarbench.datasets.anny_body import AnnyBody
+            from avatarbench.datasets.body import part_joint_regressor
+
+            body = AnnyBody(dataset.manifest["body_model"]["topology"])
+            with torch.no_grad():
+                rest_v, rest_j = body.rest_state(body.default_shape())
+            context["joint_regressor"] = part_joint_regressor(rest_v[0].numpy(), rest_j[0].numpy(), weights)
         for _, f in frames.iterrows():
-            path = results_dir / "meshes" / run["cell"] / f"{f['split']}-{f['action']}-{int(f['frame']):04d}.npz"
+            prefix = f["stage"] if registration else f["split"]
+            path = results_dir / "meshes" / run["cell"] / f"{prefix}-{f['action']}-{int(f['frame']):04d}.npz"
             pred = None
             if isinstance(f["mesh_sha256"], str):
                 data = path.read_bytes()
@@ -43,9 +63,12 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
                     raise StoreError(f"{path}: sha256 differs from the one stored with its scores")
                 with np.load(path) as z:
                     pred = Mesh(z["vertices"], z["faces"])
-            gt = dataset.load(FrameRef(run["subject"], run["cloth_type"], f["action"], int(f["frame"]))).clothed
-            row = evaluate(pred, gt, proto, gt_part_weights=weights, seed=int(run["seed"]))
-            base = f[["method", "subject", "cloth_type", "budget", "seed", "split", "action", "frame"]].to_dict()
+            frame = dataset.load(FrameRef(run["subject"], run["cloth_type"], f["action"], int(f["frame"])))
+            if registration:
+                context["gt_body"] = frame.body
+            row = evaluate(pred, frame.clothed, proto, gt_part_weights=weights, seed=int(run["seed"]), **context)
+            base = f[["method", "subject", "cloth_type", "budget", "seed", "split", "stage", "iteration", "action",
+                      "frame"]].to_dict()
             for m in proto.metrics:
                 rows.append({**base, "metric": m.key, "value": float(row[m.key]), "unit": m.unit,
                              "higher_is_better": m.higher_is_better, "frame_status": row["status"],

@@ -1,8 +1,12 @@
 """Expand a suite into cells, run them, store the results; resume where a run stopped.
 
 A cell is one method (with its preset) x one held-out subject x cloth type x data budget x seed.
-It fits the method on the subject's fine-tuning frames for that budget, predicts every frame of
-the suite's evaluation splits, and scores each prediction under the suite's protocol. Its key
+An avatar method's cell fits the method on the subject's fine-tuning frames for that budget,
+predicts every frame of the suite's evaluation splits, and scores each prediction under the
+suite's protocol. A registration method's cell (budget ``all``, split ``test``) registers the
+body to the scan of every ``frame_stride``-th frame of the subject and scores each stage of the
+result (forward / body / body+d) under the suite's registration protocol, with the descent's
+error after each iteration (split ``descent``) for the convergence analysis. Its key
 is a hash of the method config, the dataset version, the protocol and the cell's coordinates:
 a cell already stored as ok is skipped (``overwrite`` re-runs it); a cell that raises is
 stored as failed with its traceback and the run goes on.
@@ -67,23 +71,40 @@ def expand_cells(suite: Suite, dataset, method_filter: list[str] | None = None) 
     """Every cell of ``suite`` on ``dataset`` (a `SyntheticCape`), in a fixed order."""
     from avatarbench.methods.registry import get_method
 
+    from avatarbench.benchmarks.suite import SuiteError
+
     cells = []
     for m in suite.methods:
         if method_filter and m["name"] not in method_filter:
             continue
         cls = get_method(m["name"])
         params = _method_params(cls, m["preset"], m["params"])
+        registration = cls.spec.task == "registration"
+        protocol = suite.registration["protocol"] if registration else suite.protocol
+        if protocol is None:
+            raise SuiteError(f"suite {suite.name!r}: method {m['name']!r} needs the suite's protocol")
         for subject in dataset.splits["test_subjects"]:
             for cloth in dataset.subject(subject)["cloth_types"]:
-                for budget in suite.budgets:
+                for budget in ((_registration_budget(suite),) if registration else suite.budgets):
                     for seed in suite.seeds:
                         cells.append(Cell(m["name"], m["preset"], tuple(sorted(params.items())), subject, cloth,
-                                          budget, seed, dataset.manifest["version"], suite.protocol))
+                                          budget, seed, dataset.manifest["version"], protocol))
     if method_filter:
         unknown = sorted(set(method_filter) - {m["name"] for m in suite.methods})
         if unknown:
             raise ValueError(f"method(s) {unknown} are not in suite {suite.name!r}")
     return cells
+
+
+def _registration_budget(suite: Suite) -> str:
+    """A registration cell's budget names the frames it registers: ``all``, or ``every-<k>``
+    for every k-th frame (part of the cell key, so a changed stride is a new cell)."""
+    k = suite.registration["frame_stride"]
+    return "all" if k == 1 else f"every-{k}"
+
+
+def _frame_stride(budget: str) -> int:
+    return 1 if budget == "all" else int(str(budget).split("-", 1)[1])
 
 
 def _peak_memory_mb() -> float:
@@ -106,15 +127,16 @@ class _Stage:
         return False
 
 
-def _save_prediction(mesh, path: Path) -> str:
-    """Store a predicted mesh (NPZ, atomically) and return the file's sha256, so
-    metrics can be recomputed without re-running the method."""
+def _save_prediction(mesh, path: Path, **extras: np.ndarray) -> str:
+    """Store a predicted mesh (NPZ, atomically; ``extras`` are per-vertex arrays such as a
+    registration's uncertainty) and return the file's sha256, so metrics can be recomputed
+    without re-running the method."""
     import io
 
     from avatarbench.geometry import atomic_write_bytes
 
     buf = io.BytesIO()
-    np.savez_compressed(buf, vertices=mesh.vertices, faces=mesh.faces)  # float64: rescoring is exact
+    np.savez_compressed(buf, vertices=mesh.vertices, faces=mesh.faces, **extras)  # float64: rescoring is exact
     atomic_write_bytes(path, buf.getvalue())
     return hashlib.sha256(buf.getvalue()).hexdigest()
 
@@ -147,7 +169,10 @@ def _prepare(method, cell: Cell, dataset, body, weights, results_dir: Path, timi
 
     from avatarbench.geometry import atomic_write_bytes
 
-    key = hashlib.sha256(json.dumps({"params": list(cell.params), "method": cell.method, "seed": cell.seed,
+    params = list(cell.params)
+    if method.prepare_keys is not None:  # only what training depends on: inference settings reuse it
+        params = [(k, v) for k, v in params if k in method.prepare_keys]
+    key = hashlib.sha256(json.dumps({"params": params, "method": cell.method, "seed": cell.seed,
                                      "version": method.spec.version, "dataset": cell.dataset_version},
                                     sort_keys=True, default=str).encode()).hexdigest()[:20]
     path = results_dir / "checkpoints" / f"{cell.method}-{key}.pt"
@@ -162,6 +187,89 @@ def _prepare(method, cell: Cell, dataset, body, weights, results_dir: Path, timi
     buf = io.BytesIO()
     torch.save(method.prepared_state(), buf)
     atomic_write_bytes(path, buf.getvalue())
+
+
+SCORE_COLUMNS = ["method", "subject", "cloth_type", "budget", "seed", "split", "stage", "iteration", "action", "frame",
+                 "metric", "value", "unit", "higher_is_better", "frame_status", "iou_method", "mesh_sha256"]
+
+
+_TRACE_LENGTH = 10  # iterations every descent trace is reported over (LVD: converged within 10)
+
+
+def _registration_rows(cell: Cell, method, cls, dataset, body, weights, protocol, mesh_dir: Path,
+                       predict_stage: dict) -> list[dict]:
+    """Register the frames of the cell's subject its budget names (`_registration_budget`) and
+    score each stage, the descent trace (error per iteration and body region) and the spread of
+    the result."""
+    import torch
+
+    from avatarbench.datasets.body import part_joint_regressor
+    from avatarbench.methods.base import Query, Registration
+    from avatarbench.methods.observations import observe
+    from avatarbench.metrics.masks import BODY_REGIONS, part_mask
+    from avatarbench.metrics.protocols import evaluate
+
+    with torch.no_grad():
+        rest_v, rest_j = body.rest_state(body.default_shape())
+    regressor = part_joint_regressor(rest_v[0].numpy(), rest_j[0].numpy(), weights)
+    regions = {name: part_mask(weights, parts) for name, parts in BODY_REGIONS.items()}
+    refs = [r for r in dataset.split_frames(cell.subject, "all")
+            if r.cloth_type == cell.cloth_type][::_frame_stride(cell.budget)]
+    rows = []
+
+    def add(split, stage, iteration, ref, metric, value, unit, status="ok", sha=None, higher=False):
+        rows.append({"method": cell.method, "subject": cell.subject, "cloth_type": cell.cloth_type,
+                     "budget": str(cell.budget), "seed": cell.seed, "split": split, "stage": stage,
+                     "iteration": iteration, "action": ref.action, "frame": ref.index, "metric": metric,
+                     "value": float(value), "unit": unit, "higher_is_better": higher, "frame_status": status,
+                     "iou_method": None, "mesh_sha256": sha})
+
+    for ref in refs:
+        frame = observe(dataset.load(ref), cls.spec, cell.seed, test=True)
+        w, c = time.perf_counter(), time.process_time()
+        try:
+            result = method.predict(Query.scan_of_frame(frame, body))
+            if not isinstance(result, Registration):
+                raise TypeError(f"{cell.method}.predict returned {type(result).__name__}, not a Registration")
+            frame_error = None
+        except Exception as exc:  # every stage of a failed frame gets the protocol's penalties
+            result, frame_error = None, f"{type(exc).__name__}: {exc}"
+        predict_stage["wall_s"] += time.perf_counter() - w
+        predict_stage["cpu_s"] += time.process_time() - c
+        stages = result.stages if result is not None else dict.fromkeys(method.registration_stages)
+        for stage, mesh in stages.items():
+            row = evaluate(mesh, frame.clothed, protocol, gt_body=frame.body, joint_regressor=regressor,
+                           seed=cell.seed)
+            status = "failed" if frame_error else row["status"]
+            sha = None
+            if mesh is not None and mesh.n_vertices:
+                extras = {}
+                if stage == "forward" and result.uncertainty is not None:
+                    extras["uncertainty"] = np.asarray(result.uncertainty, dtype=np.float64)
+                sha = _save_prediction(mesh, mesh_dir / f"{stage}-{ref.action}-{ref.index:04d}.npz", **extras)
+            for m in protocol.metrics:
+                add("test", stage, -1, ref, m.key, row[m.key], m.unit, status, sha)
+        if result is None:
+            continue
+        if result.uncertainty is not None:
+            add("test", "forward", -1, ref, "uncertainty_mm", float(np.mean(result.uncertainty)) * 1000, "mm")
+        if result.init_spread_m is not None:
+            add("test", "forward", -1, ref, "init_spread_mm", result.init_spread_m * 1000, "mm")
+        trace = result.trace
+        if trace is not None:
+            add("test", "forward", -1, ref, "iterations", trace.iterations, "")
+            add("test", "forward", -1, ref, "converged", float(trace.converged), "", higher=True)
+            # a converged descent stays where it stopped: pad to _TRACE_LENGTH so every frame
+            # contributes to every iteration's mean
+            pad = max(0, _TRACE_LENGTH + 1 - len(trace.vertices))
+            steps = list(zip(trace.vertices, trace.seconds)) + [(trace.vertices[-1], trace.seconds[-1])] * pad
+            for k, (verts, seconds) in enumerate(steps):
+                err = np.linalg.norm(verts - frame.body.vertices, axis=1) * 100
+                add("descent", "forward", k, ref, "descent_vertex_error_cm", err.mean(), "cm")
+                for name, mask in regions.items():
+                    add("descent", "forward", k, ref, f"descent_vertex_error_cm_{name}", err[mask].mean(), "cm")
+                add("descent", "forward", k, ref, "descent_seconds", seconds, "s")
+    return rows
 
 
 def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, eval_splits: tuple[str, ...],
@@ -201,41 +309,45 @@ def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, e
 
         if cls.needs_prepare():
             _prepare(method, cell, dataset, body, weights, Path(results_dir), timings)
-        fit_refs = [r for r in dataset.split_frames(cell.subject, "finetune", cell.budget) if r.cloth_type == cell.cloth_type]
-        n_fit_frames = len(fit_refs)
-        with _Stage("fit", timings):
-            method.fit(subject_data(fit_refs))
         protocol = get_protocol(cell.protocol)
         mesh_dir = Path(results_dir) / "meshes" / cell.key
         predict_stage = {"stage": "predict", "wall_s": 0.0, "cpu_s": 0.0, "peak_memory_mb": 0.0}
-        for split in eval_splits:
-            for ref in dataset.split_frames(cell.subject, split):
-                if ref.cloth_type != cell.cloth_type:
-                    continue
-                frame = observe(dataset.load(ref), cls.spec, cell.seed, test=True)
-                query = Query.from_frame(frame, oracle=not cls.spec.ranked)
-                w, c = time.perf_counter(), time.process_time()
-                try:
-                    pred = method.predict(query)
-                except Exception as exc:  # a failed frame gets the protocol's penalties
-                    pred, frame_error = None, f"{type(exc).__name__}: {exc}"
-                else:
-                    frame_error = None
-                predict_stage["wall_s"] += time.perf_counter() - w
-                predict_stage["cpu_s"] += time.process_time() - c
-                row = evaluate(pred, frame.clothed, protocol, gt_part_weights=weights, seed=cell.seed)
-                if frame_error:
-                    row["status"], row["error"] = "failed", frame_error
-                sha = None
-                if pred is not None and pred.n_vertices:
-                    sha = _save_prediction(pred, mesh_dir / f"{split}-{ref.action}-{ref.index:04d}.npz")
-                for m in protocol.metrics:
-                    rows.append({"method": cell.method, "subject": cell.subject, "cloth_type": cell.cloth_type,
-                                 "budget": str(cell.budget), "seed": cell.seed, "split": split,
-                                 "action": ref.action, "frame": ref.index, "metric": m.key,
-                                 "value": float(row[m.key]), "unit": m.unit, "higher_is_better": m.higher_is_better,
-                                 "frame_status": row["status"], "iou_method": row.get("iou_method"),
-                                 "mesh_sha256": sha})
+        if cls.spec.task == "registration":
+            rows = _registration_rows(cell, method, cls, dataset, body, weights, protocol, mesh_dir, predict_stage)
+        else:
+            fit_refs = [r for r in dataset.split_frames(cell.subject, "finetune", cell.budget)
+                        if r.cloth_type == cell.cloth_type]
+            n_fit_frames = len(fit_refs)
+            with _Stage("fit", timings):
+                method.fit(subject_data(fit_refs))
+            for split in eval_splits:
+                for ref in dataset.split_frames(cell.subject, split):
+                    if ref.cloth_type != cell.cloth_type:
+                        continue
+                    frame = observe(dataset.load(ref), cls.spec, cell.seed, test=True)
+                    query = Query.from_frame(frame, oracle=not cls.spec.ranked)
+                    w, c = time.perf_counter(), time.process_time()
+                    try:
+                        pred = method.predict(query)
+                    except Exception as exc:  # a failed frame gets the protocol's penalties
+                        pred, frame_error = None, f"{type(exc).__name__}: {exc}"
+                    else:
+                        frame_error = None
+                    predict_stage["wall_s"] += time.perf_counter() - w
+                    predict_stage["cpu_s"] += time.process_time() - c
+                    row = evaluate(pred, frame.clothed, protocol, gt_part_weights=weights, seed=cell.seed)
+                    if frame_error:
+                        row["status"], row["error"] = "failed", frame_error
+                    sha = None
+                    if pred is not None and pred.n_vertices:
+                        sha = _save_prediction(pred, mesh_dir / f"{split}-{ref.action}-{ref.index:04d}.npz")
+                    for m in protocol.metrics:
+                        rows.append({"method": cell.method, "subject": cell.subject, "cloth_type": cell.cloth_type,
+                                     "budget": str(cell.budget), "seed": cell.seed, "split": split, "stage": "",
+                                     "iteration": -1, "action": ref.action, "frame": ref.index, "metric": m.key,
+                                     "value": float(row[m.key]), "unit": m.unit,
+                                     "higher_is_better": m.higher_is_better, "frame_status": row["status"],
+                                     "iou_method": row.get("iou_method"), "mesh_sha256": sha})
         predict_stage["peak_memory_mb"] = _peak_memory_mb()
         timings.append(predict_stage)
     except Exception as exc:
@@ -250,9 +362,7 @@ def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, e
         "n_fit_frames": n_fit_frames,
         "duration_s": time.perf_counter() - t0, **provenance(),
     }
-    scores = pd.DataFrame(rows, columns=["method", "subject", "cloth_type", "budget", "seed", "split", "action", "frame",
-                                         "metric", "value", "unit", "higher_is_better", "frame_status", "iou_method",
-                                         "mesh_sha256"])
+    scores = pd.DataFrame(rows, columns=SCORE_COLUMNS)
     store.write_cell(cell.key, run, scores, pd.DataFrame(timings, columns=["stage", "wall_s", "cpu_s", "peak_memory_mb"]))
     return status
 

@@ -10,7 +10,12 @@ import yaml
 
 __all__ = ["Suite", "TableSpec", "load_suite", "list_suites", "SuiteError"]
 
-_KNOWN_KEYS = {"name", "description", "dataset", "protocol", "methods", "budgets", "seeds", "eval_splits", "tables"}
+_KNOWN_KEYS = {"name", "description", "dataset", "protocol", "methods", "budgets", "seeds", "eval_splits", "tables",
+               "registration"}
+# registration methods (LVD, chamfer-fit): their protocol and every how-many-th frame of each
+# test subject they register (fitting every frame of a long sequence adds little)
+_REGISTRATION_DEFAULTS = {"protocol": "lvd-registration-v1", "frame_stride": 1}
+PLOTS = ("budget", "convergence")
 
 
 class SuiteError(ValueError):
@@ -25,7 +30,9 @@ class TableSpec:
     ``source: timings`` tabulates a harness stage's wall time instead of scores (metric
     ``<stage>_s``, e.g. ``fit_s``; the column ``subject_cloth`` is "subject-cloth type"), as
     MetaAvatar's per-subject fine-tuning-time table. ``plot: budget`` also draws each metric
-    against the number of fitting frames, one line per method (`avatarbench table --plots`).
+    against the number of fitting frames, one line per method; ``plot: convergence`` each
+    metric against the descent iteration, one panel per method (LVD's convergence figure;
+    `avatarbench table --plots`).
     """
 
     name: str
@@ -43,13 +50,14 @@ class Suite:
     name: str
     description: str
     dataset: dict
-    protocol: str
+    protocol: str | None  # of avatar methods; registration methods use registration["protocol"]
     methods: tuple[dict, ...]
     budgets: tuple
     seeds: tuple[int, ...]
     eval_splits: tuple[str, ...]
     tables: tuple[TableSpec, ...]
     source: str
+    registration: dict = field(default_factory=lambda: dict(_REGISTRATION_DEFAULTS))
 
 
 def list_suites() -> list[str]:
@@ -80,13 +88,22 @@ def load_suite(name_or_path: str | Path) -> Suite:
     unknown = sorted(set(data) - _KNOWN_KEYS)
     if unknown:
         raise SuiteError(f"{source}: unknown key(s) {unknown}; known: {', '.join(sorted(_KNOWN_KEYS))}")
-    for key in ("name", "dataset", "protocol", "methods"):
+    for key in ("name", "dataset", "methods"):
         if key not in data:
             raise SuiteError(f"{source}: missing required key {key!r}")
     from avatarbench.metrics.protocols import PROTOCOLS
 
-    if data["protocol"] not in PROTOCOLS:
-        raise SuiteError(f"{source}: unknown protocol {data['protocol']!r}; known: {', '.join(PROTOCOLS)}")
+    registration = {**_REGISTRATION_DEFAULTS, **(data.get("registration") or {})}
+    unknown = sorted(set(registration) - set(_REGISTRATION_DEFAULTS))
+    if unknown:
+        raise SuiteError(f"{source}: unknown registration key(s) {unknown}; known: {', '.join(_REGISTRATION_DEFAULTS)}")
+    for proto in (data.get("protocol"), registration["protocol"]):
+        if proto is not None and proto not in PROTOCOLS:
+            raise SuiteError(f"{source}: unknown protocol {proto!r}; known: {', '.join(PROTOCOLS)}")
+    if not PROTOCOLS[registration["protocol"]].needs_body:
+        raise SuiteError(f"{source}: registration protocol {registration['protocol']!r} does not score body fits")
+    if not isinstance(registration["frame_stride"], int) or registration["frame_stride"] < 1:
+        raise SuiteError(f"{source}: registration frame_stride must be a positive integer")
     methods = []
     for m in data["methods"]:
         m = {"name": m} if isinstance(m, str) else m
@@ -102,12 +119,12 @@ def load_suite(name_or_path: str | Path) -> Suite:
                                     source=t.get("source", "scores"), plot=t.get("plot")))
         except (KeyError, TypeError) as exc:
             raise SuiteError(f"{source}: bad table {t!r} ({exc})") from exc
-        if tables[-1].source not in ("scores", "timings") or tables[-1].plot not in (None, "budget"):
+        if tables[-1].source not in ("scores", "timings") or tables[-1].plot not in (None, *PLOTS):
             raise SuiteError(f"{source}: table {t['name']!r}: source is 'scores' or 'timings', "
-                             "plot is 'budget' or absent")
+                             f"plot is one of {', '.join(PLOTS)} or absent")
     budgets = tuple(b if b == "one" else int(b) for b in data.get("budgets", [1]))
     return Suite(name=data["name"], description=data.get("description", ""), dataset=data["dataset"],
-                 protocol=data["protocol"], methods=tuple(methods), budgets=budgets,
+                 protocol=data.get("protocol"), methods=tuple(methods), budgets=budgets,
                  seeds=tuple(int(s) for s in data.get("seeds", [0])),
                  eval_splits=tuple(data.get("eval_splits", ["interpolation", "extrapolation"])),
-                 tables=tuple(tables), source=source)
+                 tables=tuple(tables), source=source, registration=registration)

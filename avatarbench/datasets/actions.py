@@ -171,9 +171,28 @@ def _bend(b, p):
         b.shoulder_flex(side, 55 * s)
 
 
+def _random_pose(b, p):
+    """An independent plausible pose per frame (for body fitting, where frames are not a
+    motion): each limb and the torso get random anatomical angles within moderate ranges,
+    drawn from a generator seeded by the frame's phase, so a frame is reproducible."""
+    rng = np.random.default_rng(int(p * 2**31))
+    for side in ("left", "right"):
+        b.hip_flex(side, rng.uniform(-20, 70))
+        b.hip_abduct(side, rng.uniform(0, 25))
+        b.knee_flex(side, rng.uniform(0, 80))
+        b.shoulder_raise(side, rng.uniform(-10, 120))
+        b.shoulder_flex(side, rng.uniform(-30, 80))
+        b.elbow_flex(side, rng.uniform(-20, 100))
+    b.spine_bend(rng.uniform(-10, 35))
+    b.twist("spine2", rng.uniform(-20, 20))
+    b.twist("pelvis", rng.uniform(-30, 30))
+    b.twist("neck", rng.uniform(-25, 25))
+
+
 ACTIONS: dict[str, Callable[[_PoseBuilder, float], None]] = {
     "walk": _walk, "run": _run, "squat": _squat, "arm_raise": _arm_raise, "twist": _twist,
     "jumping_jacks": _jumping_jacks, "kick": _kick, "reach": _reach, "bend": _bend,
+    "random_pose": _random_pose,
 }  # fmt: skip
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from avatarbench.datasets.body import BodyModel, BodyModelError, write_smpl_layout
+from avatarbench.datasets.body import BodyModel, BodyModelError, part_joint_regressor, write_smpl_layout
 from avatarbench.datasets.skeleton import N_PARTS, SMPL_PART_NAMES
 
 __all__ = ["AnnyBody", "PHENOTYPES", "ADULT_PHENOTYPE", "PART_BONES", "anny_cache_dir", "sample_adult_shapes"]
@@ -75,23 +75,31 @@ def anny_cache_dir() -> Path:
     return Path(root) / "anny"
 
 
-def sample_adult_shapes(n: int, seed: int = 0) -> torch.Tensor:
+def sample_adult_shapes(n: int, seed: int = 0, spread: str = "moderate") -> torch.Tensor:
     """(n, 6) Anny phenotypes of adults (order `PHENOTYPES`), deterministic for a seed: any
-    gender, age 0.77-0.83 (18-64 years), moderate muscle, weight and height, mostly ideal
-    proportions."""
+    gender, age 0.77-0.83 (18-64 years). ``spread="moderate"``: muscle, weight and height in
+    0.3-0.7 and mostly ideal proportions (0-0.5), as CAPE-like avatar data; ``"wide"``: muscle,
+    weight, height and proportions over their whole range 0-1 (the off-mean shapes body fitting
+    must recover, LVD's point)."""
+    if spread not in _SHAPE_SPREADS:
+        raise BodyModelError(f"unknown shape spread {spread!r}; known: {', '.join(_SHAPE_SPREADS)}")
+    lo, hi, prop_hi = _SHAPE_SPREADS[spread]
     rng = np.random.default_rng(seed)
     shapes = np.stack(
         [
             rng.uniform(0.0, 1.0, n),
             rng.uniform(0.77, 0.83, n),
-            rng.uniform(0.3, 0.7, n),
-            rng.uniform(0.3, 0.7, n),
-            rng.uniform(0.3, 0.7, n),
-            rng.uniform(0.0, 0.5, n),
+            rng.uniform(lo, hi, n),
+            rng.uniform(lo, hi, n),
+            rng.uniform(lo, hi, n),
+            rng.uniform(0.0, prop_hi, n),
         ],
         axis=1,
     )
     return torch.as_tensor(shapes, dtype=torch.float64)
+
+
+_SHAPE_SPREADS = {"moderate": (0.3, 0.7, 0.5), "wide": (0.0, 1.0, 1.0)}  # muscle/weight/height range, proportions max
 
 
 class AnnyBody(BodyModel):
@@ -149,17 +157,7 @@ class AnnyBody(BodyModel):
         minimum-norm joint regressor that reproduces the joints exactly."""
         shape = self.default_shape() if shape is None else torch.as_tensor(shape, dtype=torch.float64).reshape(1, -1)
         verts, joints = (t[0].detach().numpy() for t in self.rest_state(shape))
-        # Regress each joint from the vertices of its own part: J = R V with rows summing to 1.
-        regressor = np.zeros((N_PARTS, self.n_vertices))
-        labels = self.skinning_weights.argmax(axis=1)
-        for j in range(N_PARTS):
-            members = np.flatnonzero(labels == j)
-            if members.size == 0:
-                members = np.argsort(-self.skinning_weights[:, j])[:8]
-            # min-norm r with [V_m^T; 1^T] r = [joint; 1]
-            a = np.vstack([verts[members].T, np.ones(members.size)])
-            r, *_ = np.linalg.lstsq(a, np.append(joints[j], 1.0), rcond=None)
-            regressor[j, members] = r
+        regressor = part_joint_regressor(verts, joints, self.skinning_weights)
         return write_smpl_layout(
             path, v_template=verts, shapedirs=np.zeros((self.n_vertices, 3, 1)),
             posedirs=np.zeros((self.n_vertices, 3, 9 * (N_PARTS - 1))), j_regressor=regressor,

@@ -26,6 +26,26 @@ class BodyModelError(ValueError):
     """A body-model file or argument that cannot be used; the message names it."""
 
 
+def part_joint_regressor(rest_vertices: np.ndarray, rest_joints: np.ndarray, skinning_weights: np.ndarray
+                         ) -> np.ndarray:
+    """A linear joint regressor R (24, V), J = R V, in the manner of SMPL's: each joint is an
+    affine combination (row sums 1) of the vertices of its own part (argmax of the weights),
+    the minimum-norm one that reproduces ``rest_joints`` (24, 3) from ``rest_vertices`` (V, 3)
+    exactly. A part's vertices move with its bone, as its joint does, so the regressor stays
+    close under pose; it is what scores joint error from predicted vertices."""
+    regressor = np.zeros((N_PARTS, len(rest_vertices)))
+    labels = skinning_weights.argmax(axis=1)
+    for j in range(N_PARTS):
+        members = np.flatnonzero(labels == j)
+        if members.size == 0:
+            members = np.argsort(-skinning_weights[:, j])[:8]
+        # min-norm r with [V_m^T; 1^T] r = [joint; 1]
+        a = np.vstack([rest_vertices[members].T, np.ones(members.size)])
+        r, *_ = np.linalg.lstsq(a, np.append(rest_joints[j], 1.0), rcond=None)
+        regressor[j, members] = r
+    return regressor
+
+
 class BodyModel(ABC):
     """24 parts in SMPL order and SMPL's kinematic tree, a fixed mesh topology, and posing.
 

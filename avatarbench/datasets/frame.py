@@ -25,6 +25,8 @@ class Frame:
         pose: (24, 3) axis-angle part rotations; transl: (3,) metres.
         bone_transforms: (24, 4, 4) rest -> posed transforms; joints: (24, 3) posed joints.
         depth_points / depth_normals: (N, 3) a depth-derived point cloud, when rendered.
+        scan_points: (N, 3) a simulated scan of the clothed mesh (`avatarbench.datasets.scan`),
+            when the task registers scans.
     """
 
     subject: str
@@ -40,6 +42,7 @@ class Frame:
     joints: np.ndarray
     depth_points: np.ndarray | None = None
     depth_normals: np.ndarray | None = None
+    scan_points: np.ndarray | None = None
 
 
 def load_frame_npz(path: str | Path, faces: np.ndarray, *, subject: str = "", cloth_type: str = "",

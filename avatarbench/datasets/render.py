@@ -266,6 +266,27 @@ def normal_image(mesh: Mesh, camera: Camera, *, background: int = 255) -> np.nda
     return np.clip(rgb, 0, 255).astype(np.uint8).reshape(camera.height, camera.width, 3)
 
 
+def value_image(mesh: Mesh, values: np.ndarray, camera: Camera, *, vmax: float | None = None,
+                background: int = 255) -> np.ndarray:
+    """(H, W, 3) uint8 image of per-vertex ``values`` (V,) on the surface, blue (0) to red
+    (``vmax``, default the largest value), shaded like `normal_image`: e.g. LVD's per-vertex
+    uncertainty."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.shape != (mesh.n_vertices,):
+        raise ValueError(f"values must have shape ({mesh.n_vertices},), got {values.shape}")
+    image = rasterize(mesh, camera)
+    face = image.face.reshape(-1)
+    hit = face >= 0
+    top = float(vmax if vmax is not None else max(values.max(), 1e-12))
+    t = np.clip(values[mesh.faces[face[hit]]].mean(axis=1) / top, 0.0, 1.0)[:, None]
+    n_cam = mesh.face_normals()[face[hit]] @ camera.cam_to_world[:3, :3]
+    shade = 0.35 + 0.65 * np.clip(-n_cam[:, 2], 0.0, 1.0)[:, None]
+    colour = (1 - t) * np.array([40.0, 90.0, 230.0]) + t * np.array([230.0, 50.0, 40.0])
+    rgb = np.full((face.size, 3), float(background))
+    rgb[hit] = colour * shade
+    return np.clip(rgb, 0, 255).astype(np.uint8).reshape(camera.height, camera.width, 3)
+
+
 def frame_with_depth(frame, *, view_index: int | None = None, seed: int | None = None, n_points: int = 5000):
     """``frame`` with MetaAvatar's depth observation of its clothed mesh attached
     (``depth_points``, ``depth_normals``): a test frame's view yaws 45 degrees per

@@ -68,6 +68,8 @@ class SyntheticPreset:
     # crosses itself (`avatarbench.metrics.volume.self_intersecting_vertices`, beyond those of
     # the body model's rest mesh): self-intersecting frames break exact IoU and SDF labels
     max_self_intersecting_share: float = 0.005  # of the mesh's vertices; grazing contacts stay
+    shape_spread: str = "moderate"  # `sample_adult_shapes`: "moderate" (CAPE-like) or "wide" (fitting)
+    n_val_subjects: int = 0  # validation subjects (after the training ones), split "val"
 
     def __post_init__(self):
         from avatarbench.datasets.actions import ACTIONS
@@ -96,7 +98,20 @@ PRESETS: dict[str, SyntheticPreset] = {
         finetune_actions=("walk", "squat", "arm_raise", "twist", "jumping_jacks", "reach"),
         frames_per_action=20,
     ),
+    # Body fitting (LVD): many adults of widely spread shape, each in independent random poses,
+    # clothed; scans, distance grids and images are derived from each frame when loaded
+    # (`avatarbench.datasets.scan`). Anny ships no offline topology of 3-7k vertices (369, 615,
+    # 1,229, 12,272, 13,348), so the fitting target is the 1,229-vertex light topology.
+    "fitting": SyntheticPreset(
+        name="fitting", topology="notoes_collapse10pc", n_train_subjects=48, n_test_subjects=12,
+        n_val_subjects=6, cloth_types=("minimal", "shortshort", "shortlong", "longshort", "longlong", "coat"),
+        outfits_per_subject=1, actions=("random_pose", "walk"), finetune_actions=("walk",), frames_per_action=8,
+        shape_spread="wide",
+    ),
 }
+
+
+_HASHED_WHEN_SET = ("shape_spread", "n_val_subjects")
 
 
 def default_data_dir() -> Path:
@@ -108,7 +123,11 @@ def dataset_version(preset: SyntheticPreset, seed: int) -> str:
     """Hash of the generator version, the preset's parameters, the seed and Anny's version."""
     from importlib.metadata import version
 
-    payload = {"generator": GENERATOR_VERSION, "preset": dataclasses.asdict(preset), "seed": int(seed),
+    fields = dataclasses.asdict(preset)
+    for f in dataclasses.fields(SyntheticPreset):  # fields added later hash only when set,
+        if f.name in _HASHED_WHEN_SET and fields[f.name] == f.default:  # so older versions stay
+            del fields[f.name]
+    payload = {"generator": GENERATOR_VERSION, "preset": fields, "seed": int(seed),
                "anny": version("anny")}
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -172,8 +191,8 @@ def synthesize(
     try:
         body = AnnyBody(preset.topology)
         rng = np.random.default_rng(seed)
-        n_subjects = preset.n_train_subjects + preset.n_test_subjects
-        shapes = sample_adult_shapes(n_subjects, seed=seed)
+        n_subjects = preset.n_train_subjects + preset.n_val_subjects + preset.n_test_subjects
+        shapes = sample_adult_shapes(n_subjects, seed=seed, spread=preset.shape_spread)
         weights_t = torch.as_tensor(body.skinning_weights)
         atomic_write_bytes(work / "faces.npy", _npy_bytes(body.faces))
         atomic_write_bytes(work / "skinning_weights.npy", _npy_bytes(body.skinning_weights))
@@ -198,7 +217,7 @@ def synthesize(
                 v, j = body.rest_state(shapes[s : s + 1])
                 rest_cache[s] = (v[0].numpy(), j[0].numpy())
                 subjects.append({
-                    "id": sid, "split": "train" if s < preset.n_train_subjects else "test",
+                    "id": sid, "split": _subject_split(s, preset),
                     "shape": shapes[s].tolist(), "cloth_types": [],
                 })
             rest, joints = rest_cache[s]
@@ -254,6 +273,7 @@ def synthesize(
             "subjects": subjects,
             "splits": {
                 "train_subjects": [x["id"] for x in subjects if x["split"] == "train"],
+                "val_subjects": [x["id"] for x in subjects if x["split"] == "val"],
                 "test_subjects": [x["id"] for x in subjects if x["split"] == "test"],
                 "finetune_actions": list(preset.finetune_actions),
                 "test_actions": [a for a in preset.actions if a not in preset.finetune_actions],
@@ -269,6 +289,12 @@ def synthesize(
         shutil.rmtree(work, ignore_errors=True)
         raise
     return final
+
+
+def _subject_split(index: int, preset: SyntheticPreset) -> str:
+    if index < preset.n_train_subjects:
+        return "train"
+    return "val" if index < preset.n_train_subjects + preset.n_val_subjects else "test"
 
 
 def _npy_bytes(a: np.ndarray) -> bytes:
@@ -344,7 +370,9 @@ class SyntheticCape:
     def split_frames(self, subject: str, split: str, budget: int | str = 1) -> list[FrameRef]:
         """Frames of one subject for a split.
 
-        ``"train"``: every frame of a training subject. For a test subject: ``"finetune"``
+        ``"train"`` / ``"val"``: every frame of a training / validation subject; ``"all"``:
+        every frame of any subject (body fitting scores a test subject's every frame). For a
+        test subject: ``"finetune"``
         (fine-tuning actions without the interpolation frames, subsampled by ``budget``: a rate
         from `BUDGETS`, or ``"one"`` for the first frame of each sequence), ``"interpolation"``
         (the held-out frames of the fine-tuning actions) and ``"extrapolation"`` (the unseen
@@ -353,12 +381,14 @@ class SyntheticCape:
         info, sp = self.subject(subject), self.splits
         every, offset = sp["interpolation"]["every"], sp["interpolation"]["offset"]
         refs = list(self.frame_refs(subject))
-        if split == "train":
-            if info["split"] != "train":
-                raise DatasetError(f"{subject} is a test subject; its splits are finetune/interpolation/extrapolation")
+        if split == "all":
+            return refs
+        if split in ("train", "val"):
+            if info["split"] != split:
+                raise DatasetError(f"{subject} is a {info['split']} subject, not a {split} one")
             return refs
         if info["split"] != "test":
-            raise DatasetError(f"{subject} is a training subject; only split 'train' applies")
+            raise DatasetError(f"{subject} is a {info['split']} subject; only split {info['split']!r} applies")
         if split == "extrapolation":
             return [r for r in refs if r.action in sp["test_actions"]]
         held = [r for r in refs if r.action in sp["finetune_actions"] and r.index % every == offset]

@@ -74,38 +74,65 @@ def _thumbnails(runs: pd.DataFrame, scores: pd.DataFrame, results_dir: Path, img
         rows = scores[(scores["cell"] == run["cell"]) & scores["mesh_sha256"].notna()]
         if rows.empty or not run.get("dataset_path"):
             continue
-        first = rows.iloc[0]
-        mesh_file = results_dir / "meshes" / run["cell"] / f"{first['split']}-{first['action']}-{int(first['frame']):04d}.npz"
+        first = rows.iloc[-1]  # a registration's last stage; an avatar's only mesh
+        stage = first["stage"] if isinstance(first.get("stage"), str) and first.get("stage") else ""
+        prefix = stage or first["split"]
+        mesh_file = results_dir / "meshes" / run["cell"] / f"{prefix}-{first['action']}-{int(first['frame']):04d}.npz"
         if not mesh_file.exists():
             continue
         with np.load(mesh_file) as z:
             pred = Mesh(z["vertices"], z["faces"])
         dataset = SyntheticCape(run["dataset_path"])
-        gt = dataset.load(FrameRef(run["subject"], run["cloth_type"], first["action"], int(first["frame"]))).clothed
+        frame = dataset.load(FrameRef(run["subject"], run["cloth_type"], first["action"], int(first["frame"])))
+        gt = frame.body if stage else frame.clothed  # registration fits the body inside the clothes
         height = float(np.ptp(gt.vertices[:, 1])) + 0.2
         cam = Camera(width=140, height=210, focal=210 * 3.0 / height, yaw_deg=25.0,
                      target=tuple(gt.bounds().mean(axis=0)))
         name = f"thumb-{method}.png"
         atomic_write_bytes(img_dir / name, _png(normal_image(pred, cam)))
-        out.append((f"{method}: {first['split']} {first['action']} #{int(first['frame'])}", name))
-        if not gt_done:
+        label = f"{first['split']} {first['action']} #{int(first['frame'])}"
+        out.append((f"{method}{' ' + stage if stage else ''}: {label}", name))
+        if stage:
+            out.append(_uncertainty_thumbnail(method, run, rows, results_dir, img_dir, cam))
+            gt_name = f"thumb-ground-truth-body-{method}.png"
+            atomic_write_bytes(img_dir / gt_name, _png(normal_image(gt, cam)))
+            out.append((f"ground-truth body: {label}", gt_name))
+        elif not gt_done:
             atomic_write_bytes(img_dir / "thumb-ground-truth.png", _png(normal_image(gt, cam)))
-            out.insert(0, (f"ground truth: {first['split']} {first['action']} #{int(first['frame'])}",
-                           "thumb-ground-truth.png"))
+            out.insert(0, (f"ground truth: {label}", "thumb-ground-truth.png"))
             gt_done = True
-    return out
+    return [o for o in out if o is not None]
+
+
+def _uncertainty_thumbnail(method, run, rows, results_dir: Path, img_dir: Path, cam) -> tuple[str, str] | None:
+    """The forward stage's mesh coloured by its per-vertex uncertainty (LVD Eq. 3), when stored."""
+    from avatarbench.datasets.render import value_image
+    from avatarbench.geometry import Mesh
+
+    forward = rows[rows["stage"] == "forward"]
+    if forward.empty:
+        return None
+    f = forward.iloc[0]
+    path = results_dir / "meshes" / run["cell"] / f"forward-{f['action']}-{int(f['frame']):04d}.npz"
+    with np.load(path) as z:
+        if "uncertainty" not in z.files:
+            return None
+        mesh, values = Mesh(z["vertices"], z["faces"]), z["uncertainty"]
+    name = f"thumb-{method}-uncertainty.png"
+    atomic_write_bytes(img_dir / name, _png(value_image(mesh, values, cam)))
+    return (f"{method} forward, uncertainty (blue 0 to red {values.max() * 1000:.1f} mm)", name)
 
 
 def build_site(results_dir: str | Path, out_dir: str | Path) -> Path:
     """Write ``out_dir/index.html`` (and ``out_dir/img/``) for every suite in the store."""
     from avatarbench.benchmarks.suite import SuiteError, load_suite
     from avatarbench.leaderboard.store import ResultsStore
-    from avatarbench.leaderboard.tables import aggregate, render_table
+    from avatarbench.leaderboard.tables import aggregate, render_table, suite_plots, table_rows
     from avatarbench.methods.registry import MethodNotFound, get_method
 
     results_dir, out_dir = Path(results_dir), Path(out_dir)
     store = ResultsStore(results_dir)
-    runs, scores = store.read("runs"), store.read("scores")
+    runs, scores, timings = store.read("runs"), store.read("scores"), store.read("timings")
     img_dir = out_dir / "img"
     parts = [f"<h1>avatarbench leaderboard</h1><p class='note'>Results in {html.escape(str(results_dir))}.</p>"]
     if runs.empty:
@@ -117,6 +144,7 @@ def build_site(results_dir: str | Path, out_dir: str | Path) -> Path:
         except SuiteError:
             suite = load_suite(suite_name)
         suite_scores = scores[scores["cell"].isin(suite_runs["cell"])]
+        suite_timings = timings[timings["cell"].isin(suite_runs["cell"])] if not timings.empty else timings
         ranked = set()
         for m in suite_runs["method"].unique():
             try:
@@ -126,12 +154,18 @@ def build_site(results_dir: str | Path, out_dir: str | Path) -> Path:
                 ranked.add(m)
         parts.append(f"<h2>Suite {html.escape(suite.name)}</h2><p>{html.escape(suite.description)}</p>")
         for k, spec in enumerate(suite.tables):
-            agg = aggregate(suite_scores, spec)
+            rows = table_rows(spec, suite_scores, suite_runs, suite_timings)
+            agg = aggregate(rows, spec)
             parts.append(render_table(agg, spec, fmt="html", ranked=ranked))
             if k == 0 and not agg.empty:
                 name = f"plot-{suite.name}.png"
                 atomic_write_bytes(img_dir / name, _plot(agg, spec.metrics[0], spec.title))
                 parts.append(f"<p><img src='img/{name}' alt='{html.escape(spec.metrics[0])} per method'></p>")
+            if spec.plot and not agg.empty:  # the analyses: budget curves, convergence
+                for plot_name, png in suite_plots(spec, rows, suite_runs):
+                    name = f"plot-{suite.name}-{plot_name}.png"
+                    atomic_write_bytes(img_dir / name, png)
+                    parts.append(f"<p><img src='img/{name}' alt='{html.escape(spec.title)}'></p>")
         thumbs = _thumbnails(suite_runs, suite_scores, results_dir, img_dir)
         if thumbs:
             figs = "".join(f"<figure><img src='img/{f}' alt='{html.escape(c)}'><figcaption>{html.escape(c)}"

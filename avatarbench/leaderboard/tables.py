@@ -7,7 +7,8 @@ import pandas as pd
 
 from avatarbench.benchmarks.suite import TableSpec
 
-__all__ = ["aggregate", "render_table", "bootstrap_interval", "stage_times", "table_rows", "budget_plot", "FORMATS"]
+__all__ = ["aggregate", "render_table", "bootstrap_interval", "stage_times", "table_rows", "budget_plot",
+           "convergence_plot", "suite_plots", "FORMATS"]
 
 FORMATS = ("md", "tex", "html", "csv")
 
@@ -151,3 +152,37 @@ def budget_plot(scores: pd.DataFrame, runs: pd.DataFrame, spec: TableSpec, metri
     ax.set_xlabel("fitting frames per subject/cloth type")
     unit = df["unit"].iloc[0]
     return figure_png(fig, ax, f"{metric} [{unit}]" if unit else metric, spec.title, title_size=9)
+
+
+def convergence_plot(scores: pd.DataFrame, spec: TableSpec) -> bytes:
+    """PNG: each of the table's error metrics (mean over subjects) against the descent
+    iteration, one line per method and metric (LVD's convergence figure: all vertices and each
+    body region); a table's ``where`` filter applies. Metrics in seconds are left out."""
+    from avatarbench.leaderboard.figures import figure_png, new_figure
+
+    df = scores[scores["metric"].isin(spec.metrics) & (scores["unit"] != "s")]
+    for key, value in spec.where.items():
+        df = df[df[key].astype(str) == value]
+    if df.empty or "iteration" not in df.columns:
+        raise ValueError(f"{spec.name}: no per-iteration scores to plot")
+    per_subject = df.groupby(["method", "metric", "iteration", "subject"], sort=False)["value"].mean().reset_index()
+    mean = per_subject.groupby(["method", "metric", "iteration"], sort=False)["value"].mean().reset_index()
+    fig, ax = new_figure(6, 3.6)
+    for (method, metric), g in mean.groupby(["method", "metric"], sort=False):
+        g = g.sort_values("iteration")
+        region = metric.rsplit("_cm_", 1)[1] if "_cm_" in metric else "all vertices"
+        ax.plot(g["iteration"], g["value"], marker="o", markersize=3, label=f"{method}: {region}",
+                linewidth=2.0 if region == "all vertices" else 1.0)
+    ax.set_xlabel("iteration")
+    unit = df["unit"].iloc[0]
+    return figure_png(fig, ax, f"error [{unit}]" if unit else "error", spec.title, title_size=9)
+
+
+def suite_plots(spec: TableSpec, scores: pd.DataFrame, runs: pd.DataFrame) -> list[tuple[str, bytes]]:
+    """The plots a table asks for, as (name, PNG bytes): one per metric for ``plot: budget``,
+    one for ``plot: convergence``; none without a plot or scores."""
+    if spec.plot is None or scores.empty:
+        return []
+    if spec.plot == "budget":
+        return [(f"{spec.name}-{metric}", budget_plot(scores, runs, spec, metric)) for metric in spec.metrics]
+    return [(spec.name, convergence_plot(scores, spec))]

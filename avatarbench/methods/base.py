@@ -15,7 +15,11 @@ import numpy as np
 from avatarbench.datasets.frame import Frame
 from avatarbench.geometry import Mesh
 
-__all__ = ["MethodSpec", "Method", "SubjectData", "TrainData", "Query"]
+__all__ = ["MethodSpec", "Method", "SubjectData", "TrainData", "Query", "Registration", "REGISTRATION_STAGES"]
+
+# the stages of a registration, in the order of LVD's Table 2: the network's own vertices, a
+# body-model fit, and the fit with free per-vertex displacements
+REGISTRATION_STAGES = ("forward", "body", "body+d")
 
 
 @dataclass(frozen=True)
@@ -28,7 +32,11 @@ class MethodSpec:
     holds numbers the paper prints, by table, for display beside reproduced ones.
     ``inputs`` names observations the harness must render for the method's frames and
     queries: ``"depth"`` gives every fitting / training frame and every query MetaAvatar's
-    depth points (`avatarbench.datasets.render.frame_with_depth`).
+    depth points (`avatarbench.datasets.render.frame_with_depth`); ``"scan"`` a simulated scan
+    (`avatarbench.datasets.scan.frame_with_scan`). ``task`` is ``"avatar"`` (fit a subject's
+    frames, predict the clothed mesh for query poses) or ``"registration"`` (learn on the
+    training subjects in `prepare`, then predict the body mesh from each test scan alone;
+    `fit` is not called).
     """
 
     name: str
@@ -40,6 +48,7 @@ class MethodSpec:
     ranked: bool = True
     reported: dict[str, Any] = field(default_factory=dict)
     inputs: tuple[str, ...] = ()
+    task: str = "avatar"
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,24 +92,58 @@ class Query:
     """What `Method.predict` sees for one test frame: the pose, never the ground truth.
 
     ``pose`` (24, 3) axis-angle, ``transl`` (3,), ``bone_transforms`` (24, 4, 4), ``joints``
-    (24, 3); ``depth_points`` / ``depth_normals`` (N, 3) where the task gives an observation.
+    (24, 3); ``depth_points`` / ``depth_normals`` (N, 3) where the task gives an observation;
+    ``scan_points`` (N, 3) the scan to register, for body-fitting methods (whose queries carry
+    no pose: ``pose``, ``bone_transforms`` and ``joints`` are then None).
     ``oracle_mesh`` is set only for methods whose spec is not ranked (the ground-truth oracle).
     """
 
-    pose: np.ndarray
-    transl: np.ndarray
-    bone_transforms: np.ndarray
-    joints: np.ndarray
+    pose: np.ndarray | None
+    transl: np.ndarray | None
+    bone_transforms: np.ndarray | None
+    joints: np.ndarray | None
     depth_points: np.ndarray | None = None
     depth_normals: np.ndarray | None = None
     oracle_mesh: Mesh | None = None
+    scan_points: np.ndarray | None = None
+    body: Any = None
 
     @classmethod
     def from_frame(cls, frame: Frame, *, oracle: bool = False) -> "Query":
         """The query for a test frame: its pose and observations; the ground truth only for
         an oracle."""
         return cls(frame.pose, frame.transl, frame.bone_transforms, frame.joints, frame.depth_points,
-                   frame.depth_normals, oracle_mesh=frame.clothed if oracle else None)
+                   frame.depth_normals, oracle_mesh=frame.clothed if oracle else None, scan_points=frame.scan_points)
+
+    @classmethod
+    def scan_of_frame(cls, frame: Frame, body: Any) -> "Query":
+        """A registration query: the frame's scan and the body model to fit (its topology and
+        parameterisation, not the subject's shape), no pose or skeleton."""
+        if frame.scan_points is None:
+            raise ValueError(f"{frame.subject}/{frame.action}/{frame.index}: frame has no scan")
+        return cls(None, None, None, None, scan_points=frame.scan_points, body=body)
+
+
+@dataclass(frozen=True, eq=False)
+class Registration:
+    """What a registration method's `predict` returns.
+
+    ``stages`` maps stage names of `REGISTRATION_STAGES` to body meshes on the dataset's
+    topology; the harness scores each. ``trace`` (a `DescentTrace`: vertices and seconds after
+    each iteration) feeds the convergence analysis; ``uncertainty`` (V,) metres is the
+    per-vertex spread under perturbed restarts (LVD Eq. 3); ``init_spread_m`` the mean
+    per-vertex spread of converged vertices over random initialisations.
+    """
+
+    stages: dict[str, Mesh]
+    trace: Any = None
+    uncertainty: np.ndarray | None = None
+    init_spread_m: float | None = None
+
+    def __post_init__(self):
+        unknown = set(self.stages) - set(REGISTRATION_STAGES)
+        if unknown or not self.stages:
+            raise ValueError(f"registration stages must be among {REGISTRATION_STAGES}, got {sorted(self.stages)}")
 
 
 class Method:
@@ -110,6 +153,15 @@ class Method:
     version and the protocol (`avatarbench.benchmarks.runner.Cell.key`)."""
 
     spec: ClassVar[MethodSpec]
+    # the parameters `prepare` depends on; None: all of them. Naming them lets the harness reuse
+    # a checkpoint when only inference settings change.
+    prepare_keys: ClassVar[tuple[str, ...] | None] = None
+
+    @property
+    def registration_stages(self) -> tuple[str, ...]:
+        """The stages a registration method's `Registration` holds (`REGISTRATION_STAGES` by
+        default): a frame whose `predict` fails gets the protocol's penalties for each."""
+        return REGISTRATION_STAGES
 
     def __init__(self, seed: int = 0, device: str = "cpu", **params: Any):
         self.seed = seed
@@ -140,6 +192,7 @@ class Method:
         """Per-subject fitting on exactly the frames given."""
         raise NotImplementedError
 
-    def predict(self, query: Query) -> Mesh:
-        """The posed mesh for a query frame. Must not change the method's state."""
+    def predict(self, query: Query) -> "Mesh | Registration":
+        """The posed mesh for a query frame (a `Registration` for registration methods). Must
+        not change the method's state."""
         raise NotImplementedError

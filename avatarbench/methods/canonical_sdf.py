@@ -39,10 +39,9 @@ Field = Callable[["torch.Tensor"], "torch.Tensor"]  # (B, N, 3) normalised canon
 
 def load_presets(method: str) -> dict[str, dict[str, Any]]:
     """The ``smoke`` / ``paper`` presets of a method from ``methods/presets/metaavatar.yaml``."""
-    import yaml
+    from avatarbench.methods.presets import load_presets as load
 
-    with open(Path(__file__).parent / "presets" / "metaavatar.yaml") as f:
-        return {k: dict(v) for k, v in yaml.safe_load(f)[method].items()}
+    return load("metaavatar", method)
 
 
 @dataclass(frozen=True)

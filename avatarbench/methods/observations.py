@@ -3,6 +3,8 @@
 ``"depth"``: MetaAvatar's depth points of the clothed mesh. A test frame's camera yaws 45
 degrees per frame index; a fitting / training frame's yaw is random, seeded by the frame and
 the cell's seed only, so every method of a suite sees the same observation.
+``"scan"``: a simulated scan of the clothed mesh (`avatarbench.datasets.scan`), seeded the same
+way, for training and test frames alike.
 """
 from __future__ import annotations
 
@@ -18,14 +20,16 @@ def training_view_seed(seed: int, subject: str, cloth_type: str, action: str, in
 
 def observe(frame, spec, seed: int, *, test: bool):
     """``frame`` with the observations ``spec.inputs`` names attached."""
-    unknown = set(spec.inputs) - {"depth"}
+    unknown = set(spec.inputs) - {"depth", "scan"}
     if unknown:
-        raise ValueError(f"{spec.name}: unknown input(s) {sorted(unknown)}; the harness renders 'depth'")
-    if "depth" not in spec.inputs:
-        return frame
-    from avatarbench.datasets.render import frame_with_depth
+        raise ValueError(f"{spec.name}: unknown input(s) {sorted(unknown)}; the harness renders 'depth' and 'scan'")
+    frame_seed = training_view_seed(seed, frame.subject, frame.cloth_type, frame.action, frame.index)
+    if "scan" in spec.inputs:
+        from avatarbench.datasets.scan import frame_with_scan
 
-    if test:
-        return frame_with_depth(frame, view_index=frame.index)
-    return frame_with_depth(frame, seed=training_view_seed(seed, frame.subject, frame.cloth_type, frame.action,
-                                                           frame.index))
+        frame = frame_with_scan(frame, seed=frame_seed)
+    if "depth" in spec.inputs:
+        from avatarbench.datasets.render import frame_with_depth
+
+        frame = frame_with_depth(frame, view_index=frame.index) if test else frame_with_depth(frame, seed=frame_seed)
+    return frame

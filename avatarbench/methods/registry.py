@@ -20,6 +20,8 @@ BUILTIN_METHODS: dict[str, str] = {
     "mlp": "avatarbench.methods.ablations:PoseMLP",
     "posenc": "avatarbench.methods.ablations:PosEncMLP",
     "siren": "avatarbench.methods.ablations:PoseSiren",
+    "lvd": "avatarbench.methods.lvd:LVD",
+    "chamfer-fit": "avatarbench.methods.chamfer_fit:ChamferFit",
 }
 
 

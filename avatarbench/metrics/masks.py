@@ -5,11 +5,20 @@ import numpy as np
 
 from avatarbench.datasets.skeleton import N_PARTS, SMPL_PART_NAMES
 
-__all__ = ["METAAVATAR_PARTS", "part_mask", "dominant_part"]
+__all__ = ["METAAVATAR_PARTS", "BODY_REGIONS", "part_mask", "dominant_part"]
 
 # MetaAvatar scores only these parts of the GT: hands, wrists, feet, ankles, neck and head are
 # excluded (its networks do not model fingers or faces, and CAPE's scans there are poor).
 METAAVATAR_PARTS: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 9, 13, 14, 16, 17, 18, 19)
+
+
+# Body regions of LVD's convergence plot (error per region along the iterations), by part index.
+BODY_REGIONS: dict[str, tuple[int, ...]] = {
+    "torso": (0, 3, 6, 9, 13, 14),
+    "head": (12, 15),
+    "arms": (16, 17, 18, 19, 20, 21, 22, 23),
+    "legs": (1, 2, 4, 5, 7, 8, 10, 11),
+}
 
 
 def dominant_part(weights: np.ndarray) -> np.ndarray:

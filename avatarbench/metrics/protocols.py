@@ -56,6 +56,7 @@ class Protocol:
     compute: Callable[[Mesh, Mesh, "_Context"], dict] = field(repr=False)
     seed: int = 0
     uses_part_mask: bool = False
+    needs_body: bool = False  # registration: scored against the GT body (`evaluate(gt_body=...)`)
 
     @property
     def keys(self) -> list[str]:
@@ -76,6 +77,8 @@ class Protocol:
 class _Context:
     seed: int
     gt_mask: np.ndarray | None  # (V_gt,) bool, or None for all vertices
+    gt_body: Mesh | None = None  # the fitting target of registration protocols
+    joint_regressor: np.ndarray | None = None  # (24, V_body), applied to prediction and target
 
 
 def _masked(gt: Mesh, mask: np.ndarray | None) -> Mesh:
@@ -120,6 +123,19 @@ def _lvd_v1(pred: Mesh, gt: Mesh, ctx: _Context) -> dict:
         "v2s_recon_to_scan_mm": float(v2s(pred, gt).mean()) * M_TO_MM,
         "v2v_scan_to_recon_mm": float(v2v(gt, pred, correspondence=False).mean()) * M_TO_MM,
         "v2s_scan_to_recon_mm": float(v2s(gt, pred).mean()) * M_TO_MM,
+    }
+
+
+def _lvd_registration_v1(pred: Mesh, gt: Mesh, ctx: _Context) -> dict:
+    body, regressor = ctx.gt_body, ctx.joint_regressor
+    if pred.n_vertices != body.n_vertices:
+        raise MeshError(f"{pred.name or 'prediction'}: {pred.n_vertices} vertices, the body topology has "
+                        f"{body.n_vertices}; registration is scored by vertex correspondence")
+    joint_error = np.linalg.norm(regressor @ pred.vertices - regressor @ body.vertices, axis=1)
+    return {
+        "joint_error_cm": float(joint_error.mean()) * M_TO_CM,
+        "vertex_error_cm": float(v2v(pred, body, correspondence=True).mean()) * M_TO_CM,
+        **_lvd_v1(pred, gt, ctx),
     }
 
 
@@ -175,6 +191,26 @@ PROTOCOLS: dict[str, Protocol] = {
             ),
             compute=_lvd_v1,
         ),
+        Protocol(
+            name="lvd-registration-v1",
+            description=(
+                "LVD body registration (its Table 2): joint error = mean distance between the 24 "
+                "joints the body's part regressor (`part_joint_regressor`) gives from predicted "
+                "and ground-truth body vertices, cm; vertex error = mean distance between "
+                "corresponding body vertices, cm; and lvd-v1's V2V / V2S in mm between the "
+                "reconstruction and the scan surface (the clean clothed mesh), both directions."
+            ),
+            metrics=(
+                MetricInfo("joint_error_cm", "cm", False, "gt_diagonal", "regressed joints, pred vs GT body"),
+                MetricInfo("vertex_error_cm", "cm", False, "gt_diagonal", "corresponding body vertices"),
+            ) + tuple(
+                MetricInfo(f"{kind}_{direction}_mm", "mm", False, "gt_diagonal", f"{kind.upper()} {direction}")
+                for direction in ("recon_to_scan", "scan_to_recon")
+                for kind in ("v2v", "v2s")
+            ),
+            compute=_lvd_registration_v1,
+            needs_body=True,
+        ),
     )
 }
 
@@ -196,6 +232,8 @@ def evaluate(
     *,
     gt_part_weights: np.ndarray | None = None,
     seed: int | None = None,
+    gt_body: Mesh | None = None,
+    joint_regressor: np.ndarray | None = None,
 ) -> dict:
     """Score ``pred`` against ``gt`` under ``protocol``; returns a flat dict of scalars.
 
@@ -208,6 +246,10 @@ def evaluate(
     ``gt_part_weights``: (V_gt, 24) skinning weights or (V_gt,) part labels of the GT, needed by
     protocols that mask parts; without them all GT vertices are scored and ``part_mask`` says
     ``"none"``.
+
+    Registration protocols (``needs_body``) score a body fit: ``gt`` is the scan surface,
+    ``gt_body`` the ground-truth body on the prediction's topology and ``joint_regressor``
+    (24, V) the regressor of joints from body vertices.
     """
     proto = get_protocol(protocol)
     gt.validate()
@@ -224,6 +266,11 @@ def evaluate(
             if not mask.any():
                 raise ValueError("the part mask keeps no GT vertex")
         row["part_mask"] = "metaavatar-14" if mask is not None else "none"
+    if proto.needs_body:
+        if gt_body is None or joint_regressor is None:
+            raise ValueError(f"protocol {proto.name} needs gt_body and joint_regressor")
+        if joint_regressor.shape != (24, gt_body.n_vertices):
+            raise ValueError(f"joint_regressor has shape {joint_regressor.shape}, expected (24, {gt_body.n_vertices})")
     failure = None
     if pred is None or pred.n_vertices == 0 or pred.n_faces == 0:
         failure = ("empty", "prediction is empty")
@@ -234,7 +281,8 @@ def evaluate(
             failure = ("failed", str(exc))
     if failure is None:
         try:
-            row.update(proto.compute(pred, gt, _Context(seed=seed, gt_mask=mask)))
+            row.update(proto.compute(pred, gt, _Context(seed=seed, gt_mask=mask, gt_body=gt_body,
+                                                        joint_regressor=joint_regressor)))
             return row
         except MeshError as exc:
             failure = ("failed", str(exc))

@@ -283,3 +283,54 @@ def test_shipped_suites_load_and_name_known_methods_and_presets():
     assert {m["name"] for m in load_suite("smoke").methods} >= {"metaavatar", "mlp", "posenc", "siren", "body-lbs"}
     assert load_suite("metaavatar").budgets == (1, 2, 5, 10, 20, "one")
     assert [t.source for t in load_suite("metaavatar").tables][-1] == "timings"
+
+
+REGISTRATION_SUITE = """
+name: tiny-registration
+dataset: {name: synthetic-cape, preset: smoke, seed: 0, overrides: {frames_per_action: 5, interpolation_every: 3, interpolation_offset: 1}}
+registration: {frame_stride: 10}
+methods:
+  - {name: lvd, preset: smoke, params: %s}
+  - {name: chamfer-fit, preset: smoke, params: {fit_scan_steps: 10, displacement_steps: 5, fit_scan_points: 500}}
+  - {name: chamfer-fit, preset: smoke, params: {fit_scan_points: 0}}
+tables:
+  - {name: registration, title: Registration, rows: method, columns: stage, metrics: [joint_error_cm, vertex_error_cm], where: {split: test}}
+  - {name: convergence, title: Convergence, rows: iteration, columns: method, metrics: [descent_vertex_error_cm], where: {split: descent}, plot: convergence}
+"""
+
+
+def test_registration_cells_score_every_stage_and_the_descent(tmp_path):
+    import json
+
+    from avatarbench.benchmarks.rescore import rescore
+    from avatarbench.leaderboard.tables import aggregate, render_table, suite_plots
+    from tests.methods.test_lvd import TINY_LVD
+
+    path = tmp_path / "reg.yaml"
+    path.write_text(REGISTRATION_SUITE % json.dumps(TINY_LVD))
+    suite = load_suite(path)
+    summary = run_suite(suite, results_dir=tmp_path / "res", data_dir=tmp_path / "data", progress=False)
+    store = ResultsStore(tmp_path / "res")
+    runs, scores = store.read("runs"), store.read("scores")
+    # the second chamfer-fit asks for no scan points: its frames fail, the cell is still stored
+    assert summary.total == 3 and summary.failed == 0 and set(runs.budget) == {"every-10"}
+    test = scores[scores.split == "test"]
+    stages = test.groupby("method")["stage"].unique()
+    assert set(stages["lvd"]) == {"forward", "body", "body+d"} and set(stages["chamfer-fit"]) == {"body", "body+d"}
+    assert test[test.metric == "joint_error_cm"].groupby(["cell", "stage"]).size().eq(2).all()  # 2 frames each
+    failed = test[test.frame_status == "failed"]
+    assert len(failed) and failed.cell.nunique() == 1  # the cell with no scan points to fit
+    descent = scores[(scores.split == "descent") & (scores.metric == "descent_vertex_error_cm")]
+    assert descent.groupby("frame")["iteration"].max().min() >= 10  # padded to 10 iterations
+    first, last = (descent[descent.iteration == k].value.mean() for k in (0, 10))
+    assert last < first  # the descent moves towards the body
+    table = render_table(aggregate(scores, suite.tables[0]), suite.tables[0])
+    assert "body+d" in table and "lvd" in table
+    (name, png), = suite_plots(suite.tables[1], scores, runs)
+    assert name == "convergence" and png[:4] == b"\x89PNG"
+    before = scores[scores.metric == "vertex_error_cm"].sort_values(["cell", "stage", "frame"]).value.to_numpy()
+    assert rescore(tmp_path / "res") == 3
+    after = store.read("scores")
+    assert (after[after.metric == "vertex_error_cm"].sort_values(["cell", "stage", "frame"]).value.to_numpy()
+            == before).all()
+    assert len(after) == len(scores)  # descent and spread rows kept

@@ -6,7 +6,8 @@ from avatarbench.datasets.anny_body import AnnyBody
 from avatarbench.datasets.body import SMPLBody
 from avatarbench.datasets.cape import read_cape_sequence
 from avatarbench.datasets.errors import DatasetError
-from avatarbench.datasets.samples import distance_grid, implicit_samples, scan_points, signed_distance
+from avatarbench.datasets.samples import implicit_samples, signed_distance
+from avatarbench.datasets.scan import scan_points
 from avatarbench.datasets.synthetic import SyntheticCape, synthesize
 from avatarbench.geometry import icosphere
 from avatarbench.metrics.distances import point_to_surface
@@ -60,14 +61,6 @@ def test_scan_points_with_noise_holes_and_clutter():
     full = scan_points(s, 5000, seed=1)
     assert cKDTree(full).query(v)[0].max() < 0.04
     assert cKDTree(holey).query(v)[0].max() > 0.07
-
-
-def test_distance_grid_of_a_point():
-    grid = distance_grid(np.zeros((1, 3)), 16, box_min=(-1, -1, -1), box_max=(1, 1, 1))
-    assert grid.shape == (16, 16, 16) and grid.dtype == np.float32
-    step = 2 / 16
-    assert grid.min() == pytest.approx(np.sqrt(3) * step / 2, rel=1e-5)  # the centre voxels
-    assert grid[0, 0, 0] == pytest.approx(np.sqrt(3) * (1 - step / 2), rel=1e-5)
 
 
 def test_cape_reader_on_files_written_from_synthetic_data(tmp_path):

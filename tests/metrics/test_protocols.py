@@ -9,7 +9,8 @@ from avatarbench.metrics.protocols import PROTOCOLS, evaluate, get_protocol
 @pytest.mark.parametrize("name", sorted(PROTOCOLS))
 def test_mesh_against_itself_is_perfect(name):
     s = icosphere(0.3, 3)
-    row = evaluate(s, s, name)
+    body = {"gt_body": s, "joint_regressor": np.full((24, s.n_vertices), 1.0 / s.n_vertices)}
+    row = evaluate(s, s, name, **(body if PROTOCOLS[name].needs_body else {}))
     assert row["protocol"] == name and row["status"] == "ok" and row["error"] is None
     for m in PROTOCOLS[name].metrics:
         if m.key in ("iou", "normal_consistency"):
@@ -62,8 +63,9 @@ def test_empty_and_broken_predictions_get_penalties_not_crashes(name):
     diagonal = np.linalg.norm(np.ptp(gt.vertices, axis=0))
     empty = Mesh(np.zeros((0, 3)), np.zeros((0, 3)))
     nan = gt.with_vertices(np.where(np.arange(gt.n_vertices)[:, None] == 3, np.nan, gt.vertices))
+    body = {"gt_body": gt, "joint_regressor": np.full((24, gt.n_vertices), 1.0 / gt.n_vertices)}
     for pred, status in [(None, "empty"), (empty, "empty"), (nan, "failed")]:
-        row = evaluate(pred, gt, name)
+        row = evaluate(pred, gt, name, **(body if proto.needs_body else {}))
         assert row["status"] == status
         assert row["error"]
         for m in proto.metrics:
@@ -72,14 +74,16 @@ def test_empty_and_broken_predictions_get_penalties_not_crashes(name):
                 assert row[m.key] == pytest.approx(diagonal * scale)
             else:
                 assert row[m.key] == m.penalty
-    assert "NaN" in evaluate(nan, gt, name)["error"]
+    assert "NaN" in evaluate(nan, gt, name, **(body if proto.needs_body else {}))["error"]
 
 
 def test_penalties_are_worse_than_any_real_score():
     gt = icosphere(0.3, 2)
     bad = gt.with_vertices(gt.vertices * 0.2 + [0.25, 0, 0])  # small, off-centre, overlapping
+    body = {"gt_body": gt, "joint_regressor": np.full((24, gt.n_vertices), 1.0 / gt.n_vertices)}
     for name, proto in PROTOCOLS.items():
-        real, penalty = evaluate(bad, gt, name), evaluate(None, gt, name)
+        kw = body if proto.needs_body else {}
+        real, penalty = evaluate(bad, gt, name, **kw), evaluate(None, gt, name, **kw)
         for m in proto.metrics:
             if m.higher_is_better:
                 assert penalty[m.key] <= real[m.key], (name, m.key)
@@ -91,7 +95,7 @@ def test_broken_ground_truth_raises_and_unknown_protocol_is_named():
     s = icosphere(0.3, 1)
     with pytest.raises(MeshError, match="NaN"):
         evaluate(s, s.with_vertices(np.full((s.n_vertices, 3), np.nan), name="gt"), "lvd-v1")
-    with pytest.raises(KeyError, match="unknown protocol 'cape'; known: lvd-v1, metaavatar-cape-v1, occnet-v1"):
+    with pytest.raises(KeyError, match="unknown protocol 'cape'; known: lvd-registration-v1, lvd-v1, metaavatar-cape-v1, occnet-v1"):
         evaluate(s, s, "cape")
 
 
@@ -101,3 +105,41 @@ def test_seed_is_recorded_and_changes_sampled_metrics():
     assert r0["seed"] == 0 and r1["seed"] == 1
     assert r0 == r0b
     assert r0["iou"] != r1["iou"]
+
+
+def test_registration_protocol_scores_body_correspondences_and_the_scan():
+    body = icosphere(0.30, 3)
+    scan = icosphere(0.31, 3)  # a 1 cm "garment" over the body, radially twinned vertices
+    rng = np.random.default_rng(0)
+    regressor = rng.uniform(0, 1, (24, body.n_vertices)) * (rng.uniform(size=(1, body.n_vertices)) < 0.05)
+    regressor /= regressor.sum(1, keepdims=True)  # affine rows: a translation moves joints as much
+    shifted = body.with_vertices(body.vertices + [0.0, 0.02, 0.0])  # 2 cm up
+    row = evaluate(shifted, scan, "lvd-registration-v1", gt_body=body, joint_regressor=regressor)
+    assert row["vertex_error_cm"] == pytest.approx(2.0) and row["joint_error_cm"] == pytest.approx(2.0)
+    exact = evaluate(body, scan, "lvd-registration-v1", gt_body=body, joint_regressor=regressor)
+    assert exact["vertex_error_cm"] == 0.0 and exact["joint_error_cm"] == 0.0
+    assert exact["v2v_recon_to_scan_mm"] == pytest.approx(10.0) and exact["v2v_scan_to_recon_mm"] == pytest.approx(10.0)
+    with pytest.raises(ValueError, match="needs gt_body"):
+        evaluate(body, scan, "lvd-registration-v1")
+    other = icosphere(0.3, 2)  # another topology: no correspondences to score
+    failed = evaluate(other, scan, "lvd-registration-v1", gt_body=body, joint_regressor=regressor)
+    assert failed["status"] == "failed" and "vertices" in failed["error"]
+    assert failed["vertex_error_cm"] == pytest.approx(np.linalg.norm(np.ptp(scan.vertices, axis=0)) * 100)
+    empty = evaluate(None, scan, "lvd-registration-v1", gt_body=body, joint_regressor=regressor)
+    assert empty["status"] == "empty"
+
+
+def test_part_joint_regressor_reproduces_rest_joints_and_follows_rigid_parts():
+    from avatarbench.datasets.body import part_joint_regressor
+
+    rng = np.random.default_rng(1)
+    labels = np.repeat(np.arange(24), 20)
+    weights = np.eye(24)[labels]
+    verts = rng.normal(size=(480, 3))
+    joints = np.stack([verts[labels == j].mean(0) + rng.normal(0, 0.01, 3) for j in range(24)])
+    r = part_joint_regressor(verts, joints, weights)
+    assert np.allclose(r @ verts, joints) and np.allclose(r.sum(1), 1.0)
+    assert np.all(r[labels[None, :] != np.arange(24)[:, None]] == 0)  # a joint reads only its part
+    # a rigid motion of every part (here one for the whole body) moves the joints with it
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    assert np.allclose(r @ (verts @ q.T + 1.0), joints @ q.T + 1.0)

@@ -1,8 +1,10 @@
 # The smoke benchmark: reference baselines and MetaAvatar with its three ablations (smoke
 # presets: sized for two CPU cores) on the smoke synthetic-cape data, under MetaAvatar's CAPE
-# protocol. The learned methods' shared skinning networks are trained once and cached.
+# protocol; and body registration of simulated scans of the same frames (LVD's voxel variant
+# and Chamfer fitting without correspondences) under LVD's, every eighth frame of the held-out
+# subject. The learned avatar methods' shared skinning networks are trained once and cached.
 name: smoke
-description: Reference baselines, MetaAvatar and its MLP / PosEnc / SIREN ablations on synthetic-cape smoke.
+description: Reference baselines, MetaAvatar and its MLP / PosEnc / SIREN ablations, and LVD registration vs Chamfer fitting, on synthetic-cape smoke.
 dataset: {name: synthetic-cape, preset: smoke, seed: 0}
 protocol: metaavatar-cape-v1
 methods:
@@ -13,6 +15,9 @@ methods:
   - {name: mlp, preset: smoke}
   - {name: posenc, preset: smoke}
   - {name: siren, preset: smoke}
+  - {name: lvd, preset: smoke}
+  - {name: chamfer-fit, preset: smoke}
+registration: {protocol: lvd-registration-v1, frame_stride: 8}
 budgets: [1, one]
 seeds: [0]
 eval_splits: [interpolation, extrapolation]
@@ -37,3 +42,9 @@ tables:
     columns: subject_cloth
     metrics: [fit_s]
     where: {budget: "1"}
+  - name: registration
+    title: Body registration of simulated scans (LVD Table 2 layout), every eighth frame
+    rows: method
+    columns: stage
+    metrics: [joint_error_cm, vertex_error_cm, v2s_recon_to_scan_mm, v2s_scan_to_recon_mm]
+    where: {split: test}

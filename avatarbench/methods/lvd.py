@@ -1,0 +1,254 @@
+"""LVD (Corona et al., ECCV 2022): learned vertex descent for registering a body to a scan.
+
+* ``prepare``: for every training frame, the scan's distance grid (`datasets.scan`) and the
+  ground-truth body vertices in the scan's normalised cube; an IF-Net-style encoder and a
+  weight-normalised 3-layer MLP learn, at query points uniform in the cube and near the
+  surface, the clipped displacement from the point to every body vertex (L1, Adam, constant
+  then linearly decaying learning rate, as the supplementary).
+* ``predict``: every vertex starts at one point (``init``: the cube's centre, a random point,
+  or the default body at rest) and moves by its own predicted displacement until the mean
+  update falls below ``tolerance_m`` (`nn.vertex_descent`). Then, by ``fit``, the body model's
+  shape and pose are fitted to the converged vertices and refined on the scan by Chamfer
+  (``body``), and free per-vertex displacements are added (``body+d``): LVD's Table 2
+  stages, all returned for scoring. The per-vertex uncertainty of Eq. 3 (spread of restarts
+  from perturbed results) and the spread over random initialisations come with it.
+
+Only the voxel (scan) variant is implemented; the image variant (hourglass features) is not.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from avatarbench.datasets.scan import check_scan, subsample_points
+from avatarbench.geometry import Mesh
+from avatarbench.methods.base import Method, MethodSpec, Query, Registration, TrainData
+from avatarbench.methods.nn.progress import progress
+from avatarbench.methods.presets import load_presets
+
+__all__ = ["LVD", "ScanExample", "training_points"]
+
+REQUIRED = ("grid_resolution", "truncation", "scan_half_size_m", "encoder_channels", "displacement", "width",
+            "epochs", "decay_epochs", "batch", "lr", "points_per_scan", "near_surface_share", "near_surface_sigma",
+            "clip_share", "init", "tolerance_m", "max_iterations", "fit", "fit_vertices_steps", "fit_scan_steps",
+            "fit_scan_points", "displacement_steps", "uncertainty_samples", "uncertainty_sigma_m", "spread_inits")
+INITS = ("origin", "random", "rest")
+FITS = ("none", "body", "body+d")
+
+
+class ScanExample:
+    """One training scan as the network sees it: grid (R, R, R), normalised surface points
+    (N, 3), normalised ground-truth body vertices (V, 3) and the clipping threshold."""
+
+    def __init__(self, scan: np.ndarray, body_vertices: np.ndarray, p: dict):
+        from avatarbench.datasets.scan import ScanBox, distance_grid
+
+        box = ScanBox.of_points(scan, p["scan_half_size_m"])
+        self.grid = distance_grid(scan, box, p["grid_resolution"], p["truncation"])
+        self.surface = box.normalise(scan).astype(np.float32)
+        self.vertices = box.normalise(body_vertices).astype(np.float32)
+        lo, hi = np.percentile(self.surface[:, 1], [1, 99])
+        self.clip = float(p["clip_share"] * (hi - lo))  # 18% of the scan's vertical size
+
+
+def training_points(surface: np.ndarray, n: int, near_share: float, sigma: float, rng: np.random.Generator
+                    ) -> np.ndarray:
+    """(n, 3) training query points in the normalised cube: ``near_share`` of them scan points
+    displaced by N(0, sigma), the rest uniform in [-1, 1]^3."""
+    n_near = int(round(near_share * n))
+    near = surface[rng.integers(len(surface), size=n_near)] + rng.normal(0.0, sigma, (n_near, 3))
+    return np.concatenate([near, rng.uniform(-1.0, 1.0, (n - n_near, 3))]).astype(np.float32)
+
+
+class LVD(Method):
+    """LVD, voxel variant (see the module docstring); parameters: the keys of
+    ``methods/presets/lvd.yaml``."""
+
+    spec = MethodSpec(
+        name="lvd", title="LVD (voxel)", task="registration", inputs=("scan",), status="partial",
+        paper="Corona et al. Learned Vertex Descent (ECCV 2022): scan registration with an IF-Net backbone",
+        presets=load_presets("lvd", "lvd"),
+    )
+    prepare_keys = ("grid_resolution", "truncation", "scan_half_size_m", "encoder_channels", "displacement", "width",
+                    "epochs", "decay_epochs", "batch", "lr", "points_per_scan", "near_surface_share",
+                    "near_surface_sigma", "clip_share")
+
+    def __init__(self, seed: int = 0, device: str = "cpu", **params: Any):
+        import torch
+
+        super().__init__(seed=seed, device=device, **params)
+        missing = [k for k in REQUIRED if k not in params]
+        if missing:
+            raise ValueError(f"lvd: missing parameter(s) {missing}; start from a preset ({sorted(self.spec.presets)})")
+        if params["init"] not in INITS:
+            raise ValueError(f"lvd: init must be one of {INITS}, got {params['init']!r}")
+        if params["fit"] not in FITS:
+            raise ValueError(f"lvd: fit must be one of {FITS}, got {params['fit']!r}")
+        self.p = dict(params)
+        self.torch_device = torch.device(device)
+        self.encoder = self.field = None
+        self.faces: np.ndarray | None = None
+        self.losses: list[float] = []
+
+    def _build(self, n_vertices: int) -> None:
+        from avatarbench.methods.nn.vertex_descent import DisplacementField
+        from avatarbench.methods.nn.voxel_encoder import IFNetEncoder
+
+        self.encoder = IFNetEncoder(tuple(self.p["encoder_channels"]), displacement=self.p["displacement"]
+                                    ).to(self.torch_device)
+        self.field = DisplacementField(self.encoder.feature_size, n_vertices, self.p["width"]).to(self.torch_device)
+
+    # ----- prepare ------------------------------------------------------------------------
+
+    def prepare(self, train: TrainData) -> None:
+        import torch
+
+        from avatarbench.methods.nn.vertex_descent import displacement_targets
+
+        torch.manual_seed(self.seed)
+        rng = np.random.default_rng(self.seed)
+        frames = [f for s in train.subjects for f in s.frames]
+        if not frames:
+            raise ValueError("lvd: no training frames")
+        if any(f.scan_points is None for f in frames):
+            raise ValueError("lvd trains on scans: frames without scan_points were given")
+        self.faces = np.asarray(train.subjects[0].faces)
+        examples = [ScanExample(f.scan_points, f.body.vertices, self.p)
+                    for f in progress(frames, "lvd: distance grids")]
+        self._build(examples[0].vertices.shape[0])
+        params = list(self.encoder.parameters()) + list(self.field.parameters())
+        opt = torch.optim.Adam(params, lr=self.p["lr"], betas=(0.9, 0.999))
+        const, decay = self.p["epochs"], self.p["decay_epochs"]
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda e: 1.0 if e < const else max(0.0, 1 - (e - const + 1) / (decay + 1)))
+        batch = self.p["batch"]
+        dev = self.torch_device
+        self.losses = []
+        for _ in progress(range(const + decay), "lvd: epochs"):
+            order = rng.permutation(len(examples))
+            for s in range(0, len(order), batch):
+                chosen = [examples[i] for i in order[s:s + batch]]
+                grids = torch.as_tensor(np.stack([e.grid for e in chosen])[:, None], device=dev)
+                pts = torch.as_tensor(np.stack([
+                    training_points(e.surface, self.p["points_per_scan"], self.p["near_surface_share"],
+                                    self.p["near_surface_sigma"], rng) for e in chosen]), device=dev)
+                verts = torch.as_tensor(np.stack([e.vertices for e in chosen]), device=dev)
+                clips = torch.as_tensor([e.clip for e in chosen], device=dev)
+                target = torch.stack([displacement_targets(pts[i:i + 1], verts[i:i + 1], float(clips[i]))[0]
+                                      for i in range(len(chosen))])
+                pred = self.field(self.encoder.features(self.encoder(grids), pts), pts)
+                loss = (pred - target).abs().mean()
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                self.losses.append(float(loss.detach()))
+            sched.step()
+        self.encoder.eval()
+        self.field.eval()
+
+    def prepared_state(self) -> dict:
+        return {"encoder": self.encoder.state_dict(), "field": self.field.state_dict(), "faces": self.faces,
+                "losses": self.losses}
+
+    def load_prepared_state(self, state: dict) -> None:
+        self.faces = np.asarray(state["faces"])
+        self.losses = list(state.get("losses", []))
+        n_vertices = int(self.faces.max()) + 1
+        self._build(n_vertices)
+        self.encoder.load_state_dict(state["encoder"])
+        self.field.load_state_dict(state["field"])
+        self.encoder.eval()
+        self.field.eval()
+
+    @property
+    def registration_stages(self) -> tuple[str, ...]:
+        return {"none": ("forward",), "body": ("forward", "body"), "body+d": ("forward", "body", "body+d")}[self.p["fit"]]
+
+    def fit(self, subject) -> None:
+        """Registration learns everything in `prepare`; nothing is fitted per subject."""
+
+    # ----- predict ------------------------------------------------------------------------
+
+    def _start(self, body, n: int, rng: np.random.Generator) -> np.ndarray:
+        """(V, 3) normalised start of the descent: every vertex at one point, or the rest body."""
+        if self.p["init"] == "origin":
+            return np.zeros((n, 3))
+        if self.p["init"] == "random":
+            return np.repeat(rng.uniform(-0.5, 0.5, (1, 3)), n, axis=0)
+        if body is None:
+            raise ValueError("lvd: init 'rest' needs the query's body model")
+        rest = body.rest_vertices(body.default_shape())[0].detach().cpu().numpy()
+        return (rest - rest.mean(0)) / self.p["scan_half_size_m"]
+
+    def predict(self, query: Query) -> Registration:
+        import torch
+
+        from avatarbench.datasets.scan import ScanBox, distance_grid
+        from avatarbench.methods.nn.vertex_descent import vertex_descent
+
+        if self.encoder is None:
+            raise RuntimeError("lvd: predict before prepare")
+        scan = check_scan(query.scan_points)
+        rng = np.random.default_rng(self.seed)
+        started = time.perf_counter()
+        box = ScanBox.of_points(scan, self.p["scan_half_size_m"])
+        n = self.field.n_vertices
+        with torch.no_grad():
+            grid = torch.as_tensor(distance_grid(scan, box, self.p["grid_resolution"], self.p["truncation"]),
+                                   device=self.torch_device)
+            volumes = self.encoder(grid[None, None])
+
+            def step(v):  # (B, V, 3) -> (B, V, 3): each vertex's displacement at its own position
+                vols = [x.expand(len(v), *x.shape[1:]) for x in volumes]
+                return self.field.diagonal(self.encoder.features(vols, v), v)
+
+            tol = self.p["tolerance_m"] / self.p["scan_half_size_m"]
+            start = torch.as_tensor(self._start(query.body, n, rng)[None], dtype=torch.float32, device=self.torch_device)
+            v, trace = vertex_descent(step, start, tolerance=tol, max_iterations=self.p["max_iterations"],
+                                      started=started)
+            trace.vertices = [box.denormalise(x) for x in trace.vertices]
+            sigma = self.p["uncertainty_sigma_m"] / self.p["scan_half_size_m"]
+            noise = torch.randn(self.p["uncertainty_samples"], n, 3, generator=_gen(self.seed)) * sigma
+            uncertainty = self._spread(step, v[0] + noise.to(self.torch_device), tol)
+            # independent uniform positions per vertex in the inner cube, a harder start than one point
+            inits = torch.rand(self.p["spread_inits"], n, 3, generator=_gen(self.seed + 1)) * 1.6 - 0.8
+            init_spread = self._spread(step, inits.to(self.torch_device), tol)
+        forward = box.denormalise(v[0].double().cpu().numpy())
+        stages = {"forward": Mesh(forward, self.faces, name="lvd forward")}
+        if self.p["fit"] != "none":
+            stages.update(self._fit_body(query.body, forward, scan, rng))
+        return Registration(stages, trace=trace, uncertainty=uncertainty * self.p["scan_half_size_m"],
+                            init_spread_m=float(init_spread.mean()) * self.p["scan_half_size_m"])
+
+    def _spread(self, step, starts, tol: float) -> np.ndarray:
+        """(V,) root-mean-square distance of converged vertices from their mean over the
+        descents from ``starts`` (K, V, 3), normalised units (LVD Eq. 3)."""
+        from avatarbench.methods.nn.vertex_descent import vertex_descent
+
+        if len(starts) < 2:
+            return np.zeros(starts.shape[1])
+        out, _ = vertex_descent(step, starts, tolerance=tol, max_iterations=self.p["max_iterations"])
+        dev = out - out.mean(0, keepdim=True)
+        return dev.square().sum(-1).mean(0).sqrt().double().cpu().numpy()
+
+    def _fit_body(self, body, vertices: np.ndarray, scan: np.ndarray, rng: np.random.Generator) -> dict[str, Mesh]:
+        from avatarbench.methods.body_fitting import fit_displacements, fit_to_scan, fit_to_vertices
+
+        if body is None:
+            raise ValueError("lvd: a body fit needs the query's body model")
+        sub = subsample_points(scan, self.p["fit_scan_points"], rng)
+        fit = fit_to_vertices(body, vertices, steps=self.p["fit_vertices_steps"], device=self.device)
+        fit = fit_to_scan(body, sub, init=fit, target=vertices, target_weight=self.p.get("fit_target_weight", 1.0),
+                          steps=self.p["fit_scan_steps"], device=self.device)
+        out = {"body": Mesh(fit.vertices, body.faces, name="lvd body fit")}
+        if self.p["fit"] == "body+d":
+            d = fit_displacements(fit, body.faces, sub, steps=self.p["displacement_steps"], device=self.device)
+            out["body+d"] = Mesh(d.vertices, body.faces, name="lvd body+D fit")
+        return out
+
+
+def _gen(seed: int):
+    import torch
+
+    return torch.Generator().manual_seed(seed)

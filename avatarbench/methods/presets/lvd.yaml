@@ -1,0 +1,118 @@
+# Hyperparameter presets of LVD (voxel variant, scan registration) and the no-correspondence
+# baseline `chamfer-fit`.
+#
+# `paper`: the LVD supplementary: voxel input 128^3 read by an IF-Net backbone (channels 16, 32,
+# 64, 128, 128 as IF-Net's), a 3-layer MLP with weight normalisation, Adam lr 1e-3 with batch 4
+# for 500 epochs and 500 more with linear decay, targets clipped at 18% of the scan's vertical
+# size. The MLP width, the number of training points per scan and their near-surface spread are
+# not in the paper (512, 5000, half of them within sigma 0.05 of the surface here).
+# `cpu`: the default registration suite on a 2-core CPU in about an hour (48^3 grid, narrower
+# encoder and MLP, 256 points per scan, 40 + 20 epochs). `smoke`: the smoke suite (32^3, 20 + 10
+# epochs, under a minute of training): a check that the pipeline learns, not a reproduction.
+#
+# Keys:
+#   grid_resolution, truncation, scan_half_size_m   the distance grid (`datasets.scan.distance_grid`)
+#   encoder_channels, displacement                  IF-Net encoder blocks, neighbour offset (normalised)
+#   width                                           hidden width of the displacement MLP
+#   epochs, decay_epochs, batch, lr                 Adam; lr decays linearly to 0 over decay_epochs
+#   points_per_scan, near_surface_share, near_surface_sigma    training points (normalised units)
+#   clip_share                                      target clipping: share of the scan's vertical size
+#   init, tolerance_m, max_iterations               inference: start (origin | random | rest), stop
+#   fit                                             none | body | body+d (stages after the forward pass)
+#   fit_vertices_steps, fit_scan_steps, fit_scan_points, displacement_steps   body fit (L-BFGS) and +D (Adam)
+#   uncertainty_samples, uncertainty_sigma_m        Eq. 3: perturbed restarts around the result
+#   spread_inits                                    random initialisations for the spread analysis
+
+lvd:
+  paper:
+    grid_resolution: 128
+    truncation: 0.1
+    scan_half_size_m: 1.2
+    encoder_channels: [16, 32, 64, 128, 128]
+    displacement: 0.0722
+    width: 512
+    epochs: 500
+    decay_epochs: 500
+    batch: 4
+    lr: 1.0e-3
+    points_per_scan: 5000
+    near_surface_share: 0.5
+    near_surface_sigma: 0.05
+    clip_share: 0.18
+    init: origin
+    tolerance_m: 0.001
+    max_iterations: 20
+    fit: body+d
+    fit_vertices_steps: 500
+    fit_scan_steps: 100
+    fit_scan_points: 5000
+    displacement_steps: 150
+    uncertainty_samples: 16
+    uncertainty_sigma_m: 0.05
+    spread_inits: 1000
+  cpu:
+    grid_resolution: 48
+    truncation: 0.1
+    scan_half_size_m: 1.2
+    encoder_channels: [16, 32, 64, 64]
+    displacement: 0.0722
+    width: 256
+    epochs: 40
+    decay_epochs: 20
+    batch: 4
+    lr: 1.0e-3
+    points_per_scan: 256
+    near_surface_share: 0.5
+    near_surface_sigma: 0.05
+    clip_share: 0.18
+    init: origin
+    tolerance_m: 0.001
+    max_iterations: 20
+    fit: body+d
+    fit_vertices_steps: 500
+    fit_scan_steps: 60
+    fit_scan_points: 3000
+    displacement_steps: 100
+    uncertainty_samples: 8
+    uncertainty_sigma_m: 0.05
+    spread_inits: 32
+  smoke:
+    grid_resolution: 32
+    truncation: 0.1
+    scan_half_size_m: 1.2
+    encoder_channels: [8, 16, 32, 32]
+    displacement: 0.0722
+    width: 256
+    epochs: 20
+    decay_epochs: 10
+    batch: 4
+    lr: 1.0e-3
+    points_per_scan: 256
+    near_surface_share: 0.5
+    near_surface_sigma: 0.05
+    clip_share: 0.18
+    init: origin
+    tolerance_m: 0.001
+    max_iterations: 20
+    fit: body+d
+    fit_vertices_steps: 300
+    fit_scan_steps: 40
+    fit_scan_points: 2000
+    displacement_steps: 60
+    uncertainty_samples: 4
+    uncertainty_sigma_m: 0.05
+    spread_inits: 8
+
+chamfer-fit:
+  paper:
+    fit_scan_steps: 300
+    fit_scan_points: 5000
+    displacement_steps: 150
+  cpu:
+    fit_scan_steps: 150
+    fit_scan_points: 3000
+    displacement_steps: 100
+  smoke:
+    fit_scan_steps: 80
+    fit_scan_points: 2000
+    displacement_steps: 60
