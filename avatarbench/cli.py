@@ -85,6 +85,11 @@ def cmd_metrics(args: argparse.Namespace) -> int:
         protocols = [get_protocol(p).name for p in protocols]
     except KeyError as exc:
         raise CommandError(exc.args[0]) from None
+    body_fits = [p for p in protocols if get_protocol(p).needs_body]
+    if body_fits and not args.demo:
+        raise CommandError(f"{body_fits[0]} scores a body fit against a ground-truth body and a joint regressor; "
+                           "use it from a suite or from Python (evaluate(..., gt_body=..., joint_regressor=...))")
+    protocols = [p for p in protocols if p not in body_fits]  # --demo: two meshes, no body to fit
     try:
         gt = load_mesh(gt_path)
         # A broken prediction is scored with penalties; only an unreadable file is an error.

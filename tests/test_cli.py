@@ -46,7 +46,7 @@ def test_metrics_table_and_gt_weights(mesh_files, tmp_path):
     assert float(lines["chamfer_cm"]) == pytest.approx(1.0, rel=1e-4)
 
 
-def test_demo_runs_every_protocol(tmp_path):
+def test_demo_runs_every_mesh_pair_protocol(tmp_path):
     r = run_cli("metrics", "--demo", "--demo-dir", str(tmp_path), "--json")
     assert r.returncode == 0, r.stderr
     rows = json.loads(r.stdout)
@@ -68,6 +68,7 @@ def test_list_protocols():
     [
         (["metrics", "missing.ply", "gt.obj"], "missing.ply: no such file"),
         (["metrics", "pred.ply", "gt.obj", "--protocol", "nope"], "unknown protocol 'nope'"),
+        (["metrics", "pred.ply", "gt.obj", "--protocol", "lvd-registration-v1"], "scores a body fit"),
         (["metrics", "pred.ply"], "give PRED and GT"),
         (["metrics", "pred.ply", "gt.obj", "--gt-weights", "w.npy"], "w.npy: cannot read part weights"),
     ],

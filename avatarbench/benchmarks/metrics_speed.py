@@ -103,9 +103,10 @@ def main(repeats: int = 5, quick: bool = False, out=sys.stdout) -> int:
         record(label, "avatarbench fast winding number", _median_seconds(lambda: inside(mesh, box_pts), repeats), n_queries)
         record(label, "trimesh contains", _median_seconds(lambda: tm.contains(box_pts), repeats), n_queries, "peer")
 
-    for name in PROTOCOLS:
-        record(f"evaluate {body.n_vertices // 1000}k-vertex pair", name,
-               _median_seconds(lambda: evaluate(pred, body, name), repeats))
+    for name in PROTOCOLS:  # registration protocols add two vertex means to lvd-v1: not timed
+        if not PROTOCOLS[name].needs_body:
+            record(f"evaluate {body.n_vertices // 1000}k-vertex pair", name,
+                   _median_seconds(lambda: evaluate(pred, body, name), repeats))
     record("iou body pair", "exact (manifold3d)", _median_seconds(lambda: iou(pred, body), repeats))
     record("iou body pair", "sampled 100k", _median_seconds(
         lambda: iou(pred, body, method="sampled", n_points=100_000), repeats), None, "peer")

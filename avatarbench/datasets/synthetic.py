@@ -291,6 +291,9 @@ def synthesize(
     return final
 
 
+_SPLIT_WORDS = {"train": "training", "val": "validation", "test": "test"}
+
+
 def _subject_split(index: int, preset: SyntheticPreset) -> str:
     if index < preset.n_train_subjects:
         return "train"
@@ -385,10 +388,12 @@ class SyntheticCape:
             return refs
         if split in ("train", "val"):
             if info["split"] != split:
-                raise DatasetError(f"{subject} is a {info['split']} subject, not a {split} one")
+                raise DatasetError(f"{subject} is a {_SPLIT_WORDS[info['split']]} subject, not a "
+                                   f"{_SPLIT_WORDS[split]} one")
             return refs
         if info["split"] != "test":
-            raise DatasetError(f"{subject} is a {info['split']} subject; only split {info['split']!r} applies")
+            raise DatasetError(f"{subject} is a {_SPLIT_WORDS[info['split']]} subject; only split {info['split']!r} "
+                               "applies")
         if split == "extrapolation":
             return [r for r in refs if r.action in sp["test_actions"]]
         held = [r for r in refs if r.action in sp["finetune_actions"] and r.index % every == offset]

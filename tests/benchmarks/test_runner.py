@@ -131,7 +131,7 @@ def test_third_party_method_via_entry_point_and_a_failing_method(plugin_path, sm
 
 
 def test_bad_suites_and_methods_give_clear_errors(tmp_path):
-    with pytest.raises(SuiteError, match="unknown suite 'nope'; shipped: metaavatar, smoke"):
+    with pytest.raises(SuiteError, match="unknown suite 'nope'; shipped: lvd-registration, metaavatar, smoke"):
         load_suite("nope")
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: x\nprotocol: occnet-v1\nmethods: [body-lbs]\ndataset: {name: synthetic-cape}\ncolour: red\n")
@@ -146,6 +146,24 @@ def test_bad_suites_and_methods_give_clear_errors(tmp_path):
     bad.write_text("name: x\nprotocol: occnet-v1\nmethods: [body-lbs]\n")
     with pytest.raises(SuiteError, match="missing required key 'dataset'"):
         load_suite(bad)
+    bad.write_text("name: x\nmethods: [body-lbs]\ndataset: {name: synthetic-cape}\nregistration: {stride: 2}\n")
+    with pytest.raises(SuiteError, match=r"unknown registration key\(s\) \['stride'\]"):
+        load_suite(bad)
+    bad.write_text("name: x\nmethods: [body-lbs]\ndataset: {name: synthetic-cape}\nregistration: {protocol: lvd-v1}\n")
+    with pytest.raises(SuiteError, match="does not score body fits"):
+        load_suite(bad)
+    bad.write_text("name: x\nmethods: [body-lbs]\ndataset: {name: synthetic-cape}\n")
+    no_protocol = load_suite(bad)  # a registration-only suite needs none; an avatar method does
+
+    class _Data:
+        splits = {"test_subjects": ["s"]}
+        manifest = {"version": "v"}
+
+        def subject(self, _):
+            return {"cloth_types": ["c"]}
+
+    with pytest.raises(SuiteError, match="'body-lbs' needs the suite's protocol"):
+        expand_cells(no_protocol, _Data())
     with pytest.raises(MethodNotFound, match="unknown method 'metaavatar-v9'"):
         get_method("metaavatar-v9")
     r = subprocess.run([sys.executable, "-m", "avatarbench.cli", "run", str(tmp_path / "missing.yaml")],
@@ -276,13 +294,17 @@ def test_timing_table_and_budget_plot_from_stored_runs(smoke_run, tmp_path):
 
 
 def test_shipped_suites_load_and_name_known_methods_and_presets():
-    for name in ("smoke", "metaavatar"):
+    for name in ("smoke", "metaavatar", "lvd-registration"):
         suite = load_suite(name)
         for m in suite.methods:
             assert m["preset"] in get_method(m["name"]).spec.presets, (name, m)
     assert {m["name"] for m in load_suite("smoke").methods} >= {"metaavatar", "mlp", "posenc", "siren", "body-lbs"}
     assert load_suite("metaavatar").budgets == (1, 2, 5, 10, 20, "one")
     assert [t.source for t in load_suite("metaavatar").tables][-1] == "timings"
+    assert {m["name"] for m in load_suite("smoke").methods} >= {"lvd", "chamfer-fit"}
+    reg = load_suite("lvd-registration")
+    assert reg.dataset["preset"] == "fitting" and reg.registration["protocol"] == "lvd-registration-v1"
+    assert [t.plot for t in reg.tables] == [None, "convergence", None]
 
 
 REGISTRATION_SUITE = """

@@ -84,7 +84,7 @@ def test_fitting_preset_has_validation_subjects_and_keeps_older_versions(tmp_pat
     assert [len(ds.splits[k]) for k in ("train_subjects", "val_subjects", "test_subjects")] == [2, 1, 1]
     val = ds.splits["val_subjects"][0]
     assert ds.split_frames(val, "val") == list(ds.frame_refs(val))
-    with pytest.raises(DatasetError, match="val subject"):
+    with pytest.raises(DatasetError, match="validation subject, not a training one"):
         ds.split_frames(val, "train")
     test = ds.splits["test_subjects"][0]
     assert ds.split_frames(test, "all") == list(ds.frame_refs(test))
