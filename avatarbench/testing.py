@@ -83,7 +83,8 @@ def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | No
         first, second = fitted(), fitted()
         for ref in test_refs:
             frame = observe(data.load(ref), spec, seed, test=True)
-            query = Query.scan_of_frame(frame, body) if registration else Query.from_frame(frame, oracle=not spec.ranked)
+            query = (Query.scan_of_frame(frame, body) if registration
+                     else Query.from_frame(frame, oracle=not spec.ranked))
             meshes = _predicted_meshes(spec, first.predict(query), registration, body.n_vertices)
             for stage, pred in meshes.items():
                 try:

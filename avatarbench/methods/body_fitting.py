@@ -149,7 +149,8 @@ def uniform_laplacian(faces: np.ndarray, n_vertices: int) -> torch.Tensor:
     rows = np.concatenate([np.arange(n_vertices), i])
     cols = np.concatenate([np.arange(n_vertices), j])
     vals = np.concatenate([np.ones(n_vertices), values])
-    return torch.sparse_coo_tensor(np.stack([rows, cols]), vals, (n_vertices, n_vertices), check_invariants=False).coalesce()
+    return torch.sparse_coo_tensor(np.stack([rows, cols]), vals, (n_vertices, n_vertices),
+                                   check_invariants=False).coalesce()
 
 
 def fit_displacements(body_fit: BodyParams, faces: np.ndarray, scan: np.ndarray, *, steps: int = 150, lr: float = 2e-3,

@@ -43,7 +43,8 @@ class ChamferFit(Method):
 
         if query.body is None:
             raise ValueError("chamfer-fit: the query carries no body model to fit")
-        scan = subsample_points(check_scan(query.scan_points), self.p["fit_scan_points"], np.random.default_rng(self.seed))
+        scan = subsample_points(check_scan(query.scan_points), self.p["fit_scan_points"],
+                                np.random.default_rng(self.seed))
         fit = fit_to_scan(query.body, scan, steps=self.p["fit_scan_steps"], device=self.device)
         d = fit_displacements(fit, query.body.faces, scan, steps=self.p["displacement_steps"], device=self.device)
         return Registration({"body": Mesh(fit.vertices, query.body.faces, name="chamfer-fit body"),

@@ -121,7 +121,8 @@ class LVD(Method):
         params = list(self.encoder.parameters()) + list(self.field.parameters())
         opt = torch.optim.Adam(params, lr=self.p["lr"], betas=(0.9, 0.999))
         const, decay = self.p["epochs"], self.p["decay_epochs"]
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda e: 1.0 if e < const else max(0.0, 1 - (e - const + 1) / (decay + 1)))
+        sched = torch.optim.lr_scheduler.LambdaLR(  # constant for `epochs`, then linearly towards 0
+            opt, lambda e: 1.0 if e < const else max(0.0, 1 - (e - const + 1) / (decay + 1)))
         batch = self.p["batch"]
         dev = self.torch_device
         self.losses = []
@@ -149,13 +150,12 @@ class LVD(Method):
 
     def prepared_state(self) -> dict:
         return {"encoder": self.encoder.state_dict(), "field": self.field.state_dict(), "faces": self.faces,
-                "losses": self.losses}
+                "n_vertices": self.field.n_vertices, "losses": self.losses}
 
     def load_prepared_state(self, state: dict) -> None:
         self.faces = np.asarray(state["faces"])
         self.losses = list(state.get("losses", []))
-        n_vertices = int(self.faces.max()) + 1
-        self._build(n_vertices)
+        self._build(int(state.get("n_vertices", self.faces.max() + 1)))  # older checkpoints: from the faces
         self.encoder.load_state_dict(state["encoder"])
         self.field.load_state_dict(state["field"])
         self.encoder.eval()
@@ -163,7 +163,7 @@ class LVD(Method):
 
     @property
     def registration_stages(self) -> tuple[str, ...]:
-        return {"none": ("forward",), "body": ("forward", "body"), "body+d": ("forward", "body", "body+d")}[self.p["fit"]]
+        return ("forward", "body", "body+d")[:FITS.index(self.p["fit"]) + 1]
 
     def fit(self, subject) -> None:
         """Registration learns everything in `prepare`; nothing is fitted per subject."""
@@ -204,7 +204,8 @@ class LVD(Method):
                 return self.field.diagonal(self.encoder.features(vols, v), v)
 
             tol = self.p["tolerance_m"] / self.p["scan_half_size_m"]
-            start = torch.as_tensor(self._start(query.body, n, rng)[None], dtype=torch.float32, device=self.torch_device)
+            start = torch.as_tensor(self._start(query.body, n, rng)[None], dtype=torch.float32,
+                                    device=self.torch_device)
             v, trace = vertex_descent(step, start, tolerance=tol, max_iterations=self.p["max_iterations"],
                                       started=started)
             trace.vertices = [box.denormalise(x) for x in trace.vertices]

@@ -139,6 +139,11 @@ def _lvd_registration_v1(pred: Mesh, gt: Mesh, ctx: _Context) -> dict:
     }
 
 
+_LVD_SCAN_METRICS = tuple(
+    MetricInfo(f"{kind}_{direction}_mm", "mm", False, "gt_diagonal", f"{kind.upper()} {direction}")
+    for direction in ("recon_to_scan", "scan_to_recon")
+    for kind in ("v2v", "v2s")
+)
 _IOU = MetricInfo("iou", "", True, 0.0, "volumetric intersection over union")
 
 PROTOCOLS: dict[str, Protocol] = {
@@ -184,11 +189,7 @@ PROTOCOLS: dict[str, Protocol] = {
                 "LVD scan-fitting evaluation: V2V (nearest vertex) and V2S (vertex to surface, "
                 "libigl AABB) means in mm, reconstruction -> scan and scan -> reconstruction."
             ),
-            metrics=tuple(
-                MetricInfo(f"{kind}_{direction}_mm", "mm", False, "gt_diagonal", f"{kind.upper()} {direction}")
-                for direction in ("recon_to_scan", "scan_to_recon")
-                for kind in ("v2v", "v2s")
-            ),
+            metrics=_LVD_SCAN_METRICS,
             compute=_lvd_v1,
         ),
         Protocol(
@@ -203,11 +204,7 @@ PROTOCOLS: dict[str, Protocol] = {
             metrics=(
                 MetricInfo("joint_error_cm", "cm", False, "gt_diagonal", "regressed joints, pred vs GT body"),
                 MetricInfo("vertex_error_cm", "cm", False, "gt_diagonal", "corresponding body vertices"),
-            ) + tuple(
-                MetricInfo(f"{kind}_{direction}_mm", "mm", False, "gt_diagonal", f"{kind.upper()} {direction}")
-                for direction in ("recon_to_scan", "scan_to_recon")
-                for kind in ("v2v", "v2s")
-            ),
+            ) + _LVD_SCAN_METRICS,
             compute=_lvd_registration_v1,
             needs_body=True,
         ),

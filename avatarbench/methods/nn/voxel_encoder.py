@@ -36,8 +36,9 @@ def sample_grid(grid: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
 class IFNetEncoder(nn.Module):
     """3D conv encoder: a conv at full resolution to ``channels[0]``, then per further entry a
     max-pool halving the resolution and two 3x3x3 convs (ReLU): IF-Net's blocks without their
-    batch norm (batches of a few scans make its statistics noisy). `features` concatenates the input grid's and every block's samples at the point and
-    its neighbours: ``feature_size = (in_channels + sum(channels)) * n_offsets``."""
+    batch norm (batches of a few scans make its statistics noisy). `features` concatenates the
+    input grid's and every block's samples at the point and its neighbours:
+    ``feature_size = (in_channels + sum(channels)) * n_offsets``."""
 
     def __init__(self, channels: tuple[int, ...] = (16, 32, 64, 128, 128), in_channels: int = 1,
                  displacement: float = 0.0722):
