@@ -44,15 +44,9 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
         rows = cell_scores[~scored].drop(columns=["cell"]).to_dict("records") if registration else []
         context = {}
         if registration:
-            import torch
-
             from avatarbench.datasets.anny_body import AnnyBody
-            from avatarbench.datasets.body import part_joint_regressor
 
-            body = AnnyBody(dataset.manifest["body_model"]["topology"])
-            with torch.no_grad():
-                rest_v, rest_j = body.rest_state(body.default_shape())
-            context["joint_regressor"] = part_joint_regressor(rest_v[0].numpy(), rest_j[0].numpy(), weights)
+            context["joint_regressor"] = AnnyBody(dataset.manifest["body_model"]["topology"]).joint_regressor()
         for _, f in frames.iterrows():
             prefix = f["stage"] if registration else f["split"]
             path = results_dir / "meshes" / run["cell"] / f"{prefix}-{f['action']}-{int(f['frame']):04d}.npz"

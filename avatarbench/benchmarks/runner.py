@@ -201,17 +201,12 @@ def _registration_rows(cell: Cell, method, cls, dataset, body, weights, protocol
     """Register the frames of the cell's subject its budget names (`_registration_budget`) and
     score each stage, the descent trace (error per iteration and body region) and the spread of
     the result."""
-    import torch
-
-    from avatarbench.datasets.body import part_joint_regressor
     from avatarbench.methods.base import Query, Registration
     from avatarbench.methods.observations import observe
     from avatarbench.metrics.masks import BODY_REGIONS, part_mask
     from avatarbench.metrics.protocols import evaluate
 
-    with torch.no_grad():
-        rest_v, rest_j = body.rest_state(body.default_shape())
-    regressor = part_joint_regressor(rest_v[0].numpy(), rest_j[0].numpy(), weights)
+    regressor = body.joint_regressor()
     regions = {name: part_mask(weights, parts) for name, parts in BODY_REGIONS.items()}
     refs = [r for r in dataset.split_frames(cell.subject, "all")
             if r.cloth_type == cell.cloth_type][::_frame_stride(cell.budget)]

@@ -78,6 +78,13 @@ class BodyModel(ABC):
         """Rest vertices (B, V, 3) and joints (B, 24, 3) together (override to share work)."""
         return self.rest_vertices(shape), self.rest_joints(shape)
 
+    def joint_regressor(self) -> np.ndarray:
+        """(24, V) `part_joint_regressor` of the default shape: how registration protocols
+        score joints from vertices, the same map for prediction and ground truth."""
+        with torch.no_grad():
+            rest_v, rest_j = self.rest_state(self.default_shape())
+        return part_joint_regressor(rest_v[0].cpu().numpy(), rest_j[0].cpu().numpy(), self.skinning_weights)
+
     def default_shape(self, batch: int = 1) -> torch.Tensor:
         """(B, S) the model's mean / default shape."""
         return torch.zeros(batch, self.shape_size, dtype=torch.float64)

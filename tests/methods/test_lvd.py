@@ -192,3 +192,10 @@ def test_a_prepared_lvd_names_empty_and_nan_scans(data_dir, body):
     for scan, message in ((np.zeros((0, 3)), "scan is empty"), (np.full((100, 3), np.nan), "NaN")):
         with pytest.raises(ValueError, match=message):
             lvd.predict(Query(None, None, None, None, scan_points=scan, body=body))
+
+
+def test_the_bodys_joint_regressor_reproduces_its_default_joints(body):
+    r = body.joint_regressor()
+    rest_v, rest_j = body.rest_state(body.default_shape())
+    assert r.shape == (24, body.n_vertices) and np.allclose(r.sum(1), 1.0)
+    assert np.allclose(r @ rest_v[0].numpy(), rest_j[0].numpy(), atol=1e-9)
