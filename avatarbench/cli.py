@@ -218,6 +218,10 @@ def _print_suite_tables(suite, results: str, fmt: str, plot_dir: str | None = No
             title = f"{spec.title} (device: {', '.join(devices)}{'; ' + cpu if cpu else ''})"
         print(render_table(aggregate(table_rows(spec, scores, runs, timings), spec), replace(spec, title=title),
                            fmt=fmt, ranked=ranked, row_order=names))
+        if spec.reported:
+            from avatarbench.leaderboard.reported import render_reported
+
+            print(render_reported(spec.reported, fmt))
         if plot_dir:
             for name, png in suite_plots(spec, scores, runs):
                 path = Path(plot_dir) / f"{suite.name}-{name}.png"

@@ -10,7 +10,7 @@ receives only fine-tuning frames; `predict` returns a valid, non-empty mesh plac
 query's body is; `predict` does not change the method (the same query twice gives the same
 mesh); and two instances with the same seed agree. Frames carry the observations the spec's
 ``inputs`` ask for, as in the harness. A registration method (``spec.task ==
-"registration"``) gets scan queries and must return a `Registration` whose every stage is a
+"registration"``) gets scan queries (image methods: the first view) and must return a `Registration` whose every stage is a
 valid mesh on the body topology, placed where the frame's body is.
 """
 from __future__ import annotations
@@ -83,7 +83,7 @@ def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | No
         first, second = fitted(), fitted()
         for ref in test_refs:
             frame = observe(data.load(ref), spec, seed, test=True)
-            query = (Query.scan_of_frame(frame, body) if registration
+            query = (Query.registration_queries(frame, body, spec)[0][1] if registration
                      else Query.from_frame(frame, oracle=not spec.ranked))
             meshes = _predicted_meshes(spec, first.predict(query), registration, body.n_vertices)
             for stage, pred in meshes.items():

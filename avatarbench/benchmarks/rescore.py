@@ -18,6 +18,7 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
     Registration cells are rescored stage by stage under registration protocols only; their
     descent and spread rows are kept as they are.
     """
+    from avatarbench.benchmarks.runner import prediction_name
     from avatarbench.datasets.synthetic import FrameRef, SyntheticCape
     from avatarbench.geometry import Mesh
     from avatarbench.leaderboard.store import ResultsStore, StoreError
@@ -30,6 +31,8 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
         raise StoreError(f"{results_dir}: no runs to rescore")
     if "stage" not in scores.columns:  # stored before registration existed
         scores = scores.assign(stage="", iteration=-1)
+    if "view" not in scores.columns:  # stored before image queries existed
+        scores = scores.assign(view=-1)
     written = 0
     for _, run in runs[runs["status"] == "ok"].iterrows():
         registration = get_protocol(run["protocol"]).needs_body
@@ -40,7 +43,7 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
         weights = dataset.skinning_weights
         cell_scores = scores[scores["cell"] == run["cell"]]
         scored = cell_scores["metric"].isin(get_protocol(run["protocol"]).keys)
-        frames = cell_scores[scored].drop_duplicates(["split", "stage", "action", "frame"])
+        frames = cell_scores[scored].drop_duplicates(["split", "stage", "view", "action", "frame"])
         rows = cell_scores[~scored].drop(columns=["cell"]).to_dict("records") if registration else []
         context = {}
         if registration:
@@ -49,7 +52,8 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
             context["joint_regressor"] = AnnyBody(dataset.manifest["body_model"]["topology"]).joint_regressor()
         for _, f in frames.iterrows():
             prefix = f["stage"] if registration else f["split"]
-            path = results_dir / "meshes" / run["cell"] / f"{prefix}-{f['action']}-{int(f['frame']):04d}.npz"
+            name = prediction_name(f["action"], int(f["frame"]), int(f["view"]))
+            path = results_dir / "meshes" / run["cell"] / f"{prefix}-{name}.npz"
             pred = None
             if isinstance(f["mesh_sha256"], str):
                 data = path.read_bytes()
@@ -61,8 +65,8 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
             if registration:
                 context["gt_body"] = frame.body
             row = evaluate(pred, frame.clothed, proto, gt_part_weights=weights, seed=int(run["seed"]), **context)
-            base = f[["method", "subject", "cloth_type", "budget", "seed", "split", "stage", "iteration", "action",
-                      "frame"]].to_dict()
+            base = f[["method", "subject", "cloth_type", "budget", "seed", "split", "stage", "iteration", "view",
+                      "action", "frame"]].to_dict()
             for m in proto.metrics:
                 rows.append({**base, "metric": m.key, "value": float(row[m.key]), "unit": m.unit,
                              "higher_is_better": m.higher_is_better, "frame_status": row["status"],

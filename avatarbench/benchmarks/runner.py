@@ -189,8 +189,15 @@ def _prepare(method, cell: Cell, dataset, body, weights, results_dir: Path, timi
     atomic_write_bytes(path, buf.getvalue())
 
 
-SCORE_COLUMNS = ["method", "subject", "cloth_type", "budget", "seed", "split", "stage", "iteration", "action", "frame",
+SCORE_COLUMNS = ["method", "subject", "cloth_type", "budget", "seed", "split", "stage", "iteration", "view", "action",
+                 "frame",
                  "metric", "value", "unit", "higher_is_better", "frame_status", "iou_method", "mesh_sha256"]
+
+
+def prediction_name(action: str, index: int, view: int = -1) -> str:
+    """The stem of a stored prediction's file (after its split or stage): action, frame and,
+    for image queries, the view's yaw."""
+    return f"{action}-{index:04d}" + (f"-yaw{view:03d}" if view >= 0 else "")
 
 
 _TRACE_LENGTH = 10  # iterations every descent trace is reported over (LVD: converged within 10)
@@ -201,10 +208,11 @@ def _registration_rows(cell: Cell, method, cls, dataset, body, weights, protocol
     """Register the frames of the cell's subject its budget names (`_registration_budget`) and
     score each stage, the descent trace (error per iteration and body region) and the spread of
     the result."""
-    from avatarbench.methods.base import Query, Registration
+    from functools import partial
+
+    from avatarbench.methods.base import Query
     from avatarbench.methods.observations import observe
     from avatarbench.metrics.masks import BODY_REGIONS, part_mask
-    from avatarbench.metrics.protocols import evaluate
 
     regressor = body.joint_regressor()
     regions = {name: part_mask(weights, parts) for name, parts in BODY_REGIONS.items()}
@@ -212,59 +220,72 @@ def _registration_rows(cell: Cell, method, cls, dataset, body, weights, protocol
             if r.cloth_type == cell.cloth_type][::_frame_stride(cell.budget)]
     rows = []
 
-    def add(split, stage, iteration, ref, metric, value, unit, status="ok", sha=None, higher=False):
+    def add(view, split, stage, iteration, ref, metric, value, unit, status="ok", sha=None, higher=False):
         rows.append({"method": cell.method, "subject": cell.subject, "cloth_type": cell.cloth_type,
                      "budget": str(cell.budget), "seed": cell.seed, "split": split, "stage": stage,
-                     "iteration": iteration, "action": ref.action, "frame": ref.index, "metric": metric,
-                     "value": float(value), "unit": unit, "higher_is_better": higher, "frame_status": status,
-                     "iou_method": None, "mesh_sha256": sha})
+                     "iteration": iteration, "view": view, "action": ref.action, "frame": ref.index,
+                     "metric": metric, "value": float(value), "unit": unit, "higher_is_better": higher,
+                     "frame_status": status, "iou_method": None, "mesh_sha256": sha})
 
     for ref in refs:
         frame = observe(dataset.load(ref), cls.spec, cell.seed, test=True)
-        w, c = time.perf_counter(), time.process_time()
-        try:
-            result = method.predict(Query.scan_of_frame(frame, body))
-            if not isinstance(result, Registration):
-                raise TypeError(f"{cell.method}.predict returned {type(result).__name__}, not a Registration")
-            frame_error = None
-        except Exception as exc:  # every stage of a failed frame gets the protocol's penalties
-            result, frame_error = None, f"{type(exc).__name__}: {exc}"
-        predict_stage["wall_s"] += time.perf_counter() - w
-        predict_stage["cpu_s"] += time.process_time() - c
-        stages = result.stages if result is not None else dict.fromkeys(method.registration_stages)
-        for stage, mesh in stages.items():
-            row = evaluate(mesh, frame.clothed, protocol, gt_body=frame.body, joint_regressor=regressor,
-                           seed=cell.seed)
-            status = "failed" if frame_error else row["status"]
-            sha = None
-            if mesh is not None and mesh.n_vertices:
-                extras = {}
-                if stage == "forward" and result.uncertainty is not None:
-                    extras["uncertainty"] = np.asarray(result.uncertainty, dtype=np.float64)
-                sha = _save_prediction(mesh, mesh_dir / f"{stage}-{ref.action}-{ref.index:04d}.npz", **extras)
-            for m in protocol.metrics:
-                add("test", stage, -1, ref, m.key, row[m.key], m.unit, status, sha)
-        if result is None:
-            continue
-        if result.uncertainty is not None:
-            add("test", "forward", -1, ref, "uncertainty_mm", float(np.mean(result.uncertainty)) * 1000, "mm")
-        if result.init_spread_m is not None:
-            add("test", "forward", -1, ref, "init_spread_mm", result.init_spread_m * 1000, "mm")
-        trace = result.trace
-        if trace is not None:
-            add("test", "forward", -1, ref, "iterations", trace.iterations, "")
-            add("test", "forward", -1, ref, "converged", float(trace.converged), "", higher=True)
-            # a converged descent stays where it stopped: pad to _TRACE_LENGTH so every frame
-            # contributes to every iteration's mean
-            pad = max(0, _TRACE_LENGTH + 1 - len(trace.vertices))
-            steps = list(zip(trace.vertices, trace.seconds)) + [(trace.vertices[-1], trace.seconds[-1])] * pad
-            for k, (verts, seconds) in enumerate(steps):
-                err = np.linalg.norm(verts - frame.body.vertices, axis=1) * 100
-                add("descent", "forward", k, ref, "descent_vertex_error_cm", err.mean(), "cm")
-                for name, mask in regions.items():
-                    add("descent", "forward", k, ref, f"descent_vertex_error_cm_{name}", err[mask].mean(), "cm")
-                add("descent", "forward", k, ref, "descent_seconds", seconds, "s")
+        # image methods: one query per view (LVD Table 1's yaws); scan methods: one per frame
+        for view, query in Query.registration_queries(frame, body, cls.spec):
+            _score_registration(method, cell, query, frame, protocol, regressor, regions, mesh_dir,
+                                prediction_name(ref.action, ref.index, view), predict_stage, partial(add, view))
     return rows
+
+
+def _score_registration(method, cell: Cell, query, frame, protocol, regressor, regions, mesh_dir: Path, name: str,
+                        predict_stage: dict, add) -> None:
+    """Predict one registration query and ``add`` the rows of its stages, descent and spread
+    (``frame`` names the rows and is the ground truth)."""
+    from avatarbench.methods.base import Registration
+    from avatarbench.metrics.protocols import evaluate
+
+    ref = frame
+    w, c = time.perf_counter(), time.process_time()
+    try:
+        result = method.predict(query)
+        if not isinstance(result, Registration):
+            raise TypeError(f"{cell.method}.predict returned {type(result).__name__}, not a Registration")
+        frame_error = None
+    except Exception as exc:  # every stage of a failed frame gets the protocol's penalties
+        result, frame_error = None, f"{type(exc).__name__}: {exc}"
+    predict_stage["wall_s"] += time.perf_counter() - w
+    predict_stage["cpu_s"] += time.process_time() - c
+    stages = result.stages if result is not None else dict.fromkeys(method.registration_stages)
+    for stage, mesh in stages.items():
+        row = evaluate(mesh, frame.clothed, protocol, gt_body=frame.body, joint_regressor=regressor, seed=cell.seed)
+        status = "failed" if frame_error else row["status"]
+        sha = None
+        if mesh is not None and mesh.n_vertices:
+            extras = {}
+            if stage == "forward" and result.uncertainty is not None:
+                extras["uncertainty"] = np.asarray(result.uncertainty, dtype=np.float64)
+            sha = _save_prediction(mesh, mesh_dir / f"{stage}-{name}.npz", **extras)
+        for m in protocol.metrics:
+            add("test", stage, -1, ref, m.key, row[m.key], m.unit, status, sha)
+    if result is None:
+        return
+    if result.uncertainty is not None:
+        add("test", "forward", -1, ref, "uncertainty_mm", float(np.mean(result.uncertainty)) * 1000, "mm")
+    if result.init_spread_m is not None:
+        add("test", "forward", -1, ref, "init_spread_mm", result.init_spread_m * 1000, "mm")
+    trace = result.trace
+    if trace is not None:
+        add("test", "forward", -1, ref, "iterations", trace.iterations, "")
+        add("test", "forward", -1, ref, "converged", float(trace.converged), "", higher=True)
+        # a converged descent stays where it stopped: pad to _TRACE_LENGTH so every frame
+        # contributes to every iteration's mean
+        pad = max(0, _TRACE_LENGTH + 1 - len(trace.vertices))
+        steps = list(zip(trace.vertices, trace.seconds)) + [(trace.vertices[-1], trace.seconds[-1])] * pad
+        for k, (verts, seconds) in enumerate(steps):
+            err = np.linalg.norm(verts - frame.body.vertices, axis=1) * 100
+            add("descent", "forward", k, ref, "descent_vertex_error_cm", err.mean(), "cm")
+            for region, mask in regions.items():
+                add("descent", "forward", k, ref, f"descent_vertex_error_cm_{region}", err[mask].mean(), "cm")
+            add("descent", "forward", k, ref, "descent_seconds", seconds, "s")
 
 
 def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, eval_splits: tuple[str, ...],
@@ -335,11 +356,11 @@ def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, e
                         row["status"], row["error"] = "failed", frame_error
                     sha = None
                     if pred is not None and pred.n_vertices:
-                        sha = _save_prediction(pred, mesh_dir / f"{split}-{ref.action}-{ref.index:04d}.npz")
+                        sha = _save_prediction(pred, mesh_dir / f"{split}-{prediction_name(ref.action, ref.index)}.npz")
                     for m in protocol.metrics:
                         rows.append({"method": cell.method, "subject": cell.subject, "cloth_type": cell.cloth_type,
                                      "budget": str(cell.budget), "seed": cell.seed, "split": split, "stage": "",
-                                     "iteration": -1, "action": ref.action, "frame": ref.index, "metric": m.key,
+                                     "iteration": -1, "view": -1, "action": ref.action, "frame": ref.index, "metric": m.key,
                                      "value": float(row[m.key]), "unit": m.unit,
                                      "higher_is_better": m.higher_is_better, "frame_status": row["status"],
                                      "iou_method": row.get("iou_method"), "mesh_sha256": sha})

@@ -15,7 +15,7 @@ _KNOWN_KEYS = {"name", "description", "dataset", "protocol", "methods", "budgets
 # registration methods (LVD, chamfer-fit): their protocol and every how-many-th frame of each
 # test subject they register (fitting every frame of a long sequence adds little)
 _REGISTRATION_DEFAULTS = {"protocol": "lvd-registration-v1", "frame_stride": 1}
-PLOTS = ("budget", "convergence")
+PLOTS = ("budget", "convergence", "bars")
 
 
 class SuiteError(ValueError):
@@ -31,8 +31,12 @@ class TableSpec:
     ``<stage>_s``, e.g. ``fit_s``; the column ``subject_cloth`` is "subject-cloth type"), as
     MetaAvatar's per-subject fine-tuning-time table. ``plot: budget`` also draws each metric
     against the number of fitting frames, one line per method; ``plot: convergence`` each
-    metric against the descent iteration, one panel per method (LVD's convergence figure;
-    `avatarbench table --plots`).
+    metric against the descent iteration and the seconds (LVD's convergence figure); ``plot:
+    bars`` each metric as bars per row (`avatarbench table --plots`). ``average: true`` adds
+    a column ``avg``: per subject the mean over the other columns (LVD Table 1's average over
+    viewing angles). ``reported``
+    names a table of `avatarbench.leaderboard.reported` printed beside this one (the paper's
+    own numbers on its own data, labelled as such).
     """
 
     name: str
@@ -43,6 +47,8 @@ class TableSpec:
     where: dict = field(default_factory=dict)
     source: str = "scores"
     plot: str | None = None
+    average: bool = False
+    reported: str | None = None
 
 
 @dataclass(frozen=True)
@@ -116,12 +122,19 @@ def load_suite(name_or_path: str | Path) -> Suite:
             tables.append(TableSpec(name=t["name"], title=t.get("title", t["name"]), rows=t.get("rows", "method"),
                                     columns=t.get("columns", "split"), metrics=tuple(t["metrics"]),
                                     where={k: str(v) for k, v in (t.get("where") or {}).items()},
-                                    source=t.get("source", "scores"), plot=t.get("plot")))
+                                    source=t.get("source", "scores"), plot=t.get("plot"),
+                                    average=bool(t.get("average", False)), reported=t.get("reported")))
         except (KeyError, TypeError) as exc:
             raise SuiteError(f"{source}: bad table {t!r} ({exc})") from exc
         if tables[-1].source not in ("scores", "timings") or tables[-1].plot not in (None, *PLOTS):
             raise SuiteError(f"{source}: table {t['name']!r}: source is 'scores' or 'timings', "
                              f"plot is one of {', '.join(PLOTS)} or absent")
+        if tables[-1].reported is not None:
+            from avatarbench.leaderboard.reported import reported_tables
+
+            if tables[-1].reported not in reported_tables():
+                raise SuiteError(f"{source}: table {t['name']!r}: unknown reported table {tables[-1].reported!r}; "
+                                 f"known: {', '.join(reported_tables())}")
     budgets = tuple(b if b == "one" else int(b) for b in data.get("budgets", [1]))
     return Suite(name=data["name"], description=data.get("description", ""), dataset=data["dataset"],
                  protocol=data.get("protocol"), methods=tuple(methods), budgets=budgets,

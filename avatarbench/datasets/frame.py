@@ -27,6 +27,8 @@ class Frame:
         depth_points / depth_normals: (N, 3) a depth-derived point cloud, when rendered.
         scan_points: (N, 3) a simulated scan of the clothed mesh (`avatarbench.datasets.scan`),
             when the task registers scans.
+        views: {yaw degrees: `avatarbench.datasets.views.ViewImage`} normal-map / silhouette
+            images of the clothed mesh, when the task estimates bodies from images.
     """
 
     subject: str
@@ -43,6 +45,7 @@ class Frame:
     depth_points: np.ndarray | None = None
     depth_normals: np.ndarray | None = None
     scan_points: np.ndarray | None = None
+    views: dict | None = None
 
 
 def load_frame_npz(path: str | Path, faces: np.ndarray, *, subject: str = "", cloth_type: str = "",

@@ -43,23 +43,6 @@ def _png(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _plot(agg: pd.DataFrame, metric: str, title: str) -> bytes:
-    from avatarbench.leaderboard.figures import figure_png, new_figure
-
-    d = agg[agg["metric"] == metric]
-    rows, cols = list(dict.fromkeys(d["row"])), list(dict.fromkeys(d["column"]))
-    fig, ax = new_figure(7, 3.2)
-    width = 0.8 / max(len(cols), 1)
-    for k, col in enumerate(cols):
-        sub = d[d["column"] == col].set_index("row").reindex(rows)
-        x = np.arange(len(rows)) + k * width
-        err = np.vstack([sub["mean"] - sub["lo"], sub["hi"] - sub["mean"]])
-        ax.bar(x, sub["mean"], width, yerr=err, capsize=3, label=str(col))
-    ax.set_xticks(np.arange(len(rows)) + width * (len(cols) - 1) / 2, rows)
-    unit = d["unit"].iloc[0] if len(d) else ""
-    return figure_png(fig, ax, f"{metric}" + (f" [{unit}]" if unit else ""), title)
-
-
 def _thumbnails(runs: pd.DataFrame, scores: pd.DataFrame, results_dir: Path, img_dir: Path) -> list[tuple[str, str]]:
     """(caption, file) pairs: one predicted frame per method next to its ground truth."""
     from avatarbench.datasets.render import Camera, normal_image
@@ -77,7 +60,7 @@ def _thumbnails(runs: pd.DataFrame, scores: pd.DataFrame, results_dir: Path, img
         first = rows.iloc[-1]  # a registration's last stage; an avatar's only mesh
         stage = first["stage"] if isinstance(first.get("stage"), str) and first.get("stage") else ""
         prefix = stage or first["split"]
-        mesh_file = results_dir / "meshes" / run["cell"] / f"{prefix}-{first['action']}-{int(first['frame']):04d}.npz"
+        mesh_file = _mesh_path(results_dir, run["cell"], prefix, first)
         if not mesh_file.exists():
             continue
         with np.load(mesh_file) as z:
@@ -91,6 +74,16 @@ def _thumbnails(runs: pd.DataFrame, scores: pd.DataFrame, results_dir: Path, img
         name = f"thumb-{method}.png"
         atomic_write_bytes(img_dir / name, _png(normal_image(pred, cam)))
         label = f"{first['split']} {first['action']} #{int(first['frame'])}"
+        view = _view_of(first)
+        if view >= 0:  # an image method: show its input too
+            from avatarbench.datasets.views import render_view, view_camera
+
+            label += f", view {view} deg"
+            image = render_view(frame.clothed, view_camera(frame.clothed, view, size=128)).image
+            rgb = np.where(image[..., 3:] > 0, (0.5 * (image[..., :3] * [1, -1, -1] + 1)) * 255, 255)
+            input_name = f"thumb-{method}-input.png"
+            atomic_write_bytes(img_dir / input_name, _png(rgb.astype(np.uint8)))
+            out.append((f"{method} input: normal map, {label}", input_name))
         out.append((f"{method}{' ' + stage if stage else ''}: {label}", name))
         if stage:
             out.append(_uncertainty_thumbnail(method, run, rows, results_dir, img_dir, cam))
@@ -104,6 +97,20 @@ def _thumbnails(runs: pd.DataFrame, scores: pd.DataFrame, results_dir: Path, img
     return [o for o in out if o is not None]
 
 
+def _view_of(row) -> int:
+    """A score row's view (yaw, degrees), -1 for none or rows stored before views existed."""
+    view = row.get("view")
+    return -1 if view is None or pd.isna(view) else int(view)
+
+
+def _mesh_path(results_dir: Path, cell: str, prefix: str, row) -> Path:
+    """Where the runner stored the prediction a score row refers to."""
+    from avatarbench.benchmarks.runner import prediction_name
+
+    name = prediction_name(row["action"], int(row["frame"]), _view_of(row))
+    return results_dir / "meshes" / cell / f"{prefix}-{name}.npz"
+
+
 def _uncertainty_thumbnail(method, run, rows, results_dir: Path, img_dir: Path, cam) -> tuple[str, str] | None:
     """The forward stage's mesh coloured by its per-vertex uncertainty (LVD Eq. 3), when stored."""
     from avatarbench.datasets.render import value_image
@@ -112,8 +119,7 @@ def _uncertainty_thumbnail(method, run, rows, results_dir: Path, img_dir: Path, 
     forward = rows[rows["stage"] == "forward"]
     if forward.empty:
         return None
-    f = forward.iloc[0]
-    path = results_dir / "meshes" / run["cell"] / f"forward-{f['action']}-{int(f['frame']):04d}.npz"
+    path = _mesh_path(results_dir, run["cell"], "forward", forward.iloc[0])
     with np.load(path) as z:
         if "uncertainty" not in z.files:
             return None
@@ -127,7 +133,7 @@ def build_site(results_dir: str | Path, out_dir: str | Path) -> Path:
     """Write ``out_dir/index.html`` (and ``out_dir/img/``) for every suite in the store."""
     from avatarbench.benchmarks.suite import SuiteError, load_suite
     from avatarbench.leaderboard.store import ResultsStore
-    from avatarbench.leaderboard.tables import aggregate, render_table, suite_plots, table_rows
+    from avatarbench.leaderboard.tables import aggregate, bar_plot, render_table, suite_plots, table_rows
     from avatarbench.methods.registry import MethodNotFound, get_method
 
     results_dir, out_dir = Path(results_dir), Path(out_dir)
@@ -157,9 +163,13 @@ def build_site(results_dir: str | Path, out_dir: str | Path) -> Path:
             rows = table_rows(spec, suite_scores, suite_runs, suite_timings)
             agg = aggregate(rows, spec)
             parts.append(render_table(agg, spec, fmt="html", ranked=ranked))
+            if spec.reported:  # the paper's own numbers on its data, beside ours
+                from avatarbench.leaderboard.reported import render_reported
+
+                parts.append(render_reported(spec.reported, "html"))
             if k == 0 and not agg.empty:
                 name = f"plot-{suite.name}.png"
-                atomic_write_bytes(img_dir / name, _plot(agg, spec.metrics[0], spec.title))
+                atomic_write_bytes(img_dir / name, bar_plot(agg, spec.metrics[0], spec.title))
                 parts.append(f"<p><img src='img/{name}' alt='{html.escape(spec.metrics[0])} per method'></p>")
             if spec.plot and not agg.empty:  # the analyses: budget curves, convergence
                 for plot_name, png in suite_plots(spec, rows, suite_runs):

@@ -8,7 +8,7 @@ import pandas as pd
 from avatarbench.benchmarks.suite import TableSpec
 
 __all__ = ["aggregate", "render_table", "bootstrap_interval", "stage_times", "table_rows", "budget_plot",
-           "convergence_plot", "suite_plots", "FORMATS"]
+           "convergence_plot", "bar_plot", "suite_plots", "FORMATS"]
 
 FORMATS = ("md", "tex", "html", "csv")
 
@@ -39,6 +39,11 @@ def aggregate(scores: pd.DataFrame, spec: TableSpec) -> pd.DataFrame:
     per_subject = (df.groupby([spec.rows, spec.columns, "metric", "subject"], sort=False)
                    .agg(value=("value", "mean"), higher_is_better=("higher_is_better", "first"), unit=("unit", "first"))
                    .reset_index())
+    if spec.average and len(per_subject):  # a subject's mean over the columns, as one more column
+        avg = (per_subject.groupby([spec.rows, "metric", "subject"], sort=False)
+               .agg(value=("value", "mean"), higher_is_better=("higher_is_better", "first"), unit=("unit", "first"))
+               .reset_index().assign(**{spec.columns: "avg"}))
+        per_subject = pd.concat([per_subject.astype({spec.columns: str}), avg], ignore_index=True)
     out = []
     for (row, col, metric), g in per_subject.groupby([spec.rows, spec.columns, "metric"], sort=False):
         lo, hi = bootstrap_interval(g["value"].to_numpy())
@@ -157,32 +162,69 @@ def budget_plot(scores: pd.DataFrame, runs: pd.DataFrame, spec: TableSpec, metri
 def convergence_plot(scores: pd.DataFrame, spec: TableSpec) -> bytes:
     """PNG: each of the table's error metrics (mean over subjects) against the descent
     iteration, one line per method and metric (LVD's convergence figure: all vertices and each
-    body region); a table's ``where`` filter applies. Metrics in seconds are left out."""
+    body region); a table's ``where`` filter applies. When the table has a metric in seconds
+    (``descent_seconds``), a second panel draws the same errors against the mean seconds at
+    each iteration (LVD's error-vs-time plot)."""
     from avatarbench.leaderboard.figures import figure_png, new_figure
 
-    df = scores[scores["metric"].isin(spec.metrics) & (scores["unit"] != "s")]
+    df = scores[scores["metric"].isin(spec.metrics)]
     for key, value in spec.where.items():
         df = df[df[key].astype(str) == value]
     if df.empty or "iteration" not in df.columns:
         raise ValueError(f"{spec.name}: no per-iteration scores to plot")
-    per_subject = df.groupby(["method", "metric", "iteration", "subject"], sort=False)["value"].mean().reset_index()
-    mean = per_subject.groupby(["method", "metric", "iteration"], sort=False)["value"].mean().reset_index()
-    fig, ax = new_figure(6, 3.6)
-    for (method, metric), g in mean.groupby(["method", "metric"], sort=False):
+    per_subject = df.groupby(["method", "metric", "unit", "iteration", "subject"], sort=False)["value"].mean()
+    mean = per_subject.groupby(["method", "metric", "unit", "iteration"], sort=False).mean().reset_index()
+    seconds = mean[mean["unit"] == "s"]
+    errors = mean[mean["unit"] != "s"]
+    if errors.empty:
+        raise ValueError(f"{spec.name}: no per-iteration errors to plot")
+    fig, axes = new_figure(10 if len(seconds) else 6, 3.6, ncols=2 if len(seconds) else 1)
+    axes = np.atleast_1d(axes)
+    for (method, metric), g in errors.groupby(["method", "metric"], sort=False):
         g = g.sort_values("iteration")
         region = metric.rsplit("_cm_", 1)[1] if "_cm_" in metric else "all vertices"
-        ax.plot(g["iteration"], g["value"], marker="o", markersize=3, label=f"{method}: {region}",
-                linewidth=2.0 if region == "all vertices" else 1.0)
-    ax.set_xlabel("iteration")
-    unit = df["unit"].iloc[0]
-    return figure_png(fig, ax, f"error [{unit}]" if unit else "error", spec.title, title_size=9)
+        style = {"marker": "o", "markersize": 3, "linewidth": 2.0 if region == "all vertices" else 1.0}
+        axes[0].plot(g["iteration"], g["value"], label=f"{method}: {region}", **style)
+        t = seconds[seconds["method"] == method].set_index("iteration")["value"]
+        if len(seconds) and len(t):
+            axes[1].plot(t.reindex(g["iteration"]).to_numpy(), g["value"], label=f"{method}: {region}", **style)
+    axes[0].set_xlabel("iteration")
+    if len(seconds):
+        axes[1].set_xlabel("seconds since the input arrived (mean)")
+    unit = errors["unit"].iloc[0]
+    return figure_png(fig, axes, f"error [{unit}]" if unit else "error", spec.title, title_size=9)
+
+
+def bar_plot(agg: pd.DataFrame, metric: str, title: str) -> bytes:
+    """PNG: bars of ``metric`` per table row, one bar per column, with the 95% intervals, from
+    `aggregate`'s output."""
+    from avatarbench.leaderboard.figures import figure_png, new_figure
+
+    d = agg[agg["metric"] == metric]
+    if d.empty:
+        raise ValueError(f"no aggregated values of {metric!r} to plot")
+    rows, cols = list(dict.fromkeys(d["row"])), list(dict.fromkeys(d["column"]))
+    fig, ax = new_figure(7, 3.2)
+    width = 0.8 / max(len(cols), 1)
+    for k, col in enumerate(cols):
+        sub = d[d["column"] == col].set_index("row").reindex(rows)
+        x = np.arange(len(rows)) + k * width
+        err = np.vstack([sub["mean"] - sub["lo"], sub["hi"] - sub["mean"]])
+        ax.bar(x, sub["mean"], width, yerr=err, capsize=3, label=str(col))
+    ax.set_xticks(np.arange(len(rows)) + width * (len(cols) - 1) / 2, [str(r) for r in rows])
+    unit = d["unit"].iloc[0]
+    return figure_png(fig, ax, f"{metric}" + (f" [{unit}]" if unit else ""), title)
 
 
 def suite_plots(spec: TableSpec, scores: pd.DataFrame, runs: pd.DataFrame) -> list[tuple[str, bytes]]:
-    """The plots a table asks for, as (name, PNG bytes): one per metric for ``plot: budget``,
-    one for ``plot: convergence``; none without a plot or scores."""
+    """The plots a table asks for, as (name, PNG bytes): one per metric for ``plot: budget``
+    and ``plot: bars`` (the table's values as bars), one for ``plot: convergence``; none
+    without a plot or scores."""
     if spec.plot is None or scores.empty:
         return []
+    if spec.plot == "bars":
+        agg = aggregate(scores, spec)
+        return [(f"{spec.name}-{m}", bar_plot(agg, m, spec.title)) for m in spec.metrics if (agg["metric"] == m).any()]
     if spec.plot == "budget":
         return [(f"{spec.name}-{metric}", budget_plot(scores, runs, spec, metric)) for metric in spec.metrics]
     return [(spec.name, convergence_plot(scores, spec))]

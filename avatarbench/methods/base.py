@@ -33,7 +33,10 @@ class MethodSpec:
     ``inputs`` names observations the harness must render for the method's frames and
     queries: ``"depth"`` gives every fitting / training frame and every query MetaAvatar's
     depth points (`avatarbench.datasets.render.frame_with_depth`); ``"scan"`` a simulated scan
-    (`avatarbench.datasets.scan.frame_with_scan`). ``task`` is ``"avatar"`` (fit a subject's
+    (`avatarbench.datasets.scan.frame_with_scan`); ``"image"`` normal-map / silhouette views
+    (`avatarbench.datasets.views.frame_with_views`: LVD's four yaws for queries, four seeded
+    yaws per training frame); ``"gt_pose"`` the ground-truth pose in image queries (unranked
+    references only). ``task`` is ``"avatar"`` (fit a subject's
     frames, predict the clothed mesh for query poses) or ``"registration"`` (learn on the
     training subjects in `prepare`, then predict the body mesh from each test scan alone;
     `fit` is not called).
@@ -94,7 +97,8 @@ class Query:
     ``pose`` (24, 3) axis-angle, ``transl`` (3,), ``bone_transforms`` (24, 4, 4), ``joints``
     (24, 3); ``depth_points`` / ``depth_normals`` (N, 3) where the task gives an observation;
     ``scan_points`` (N, 3) the scan to register, for body-fitting methods (whose queries carry
-    no pose: ``pose``, ``bone_transforms`` and ``joints`` are then None).
+    no pose: ``pose``, ``bone_transforms`` and ``joints`` are then None); ``view`` (a
+    `avatarbench.datasets.views.ViewImage`) the single image of image-based body estimation.
     ``oracle_mesh`` is set only for methods whose spec is not ranked (the ground-truth oracle).
     """
 
@@ -107,6 +111,7 @@ class Query:
     oracle_mesh: Mesh | None = None
     scan_points: np.ndarray | None = None
     body: Any = None
+    view: Any = None
 
     @classmethod
     def from_frame(cls, frame: Frame, *, oracle: bool = False) -> "Query":
@@ -122,6 +127,26 @@ class Query:
         if frame.scan_points is None:
             raise ValueError(f"{frame.subject}/{frame.action}/{frame.index}: frame has no scan")
         return cls(None, None, None, None, scan_points=frame.scan_points, body=body)
+
+    @classmethod
+    def registration_queries(cls, frame: Frame, body: Any, spec: "MethodSpec") -> list[tuple[int, "Query"]]:
+        """A registration method's queries of a frame, as (view, query): one per view (yaw in
+        degrees) for image methods, one scan query (view -1) otherwise."""
+        if "image" not in spec.inputs:
+            return [(-1, cls.scan_of_frame(frame, body))]
+        with_pose = "gt_pose" in spec.inputs
+        return [(int(round(yaw)), cls.view_of_frame(frame, body, yaw, with_pose=with_pose))
+                for yaw in sorted(frame.views or ())]
+
+    @classmethod
+    def view_of_frame(cls, frame: Frame, body: Any, yaw_deg: float, *, with_pose: bool = False) -> "Query":
+        """An image query: one view of the frame and the body model to fit. ``with_pose`` also
+        gives the ground-truth pose and translation, for unranked references only (the mean
+        body posed like the subject)."""
+        if not frame.views or float(yaw_deg) not in frame.views:
+            raise ValueError(f"{frame.subject}/{frame.action}/{frame.index}: frame has no view at yaw {yaw_deg}")
+        pose = (frame.pose, frame.transl) if with_pose else (None, None)
+        return cls(*pose, None, None, body=body, view=frame.views[float(yaw_deg)])
 
 
 @dataclass(frozen=True, eq=False)

@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-__all__ = ["BodyParams", "fit_to_vertices", "fit_to_scan", "fit_displacements", "chamfer_squared",
+__all__ = ["BodyParams", "fit_to_vertices", "fit_to_scan", "fit_displacements", "chamfer_squared", "shape_codec",
            "initial_params", "uniform_laplacian"]
 
 
@@ -38,7 +38,7 @@ class BodyParams:
     final_loss: float = float("nan")
 
 
-def _shape_codec(body):
+def shape_codec(body):
     """(to unconstrained, from unconstrained) maps of shape vectors: Anny's phenotypes live in
     [0, 1] and are optimised through a logit; other models' shapes are unbounded."""
     from avatarbench.datasets.anny_body import AnnyBody
@@ -75,7 +75,7 @@ def _optimise(body, init: BodyParams, loss_fn, steps: int, device, pose_prior: f
     if steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
     dev = torch.device(device)
-    encode, decode = _shape_codec(body)
+    encode, decode = shape_codec(body)
     z = encode(torch.tensor(init.shape[None], dtype=torch.float64, device=dev)).detach().requires_grad_(True)
     rot = torch.tensor(init.rotations[None], dtype=torch.float64, device=dev, requires_grad=True)
     transl = torch.tensor(init.transl[None], dtype=torch.float64, device=dev, requires_grad=True)

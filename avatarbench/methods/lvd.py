@@ -13,7 +13,8 @@
   stages, all returned for scoring. The per-vertex uncertainty of Eq. 3 (spread of restarts
   from perturbed results) and the spread over random initialisations come with it.
 
-Only the voxel (scan) variant is implemented; the image variant (hourglass features) is not.
+The image variant, with the training loop and the descent shared from here, is
+`avatarbench.methods.lvd_image`.
 """
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ from avatarbench.methods.base import Method, MethodSpec, Query, Registration, Tr
 from avatarbench.methods.nn.progress import progress
 from avatarbench.methods.presets import load_presets
 
-__all__ = ["LVD", "ScanExample", "training_points"]
+__all__ = ["LVD", "VertexDescentMethod", "ScanExample", "training_points"]
 
 REQUIRED = ("grid_resolution", "truncation", "scan_half_size_m", "encoder_channels", "displacement", "width",
             "epochs", "decay_epochs", "batch", "lr", "points_per_scan", "near_surface_share", "near_surface_sigma",
@@ -62,83 +63,62 @@ def training_points(surface: np.ndarray, n: int, near_share: float, sigma: float
     return np.concatenate([near, rng.uniform(-1.0, 1.0, (n - n_near, 3))]).astype(np.float32)
 
 
-class LVD(Method):
-    """LVD, voxel variant (see the module docstring); parameters: the keys of
-    ``methods/presets/lvd.yaml``."""
+class VertexDescentMethod(Method):
+    """What LVD's voxel and image variants share: parameter checks, the training loop of the
+    displacement field and the descent with its uncertainty and initialisation spread.
 
-    spec = MethodSpec(
-        name="lvd", title="LVD (voxel)", task="registration", inputs=("scan",), status="partial",
-        paper="Corona et al. Learned Vertex Descent (ECCV 2022): scan registration with an IF-Net backbone",
-        presets=load_presets("lvd", "lvd"),
-    )
-    prepare_keys = ("grid_resolution", "truncation", "scan_half_size_m", "encoder_channels", "displacement", "width",
-                    "epochs", "decay_epochs", "batch", "lr", "points_per_scan", "near_surface_share",
-                    "near_surface_sigma", "clip_share")
+    A subclass builds ``self.encoder`` and ``self.field`` (`_build`), turns training frames
+    into examples with ``vertices``, ``surface`` (normalised) and ``clip``, and gives
+    `_train_field` the features of a batch of examples at query points."""
+
+    required: tuple[str, ...] = ()
+    fits: tuple[str, ...] = FITS
 
     def __init__(self, seed: int = 0, device: str = "cpu", **params: Any):
         import torch
 
         super().__init__(seed=seed, device=device, **params)
-        missing = [k for k in REQUIRED if k not in params]
+        name = self.spec.name
+        missing = [k for k in self.required if k not in params]
         if missing:
-            raise ValueError(f"lvd: missing parameter(s) {missing}; start from a preset ({sorted(self.spec.presets)})")
+            raise ValueError(f"{name}: missing parameter(s) {missing}; start from a preset ({sorted(self.spec.presets)})")
         if params["init"] not in INITS:
-            raise ValueError(f"lvd: init must be one of {INITS}, got {params['init']!r}")
-        if params["fit"] not in FITS:
-            raise ValueError(f"lvd: fit must be one of {FITS}, got {params['fit']!r}")
+            raise ValueError(f"{name}: init must be one of {INITS}, got {params['init']!r}")
+        if params["fit"] not in self.fits:
+            raise ValueError(f"{name}: fit must be one of {self.fits}, got {params['fit']!r}")
         self.p = dict(params)
         self.torch_device = torch.device(device)
         self.encoder = self.field = None
         self.faces: np.ndarray | None = None
         self.losses: list[float] = []
 
-    def _build(self, n_vertices: int) -> None:
-        from avatarbench.methods.nn.vertex_descent import DisplacementField
-        from avatarbench.methods.nn.voxel_encoder import IFNetEncoder
-
-        self.encoder = IFNetEncoder(tuple(self.p["encoder_channels"]), displacement=self.p["displacement"]
-                                    ).to(self.torch_device)
-        self.field = DisplacementField(self.encoder.feature_size, n_vertices, self.p["width"]).to(self.torch_device)
-
-    # ----- prepare ------------------------------------------------------------------------
-
-    def prepare(self, train: TrainData) -> None:
+    def _train_field(self, examples: list, features) -> None:
+        """Adam with a constant then linearly decaying learning rate, L1 on clipped
+        displacement targets at ``points_per_scan`` points per example; ``features(chosen,
+        points)`` gives the (B, M, F) features of a batch of examples at points (B, M, 3)."""
         import torch
 
+        from avatarbench.methods.nn.schedule import constant_then_linear_decay
         from avatarbench.methods.nn.vertex_descent import displacement_targets
 
-        torch.manual_seed(self.seed)
         rng = np.random.default_rng(self.seed)
-        frames = [f for s in train.subjects for f in s.frames]
-        if not frames:
-            raise ValueError("lvd: no training frames")
-        if any(f.scan_points is None for f in frames):
-            raise ValueError("lvd trains on scans: frames without scan_points were given")
-        self.faces = np.asarray(train.subjects[0].faces)
-        examples = [ScanExample(f.scan_points, f.body.vertices, self.p)
-                    for f in progress(frames, "lvd: distance grids")]
-        self._build(examples[0].vertices.shape[0])
         params = list(self.encoder.parameters()) + list(self.field.parameters())
         opt = torch.optim.Adam(params, lr=self.p["lr"], betas=(0.9, 0.999))
         const, decay = self.p["epochs"], self.p["decay_epochs"]
-        sched = torch.optim.lr_scheduler.LambdaLR(  # constant for `epochs`, then linearly towards 0
-            opt, lambda e: 1.0 if e < const else max(0.0, 1 - (e - const + 1) / (decay + 1)))
-        batch = self.p["batch"]
-        dev = self.torch_device
+        sched = constant_then_linear_decay(opt, const, decay)
+        batch, dev = self.p["batch"], self.torch_device
         self.losses = []
-        for _ in progress(range(const + decay), "lvd: epochs"):
+        for _ in progress(range(const + decay), f"{self.spec.name}: epochs"):
             order = rng.permutation(len(examples))
             for s in range(0, len(order), batch):
                 chosen = [examples[i] for i in order[s:s + batch]]
-                grids = torch.as_tensor(np.stack([e.grid for e in chosen])[:, None], device=dev)
                 pts = torch.as_tensor(np.stack([
                     training_points(e.surface, self.p["points_per_scan"], self.p["near_surface_share"],
                                     self.p["near_surface_sigma"], rng) for e in chosen]), device=dev)
                 verts = torch.as_tensor(np.stack([e.vertices for e in chosen]), device=dev)
-                clips = torch.as_tensor([e.clip for e in chosen], device=dev)
-                target = torch.stack([displacement_targets(pts[i:i + 1], verts[i:i + 1], float(clips[i]))[0]
-                                      for i in range(len(chosen))])
-                pred = self.field(self.encoder.features(self.encoder(grids), pts), pts)
+                target = torch.cat([displacement_targets(pts[i:i + 1], verts[i:i + 1], float(np.float32(e.clip)))
+                                    for i, e in enumerate(chosen)])
+                pred = self.field(features(chosen, pts), pts)
                 loss = (pred - target).abs().mean()
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -168,59 +148,39 @@ class LVD(Method):
     def fit(self, subject) -> None:
         """Registration learns everything in `prepare`; nothing is fitted per subject."""
 
-    # ----- predict ------------------------------------------------------------------------
-
-    def _start(self, body, n: int, rng: np.random.Generator) -> np.ndarray:
+    def _start(self, body, n: int, rng: np.random.Generator, half_size: float) -> np.ndarray:
         """(V, 3) normalised start of the descent: every vertex at one point, or the rest body."""
         if self.p["init"] == "origin":
             return np.zeros((n, 3))
         if self.p["init"] == "random":
             return np.repeat(rng.uniform(-0.5, 0.5, (1, 3)), n, axis=0)
         if body is None:
-            raise ValueError("lvd: init 'rest' needs the query's body model")
+            raise ValueError(f"{self.spec.name}: init 'rest' needs the query's body model")
         rest = body.rest_vertices(body.default_shape())[0].detach().cpu().numpy()
-        return (rest - rest.mean(0)) / self.p["scan_half_size_m"]
+        return (rest - rest.mean(0)) / half_size
 
-    def predict(self, query: Query) -> Registration:
+    def _descend(self, step, body, rng: np.random.Generator, half_size: float, started: float):
+        """Vertex descent from the configured start, then the restarts of Eq. 3 around the
+        result and from random per-vertex positions. Returns (vertices (V, 3) normalised,
+        trace in normalised units, uncertainty (V,) and mean init spread, in metres)."""
         import torch
 
-        from avatarbench.datasets.scan import ScanBox, distance_grid
         from avatarbench.methods.nn.vertex_descent import vertex_descent
 
-        if self.encoder is None:
-            raise RuntimeError("lvd: predict before prepare")
-        scan = check_scan(query.scan_points)
-        rng = np.random.default_rng(self.seed)
-        started = time.perf_counter()
-        box = ScanBox.of_points(scan, self.p["scan_half_size_m"])
         n = self.field.n_vertices
+        tol = self.p["tolerance_m"] / half_size
         with torch.no_grad():
-            grid = torch.as_tensor(distance_grid(scan, box, self.p["grid_resolution"], self.p["truncation"]),
-                                   device=self.torch_device)
-            volumes = self.encoder(grid[None, None])
-
-            def step(v):  # (B, V, 3) -> (B, V, 3): each vertex's displacement at its own position
-                vols = [x.expand(len(v), *x.shape[1:]) for x in volumes]
-                return self.field.diagonal(self.encoder.features(vols, v), v)
-
-            tol = self.p["tolerance_m"] / self.p["scan_half_size_m"]
-            start = torch.as_tensor(self._start(query.body, n, rng)[None], dtype=torch.float32,
+            start = torch.as_tensor(self._start(body, n, rng, half_size)[None], dtype=torch.float32,
                                     device=self.torch_device)
             v, trace = vertex_descent(step, start, tolerance=tol, max_iterations=self.p["max_iterations"],
                                       started=started)
-            trace.vertices = [box.denormalise(x) for x in trace.vertices]
-            sigma = self.p["uncertainty_sigma_m"] / self.p["scan_half_size_m"]
+            sigma = self.p["uncertainty_sigma_m"] / half_size
             noise = torch.randn(self.p["uncertainty_samples"], n, 3, generator=_gen(self.seed)) * sigma
             uncertainty = self._spread(step, v[0] + noise.to(self.torch_device), tol)
             # independent uniform positions per vertex in the inner cube, a harder start than one point
             inits = torch.rand(self.p["spread_inits"], n, 3, generator=_gen(self.seed + 1)) * 1.6 - 0.8
             init_spread = self._spread(step, inits.to(self.torch_device), tol)
-        forward = box.denormalise(v[0].double().cpu().numpy())
-        stages = {"forward": Mesh(forward, self.faces, name="lvd forward")}
-        if self.p["fit"] != "none":
-            stages.update(self._fit_body(query.body, forward, scan, rng))
-        return Registration(stages, trace=trace, uncertainty=uncertainty * self.p["scan_half_size_m"],
-                            init_spread_m=float(init_spread.mean()) * self.p["scan_half_size_m"])
+        return (v[0].double().cpu().numpy(), trace, uncertainty * half_size, float(init_spread.mean()) * half_size)
 
     def _spread(self, step, starts, tol: float) -> np.ndarray:
         """(V,) root-mean-square distance of converged vertices from their mean over the
@@ -232,6 +192,78 @@ class LVD(Method):
         out, _ = vertex_descent(step, starts, tolerance=tol, max_iterations=self.p["max_iterations"])
         dev = out - out.mean(0, keepdim=True)
         return dev.square().sum(-1).mean(0).sqrt().double().cpu().numpy()
+
+
+class LVD(VertexDescentMethod):
+    """LVD, voxel variant (see the module docstring); parameters: the keys of
+    ``methods/presets/lvd.yaml``."""
+
+    spec = MethodSpec(
+        name="lvd", title="LVD (voxel)", task="registration", inputs=("scan",),
+        paper="Corona et al. Learned Vertex Descent (ECCV 2022): scan registration with an IF-Net backbone",
+        presets=load_presets("lvd", "lvd"),
+    )
+    required = REQUIRED
+    prepare_keys = ("grid_resolution", "truncation", "scan_half_size_m", "encoder_channels", "displacement", "width",
+                    "epochs", "decay_epochs", "batch", "lr", "points_per_scan", "near_surface_share",
+                    "near_surface_sigma", "clip_share")
+
+    def _build(self, n_vertices: int) -> None:
+        from avatarbench.methods.nn.vertex_descent import DisplacementField
+        from avatarbench.methods.nn.voxel_encoder import IFNetEncoder
+
+        self.encoder = IFNetEncoder(tuple(self.p["encoder_channels"]), displacement=self.p["displacement"]
+                                    ).to(self.torch_device)
+        self.field = DisplacementField(self.encoder.feature_size, n_vertices, self.p["width"]).to(self.torch_device)
+
+    def prepare(self, train: TrainData) -> None:
+        import torch
+
+        torch.manual_seed(self.seed)
+        frames = [f for s in train.subjects for f in s.frames]
+        if not frames:
+            raise ValueError("lvd: no training frames")
+        if any(f.scan_points is None for f in frames):
+            raise ValueError("lvd trains on scans: frames without scan_points were given")
+        self.faces = np.asarray(train.subjects[0].faces)
+        examples = [ScanExample(f.scan_points, f.body.vertices, self.p)
+                    for f in progress(frames, "lvd: distance grids")]
+        self._build(examples[0].vertices.shape[0])
+        dev = self.torch_device
+
+        def features(chosen, pts):
+            grids = torch.as_tensor(np.stack([e.grid for e in chosen])[:, None], device=dev)
+            return self.encoder.features(self.encoder(grids), pts)
+
+        self._train_field(examples, features)
+
+    def predict(self, query: Query) -> Registration:
+        import torch
+
+        from avatarbench.datasets.scan import ScanBox, distance_grid
+
+        if self.encoder is None:
+            raise RuntimeError("lvd: predict before prepare")
+        scan = check_scan(query.scan_points)
+        rng = np.random.default_rng(self.seed)
+        started = time.perf_counter()
+        box = ScanBox.of_points(scan, self.p["scan_half_size_m"])
+        with torch.no_grad():
+            grid = torch.as_tensor(distance_grid(scan, box, self.p["grid_resolution"], self.p["truncation"]),
+                                   device=self.torch_device)
+            volumes = self.encoder(grid[None, None])
+
+        def step(v):  # (B, V, 3) -> (B, V, 3): each vertex's displacement at its own position
+            vols = [x.expand(len(v), *x.shape[1:]) for x in volumes]
+            return self.field.diagonal(self.encoder.features(vols, v), v)
+
+        v, trace, uncertainty, init_spread = self._descend(step, query.body, rng, self.p["scan_half_size_m"], started)
+        trace.vertices = [box.denormalise(x) for x in trace.vertices]
+        forward = box.denormalise(v)
+        stages = {"forward": Mesh(forward, self.faces, name="lvd forward")}
+        if self.p["fit"] != "none":
+            stages.update(self._fit_body(query.body, forward, scan, rng))
+        return Registration(stages, trace=trace, uncertainty=uncertainty, init_spread_m=init_spread)
 
     def _fit_body(self, body, vertices: np.ndarray, scan: np.ndarray, rng: np.random.Generator) -> dict[str, Mesh]:
         from avatarbench.methods.body_fitting import fit_displacements, fit_to_scan, fit_to_vertices

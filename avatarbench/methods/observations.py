@@ -5,12 +5,17 @@ degrees per frame index; a fitting / training frame's yaw is random, seeded by t
 the cell's seed only, so every method of a suite sees the same observation.
 ``"scan"``: a simulated scan of the clothed mesh (`avatarbench.datasets.scan`), seeded the same
 way, for training and test frames alike.
+``"image"``: normal-map / silhouette views of the clothed mesh (`avatarbench.datasets.views`):
+LVD's yaws 0, 90, 180, 270 for a test frame, four evenly spread yaws from a seeded start for a
+training frame. ``"gt_pose"`` is no rendering: it lets image queries carry the pose.
 """
 from __future__ import annotations
 
 import zlib
 
-__all__ = ["observe", "training_view_seed"]
+__all__ = ["observe", "training_view_seed", "INPUTS"]
+
+INPUTS = ("depth", "scan", "image", "gt_pose")
 
 
 def training_view_seed(seed: int, subject: str, cloth_type: str, action: str, index: int) -> int:
@@ -20,9 +25,9 @@ def training_view_seed(seed: int, subject: str, cloth_type: str, action: str, in
 
 def observe(frame, spec, seed: int, *, test: bool):
     """``frame`` with the observations ``spec.inputs`` names attached."""
-    unknown = set(spec.inputs) - {"depth", "scan"}
+    unknown = set(spec.inputs) - set(INPUTS)
     if unknown:
-        raise ValueError(f"{spec.name}: unknown input(s) {sorted(unknown)}; the harness renders 'depth' and 'scan'")
+        raise ValueError(f"{spec.name}: unknown input(s) {sorted(unknown)}; the harness gives {', '.join(INPUTS)}")
     frame_seed = training_view_seed(seed, frame.subject, frame.cloth_type, frame.action, frame.index)
     if "scan" in spec.inputs:
         from avatarbench.datasets.scan import frame_with_scan
@@ -32,4 +37,8 @@ def observe(frame, spec, seed: int, *, test: bool):
         from avatarbench.datasets.render import frame_with_depth
 
         frame = frame_with_depth(frame, view_index=frame.index) if test else frame_with_depth(frame, seed=frame_seed)
+    if "image" in spec.inputs:
+        from avatarbench.datasets.views import VIEW_YAWS, frame_with_views, training_yaws
+
+        frame = frame_with_views(frame, VIEW_YAWS if test else training_yaws(frame_seed, len(VIEW_YAWS)))
     return frame

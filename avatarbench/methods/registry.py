@@ -22,6 +22,9 @@ BUILTIN_METHODS: dict[str, str] = {
     "siren": "avatarbench.methods.ablations:PoseSiren",
     "lvd": "avatarbench.methods.lvd:LVD",
     "chamfer-fit": "avatarbench.methods.chamfer_fit:ChamferFit",
+    "lvd-image": "avatarbench.methods.lvd_image:LVDImage",
+    "param-regressor": "avatarbench.methods.param_regressor:ParamRegressor",
+    "mean-body": "avatarbench.methods.mean_body:MeanBody",
 }
 
 

@@ -139,6 +139,17 @@ def _lvd_registration_v1(pred: Mesh, gt: Mesh, ctx: _Context) -> dict:
     }
 
 
+def _lvd_image_v1(pred: Mesh, gt: Mesh, ctx: _Context) -> dict:
+    body = ctx.gt_body
+    if pred.n_vertices != body.n_vertices:
+        raise MeshError(f"{pred.name or 'prediction'}: {pred.n_vertices} vertices, the body topology has "
+                        f"{body.n_vertices}; V2V is scored by vertex correspondence")
+    return {
+        "v2v_mm": float(v2v(pred, body, correspondence=True).mean()) * M_TO_MM,
+        "v2s_mm": float(v2s(pred, body).mean()) * M_TO_MM,
+    }
+
+
 _LVD_SCAN_METRICS = tuple(
     MetricInfo(f"{kind}_{direction}_mm", "mm", False, "gt_diagonal", f"{kind.upper()} {direction}")
     for direction in ("recon_to_scan", "scan_to_recon")
@@ -206,6 +217,21 @@ PROTOCOLS: dict[str, Protocol] = {
                 MetricInfo("vertex_error_cm", "cm", False, "gt_diagonal", "corresponding body vertices"),
             ) + _LVD_SCAN_METRICS,
             compute=_lvd_registration_v1,
+            needs_body=True,
+        ),
+        Protocol(
+            name="lvd-image-v1",
+            description=(
+                "LVD single-view body estimation (its Table 1): V2V = mean distance between "
+                "corresponding predicted and ground-truth body vertices, mm; V2S = mean distance "
+                "from predicted vertices to the ground-truth body surface (libigl AABB), mm. No "
+                "alignment: the view's camera is known (`datasets.views`)."
+            ),
+            metrics=(
+                MetricInfo("v2v_mm", "mm", False, "gt_diagonal", "corresponding body vertices"),
+                MetricInfo("v2s_mm", "mm", False, "gt_diagonal", "predicted vertices -> GT body surface"),
+            ),
+            compute=_lvd_image_v1,
             needs_body=True,
         ),
     )

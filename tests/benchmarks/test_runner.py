@@ -4,6 +4,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -356,3 +357,47 @@ def test_registration_cells_score_every_stage_and_the_descent(tmp_path):
     assert (after[after.metric == "vertex_error_cm"].sort_values(["cell", "stage", "frame"]).value.to_numpy()
             == before).all()
     assert len(after) == len(scores)  # descent and spread rows kept
+
+
+IMAGE_SUITE = """
+name: tiny-image
+dataset: {name: synthetic-cape, preset: smoke, seed: 0, overrides: {frames_per_action: 5, interpolation_every: 3, interpolation_offset: 1}}
+registration: {protocol: lvd-image-v1, frame_stride: 10}
+methods:
+  - {name: lvd-image, preset: smoke, params: %s}
+  - {name: mean-body, preset: smoke}
+tables:
+  - {name: image, title: Image, rows: method, columns: view, metrics: [v2v_mm, v2s_mm], where: {split: test, stage: body}, average: true}
+"""
+
+
+def test_image_cells_score_every_view_with_an_average_column(tmp_path):
+    import json
+
+    from avatarbench.benchmarks.rescore import rescore
+    from avatarbench.leaderboard.tables import aggregate, render_table
+    from tests.methods.test_lvd_image import TINY_LVD_IMAGE
+
+    path = tmp_path / "img.yaml"
+    path.write_text(IMAGE_SUITE % json.dumps(TINY_LVD_IMAGE))
+    suite = load_suite(path)
+    summary = run_suite(suite, results_dir=tmp_path / "res", data_dir=tmp_path / "data", progress=False)
+    store = ResultsStore(tmp_path / "res")
+    scores = store.read("scores")
+    assert summary.total == 2 and summary.failed == 0
+    test = scores[(scores.split == "test") & (scores.metric == "v2v_mm")]
+    assert set(test.view) == {0, 90, 180, 270}
+    assert set(test[test.method == "lvd-image"].stage) == {"forward", "body"}
+    assert set(test[test.method == "mean-body"].stage) == {"body"}
+    assert test.groupby(["method", "stage", "frame"]).size().eq(4).all()  # one row per view
+    agg = aggregate(scores, suite.tables[0])
+    assert list(dict.fromkeys(agg.column)) == ["0", "90", "180", "270", "avg"]
+    for (method, metric), g in agg.groupby(["row", "metric"]):
+        per_view = g[g.column != "avg"]["mean"]
+        assert g[g.column == "avg"]["mean"].item() == pytest.approx(per_view.mean())  # one subject
+    assert "v2v_mm ↓ avg" in render_table(agg, suite.tables[0])
+    before = test.sort_values(["cell", "stage", "frame", "view"]).value.to_numpy()
+    assert rescore(tmp_path / "res") == 2  # meshes stored per view are found again
+    after = store.read("scores")
+    after = after[(after.split == "test") & (after.metric == "v2v_mm")]
+    assert np.array_equal(after.sort_values(["cell", "stage", "frame", "view"]).value.to_numpy(), before)

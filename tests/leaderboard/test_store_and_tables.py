@@ -89,3 +89,54 @@ def test_where_filters_rows_and_higher_is_better_flips_the_best():
     agg = aggregate(scores, spec)
     assert agg.set_index("row")["mean"].to_dict() == {"a": 0.9, "b": 0.7}
     assert "| a | **0.900** |" in render_table(agg, spec, fmt="md")
+
+
+def test_average_column_is_each_subjects_mean_over_the_columns():
+    spec = TableSpec(name="t", title="T", rows="method", columns="split", metrics=("chamfer_cm",), average=True)
+    # subject s0: 1 and 3 over the two columns (mean 2); s1: 5 and 9 (mean 7)
+    scores = _scores({("a", "v0"): [1.0, 5.0], ("a", "v90"): [3.0, 9.0]})
+    agg = aggregate(scores, spec).set_index("column")
+    assert list(agg.index) == ["v0", "v90", "avg"]
+    assert agg.loc["avg", "mean"] == 4.5 and agg.loc["avg", "n"] == 2
+    assert agg.loc["avg", "lo"] >= 2.0 and agg.loc["avg", "hi"] <= 7.0  # resampled over subject means
+    assert "chamfer_cm ↓ avg" in render_table(aggregate(scores, spec), spec)
+
+
+def _descent_scores(with_seconds: bool) -> pd.DataFrame:
+    rows = []
+    for k in range(4):
+        rows.append({"method": "lvd", "subject": "s0", "split": "descent", "iteration": k, "metric": "err_cm",
+                     "value": 10.0 / (k + 1), "unit": "cm", "higher_is_better": False})
+        if with_seconds:
+            rows.append({"method": "lvd", "subject": "s0", "split": "descent", "iteration": k,
+                         "metric": "descent_seconds", "value": 0.1 * k, "unit": "s", "higher_is_better": False})
+    return pd.DataFrame(rows)
+
+
+def test_convergence_plot_adds_a_seconds_panel_when_the_table_has_seconds():
+    import struct
+
+    from avatarbench.leaderboard.tables import convergence_plot
+
+    spec = TableSpec(name="c", title="C", rows="iteration", columns="method", metrics=("err_cm", "descent_seconds"),
+                     where={"split": "descent"}, plot="convergence")
+    widths = []
+    for with_seconds in (False, True):
+        png = convergence_plot(_descent_scores(with_seconds), spec)
+        assert png[:4] == b"\x89PNG"
+        widths.append(struct.unpack(">I", png[16:20])[0])  # IHDR width
+    assert widths == [600, 1000]  # 6 in, then 10 in for two panels, at 100 dpi
+    with pytest.raises(ValueError, match="no per-iteration errors"):
+        convergence_plot(_descent_scores(True).query("unit == 's'"), spec)
+
+
+def test_a_table_may_show_reported_numbers_and_unknown_ones_are_named(tmp_path):
+    from avatarbench.benchmarks.suite import SuiteError, load_suite
+
+    text = ("name: t\ndataset: {name: synthetic-cape, preset: smoke}\nprotocol: lvd-v1\nmethods: [body-lbs]\n"
+            "tables:\n  - {name: a, rows: method, columns: split, metrics: [v2s_recon_to_scan_mm], reported: %s}\n")
+    (tmp_path / "ok.yaml").write_text(text % "lvd-table2")
+    assert load_suite(tmp_path / "ok.yaml").tables[0].reported == "lvd-table2"
+    (tmp_path / "bad.yaml").write_text(text % "lvd-table9")
+    with pytest.raises(SuiteError, match="unknown reported table 'lvd-table9'"):
+        load_suite(tmp_path / "bad.yaml")

@@ -199,3 +199,18 @@ def test_the_bodys_joint_regressor_reproduces_its_default_joints(body):
     rest_v, rest_j = body.rest_state(body.default_shape())
     assert r.shape == (24, body.n_vertices) and np.allclose(r.sum(1), 1.0)
     assert np.allclose(r @ rest_v[0].numpy(), rest_j[0].numpy(), atol=1e-9)
+
+
+def test_learning_rate_is_constant_then_decays_linearly():
+    from avatarbench.methods.nn.schedule import constant_then_linear_decay
+
+    opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1e-3)
+    sched = constant_then_linear_decay(opt, constant_epochs=3, decay_epochs=4)
+    rates = []
+    for _ in range(8):
+        rates.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert rates[:3] == [1e-3] * 3
+    assert np.allclose(rates[3:7], [1e-3 * (1 - k / 5) for k in range(1, 5)])  # 0.8, 0.6, 0.4, 0.2 of it
+    assert rates[7] == 0.0

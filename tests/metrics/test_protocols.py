@@ -95,7 +95,7 @@ def test_broken_ground_truth_raises_and_unknown_protocol_is_named():
     s = icosphere(0.3, 1)
     with pytest.raises(MeshError, match="NaN"):
         evaluate(s, s.with_vertices(np.full((s.n_vertices, 3), np.nan), name="gt"), "lvd-v1")
-    with pytest.raises(KeyError, match="unknown protocol 'cape'; known: lvd-registration-v1, lvd-v1, metaavatar-cape-v1, occnet-v1"):
+    with pytest.raises(KeyError, match="unknown protocol 'cape'; known: lvd-image-v1, lvd-registration-v1, lvd-v1, metaavatar-cape-v1, occnet-v1"):
         evaluate(s, s, "cape")
 
 
@@ -127,6 +127,24 @@ def test_registration_protocol_scores_body_correspondences_and_the_scan():
     assert failed["vertex_error_cm"] == pytest.approx(np.linalg.norm(np.ptp(scan.vertices, axis=0)) * 100)
     empty = evaluate(None, scan, "lvd-registration-v1", gt_body=body, joint_regressor=regressor)
     assert empty["status"] == "empty"
+
+
+def test_image_protocol_scores_vertex_and_surface_distances_to_the_body():
+    body = icosphere(0.30, 3)
+    regressor = np.full((24, body.n_vertices), 1.0 / body.n_vertices)
+    scan = icosphere(0.31, 3)  # the clothed surface plays no part in single-view body scores
+    # every vertex 1 cm out along its radius: V2V 10 mm; to the body's (chordal) surface at most that
+    grown = body.with_vertices(body.vertices * (0.31 / 0.30))
+    row = evaluate(grown, scan, "lvd-image-v1", gt_body=body, joint_regressor=regressor)
+    assert row["v2v_mm"] == pytest.approx(10.0)
+    assert 9.0 < row["v2s_mm"] <= 10.0 + 1e-9
+    # sliding vertices along the surface costs V2V but not V2S
+    rot = np.array([[np.cos(0.05), -np.sin(0.05), 0], [np.sin(0.05), np.cos(0.05), 0], [0, 0, 1]])
+    turned = body.with_vertices(body.vertices @ rot.T)
+    row = evaluate(turned, scan, "lvd-image-v1", gt_body=body, joint_regressor=regressor)
+    assert row["v2v_mm"] > 5 * row["v2s_mm"] and row["v2s_mm"] < 1.0
+    failed = evaluate(icosphere(0.3, 2), scan, "lvd-image-v1", gt_body=body, joint_regressor=regressor)
+    assert failed["status"] == "failed" and "correspondence" in failed["error"]
 
 
 def test_part_joint_regressor_reproduces_rest_joints_and_follows_rigid_parts():

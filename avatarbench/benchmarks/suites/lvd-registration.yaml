@@ -14,6 +14,7 @@ methods:
 seeds: [0]
 tables:
   - name: registration
+    reported: lvd-table2
     title: "Body registration (LVD Table 2 layout): joint and vertex error (cm), reconstruction <-> scan V2V / V2S (mm)"
     rows: method
     columns: stage
@@ -32,3 +33,4 @@ tables:
     columns: stage
     metrics: [iterations, converged, uncertainty_mm, init_spread_mm]
     where: {split: test, stage: forward}
+    plot: bars

@@ -116,3 +116,112 @@ chamfer-fit:
     fit_scan_steps: 80
     fit_scan_points: 2000
     displacement_steps: 60
+
+# LVD's image variant (`lvd-image`). `paper`: the supplementary's 256 x 256 input, a stacked
+# hourglass of 4 stacks with group norm and 256 channels (features 128 x 128, F = 1024), the
+# 3-layer weight-normalised MLP, Adam 1e-3, batch 4, 500 + 500 epochs. `cpu`: the lvd-image
+# suite on a 2-core CPU (64 x 64 input, 2 stacks of 32 channels, 8 + 4 epochs over 4 views of
+# every training frame). `smoke`: a
+# check that the pipeline learns.
+#   image_size                 input side (the harness renders 256; area-averaged down)
+#   channels, n_stacks, depth  hourglass width, stacks, levels per hourglass
+#   fit                        none | body (the body model fitted to the converged vertices)
+# the other keys as lvd's.
+lvd-image:
+  paper:
+    image_size: 256
+    channels: 256
+    n_stacks: 4
+    depth: 4
+    width: 512
+    epochs: 500
+    decay_epochs: 500
+    batch: 4
+    lr: 1.0e-3
+    points_per_scan: 5000
+    near_surface_share: 0.5
+    near_surface_sigma: 0.05
+    clip_share: 0.18
+    init: origin
+    tolerance_m: 0.001
+    max_iterations: 20
+    fit: body
+    fit_vertices_steps: 500
+    uncertainty_samples: 16
+    uncertainty_sigma_m: 0.05
+    spread_inits: 1000
+  cpu:
+    image_size: 64
+    channels: 32
+    n_stacks: 2
+    depth: 3
+    width: 256
+    epochs: 8
+    decay_epochs: 4
+    batch: 4
+    lr: 1.0e-3
+    points_per_scan: 256
+    near_surface_share: 0.5
+    near_surface_sigma: 0.05
+    clip_share: 0.18
+    init: origin
+    tolerance_m: 0.001
+    max_iterations: 20
+    fit: body
+    fit_vertices_steps: 300
+    uncertainty_samples: 8
+    uncertainty_sigma_m: 0.05
+    spread_inits: 32
+  smoke:
+    image_size: 32
+    channels: 16
+    n_stacks: 1
+    depth: 2
+    width: 128
+    epochs: 10
+    decay_epochs: 5
+    batch: 4
+    lr: 1.0e-3
+    points_per_scan: 128
+    near_surface_share: 0.5
+    near_surface_sigma: 0.05
+    clip_share: 0.18
+    init: origin
+    tolerance_m: 0.001
+    max_iterations: 20
+    fit: body
+    fit_vertices_steps: 100
+    uncertainty_samples: 4
+    uncertainty_sigma_m: 0.05
+    spread_inits: 8
+
+# `param-regressor`, LVD's ResNet baseline. `paper`: ResNet-18's stages (the paper uses a
+# pre-trained ResNet-18; nothing is downloaded here, so it trains from scratch) and LVD's
+# schedule. `cpu` and `smoke`: narrower, fewer epochs, the same images as lvd-image's presets.
+#   image_size, channels, blocks_per_stage    input side and ResNet stages
+#   epochs, decay_epochs, batch, lr           Adam, constant then linear decay
+param-regressor:
+  paper:
+    image_size: 256
+    channels: [64, 128, 256, 512]
+    blocks_per_stage: 2
+    epochs: 500
+    decay_epochs: 500
+    batch: 4
+    lr: 1.0e-3
+  cpu:
+    image_size: 64
+    channels: [32, 64, 128, 128]
+    blocks_per_stage: 1
+    epochs: 24
+    decay_epochs: 12
+    batch: 16
+    lr: 1.0e-3
+  smoke:
+    image_size: 32
+    channels: [16, 32, 32]
+    blocks_per_stage: 1
+    epochs: 10
+    decay_epochs: 5
+    batch: 8
+    lr: 1.0e-3

@@ -1,0 +1,161 @@
+"""LVD's image variant (Corona et al., ECCV 2022, Sec. 3.3): the body from a single image.
+
+* ``prepare``: every training frame is seen from several yaws (`datasets.views`: normal map
+  and silhouette); a stacked hourglass with group norm (`nn.hourglass`) encodes the image,
+  a query point reads every stack's features at its projection (pixel-aligned), and the
+  weight-normalised 3-layer MLP, given those features and the point's coordinates (its depth
+  included), predicts the clipped displacement to every body vertex. Points and vertices live
+  in the view's normalised camera frame, so the network never needs the camera's yaw. Training
+  is `lvd.VertexDescentMethod`'s loop, shared with the voxel variant.
+* ``predict``: the descent from one point (the image centre at the crop's depth), as the voxel
+  variant, then optionally (``fit: body``) the body model fitted to the converged vertices.
+  The per-vertex uncertainty of Eq. 3 and the spread over random initialisations come with it.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from avatarbench.geometry import Mesh
+from avatarbench.methods.base import MethodSpec, Query, Registration, TrainData
+from avatarbench.methods.lvd import VertexDescentMethod
+from avatarbench.methods.nn.progress import progress
+from avatarbench.methods.presets import load_presets
+
+__all__ = ["LVDImage", "ViewExample", "image_tensor", "check_view"]
+
+REQUIRED = ("image_size", "channels", "n_stacks", "depth", "width", "epochs", "decay_epochs", "batch", "lr",
+            "points_per_scan", "near_surface_share", "near_surface_sigma", "clip_share", "init", "tolerance_m",
+            "max_iterations", "fit", "fit_vertices_steps", "uncertainty_samples", "uncertainty_sigma_m",
+            "spread_inits")
+
+
+def check_view(view) -> None:
+    """A clear error for a query without a usable image."""
+    if view is None:
+        raise ValueError("query has no view: image-based methods need a rendered view")
+    image = np.asarray(view.image)
+    if image.ndim != 3 or image.shape[2] != 4:
+        raise ValueError(f"view image must be (H, W, 4) (normal, silhouette), got shape {image.shape}")
+    if not np.isfinite(image).all():
+        raise ValueError("view image contains NaN or inf")
+    if not image[..., 3].any():
+        raise ValueError("view image is empty (no silhouette pixels)")
+
+
+def image_tensor(view, size: int) -> np.ndarray:
+    """(4, size, size) float32: the view's channels, area-averaged to the method's input size."""
+    import torch
+
+    x = torch.as_tensor(np.ascontiguousarray(view.image.transpose(2, 0, 1)))[None]
+    if x.shape[-1] != size:
+        x = torch.nn.functional.interpolate(x, size=(size, size), mode="area" if x.shape[-1] > size else "bilinear")
+    return x[0].numpy().astype(np.float32)
+
+
+class ViewExample:
+    """One training view: the image (4, S, S), the clothed surface and the ground-truth body
+    vertices in the view's normalised camera frame, the clipping threshold and the projection."""
+
+    def __init__(self, frame, view, p: dict):
+        self.image = image_tensor(view, p["image_size"])
+        self.surface = view.to_view(frame.clothed.vertices).astype(np.float32)
+        self.vertices = view.to_view(frame.body.vertices).astype(np.float32)
+        lo, hi = np.percentile(self.surface[:, 1], [1, 99])
+        self.clip = float(p["clip_share"] * (hi - lo))  # 18% of the body's vertical size
+        self.projection = view.projection()
+
+
+class LVDImage(VertexDescentMethod):
+    """LVD, image variant (see the module docstring); parameters: the ``lvd-image`` keys of
+    ``methods/presets/lvd.yaml``."""
+
+    spec = MethodSpec(
+        name="lvd-image", title="LVD (image)", task="registration", inputs=("image",),
+        paper="Corona et al. Learned Vertex Descent (ECCV 2022): body shape from one image, stacked-hourglass features",
+        presets=load_presets("lvd", "lvd-image"),
+    )
+    required = REQUIRED
+    fits = ("none", "body")
+    prepare_keys = ("image_size", "channels", "n_stacks", "depth", "width", "epochs", "decay_epochs", "batch", "lr",
+                    "points_per_scan", "near_surface_share", "near_surface_sigma", "clip_share")
+
+    def __init__(self, seed: int = 0, device: str = "cpu", **params: Any):
+        super().__init__(seed=seed, device=device, **params)
+        size, levels = self.p["image_size"], 2 ** (self.p["depth"] + 1)
+        if size % levels:
+            raise ValueError(f"lvd-image: image_size {size} must be divisible by 2^(depth + 1) = {levels}")
+
+    def _build(self, n_vertices: int) -> None:
+        from avatarbench.methods.nn.hourglass import StackedHourglass
+        from avatarbench.methods.nn.vertex_descent import DisplacementField
+
+        self.encoder = StackedHourglass(4, self.p["channels"], self.p["n_stacks"], self.p["depth"]
+                                        ).to(self.torch_device)
+        self.field = DisplacementField(self.encoder.feature_size, n_vertices, self.p["width"]).to(self.torch_device)
+
+    def _start(self, body, n: int, rng: np.random.Generator, half_size: float) -> np.ndarray:
+        start = super()._start(body, n, rng, half_size)
+        # the rest body stands y-up facing +Z; the camera frame is y-down looking at its front
+        return start * np.array([1.0, -1.0, -1.0]) if self.p["init"] == "rest" else start
+
+    def _pixel_features(self, maps, points, projection):
+        from avatarbench.methods.nn.hourglass import project_points, sample_pixels
+
+        return sample_pixels(maps, project_points(points, *projection))
+
+    def prepare(self, train: TrainData) -> None:
+        import torch
+
+        torch.manual_seed(self.seed)
+        frames = [f for s in train.subjects for f in s.frames]
+        if not frames:
+            raise ValueError("lvd-image: no training frames")
+        if any(not f.views for f in frames):
+            raise ValueError("lvd-image trains on images: frames without views were given")
+        self.faces = np.asarray(train.subjects[0].faces)
+        examples = [ViewExample(f, v, self.p) for f in progress(frames, "lvd-image: views") for v in f.views.values()]
+        if len({e.projection for e in examples}) != 1:
+            raise ValueError("lvd-image: training views must share one camera model")
+        projection = examples[0].projection
+        self._build(examples[0].vertices.shape[0])
+        dev = self.torch_device
+
+        def features(chosen, pts):
+            images = torch.as_tensor(np.stack([e.image for e in chosen]), device=dev)
+            return self._pixel_features(self.encoder(images), pts, projection)
+
+        self._train_field(examples, features)
+
+    def predict(self, query: Query) -> Registration:
+        import torch
+
+        if self.encoder is None:
+            raise RuntimeError("lvd-image: predict before prepare")
+        view = query.view
+        check_view(view)
+        rng = np.random.default_rng(self.seed)
+        started = time.perf_counter()
+        projection = view.projection()
+        with torch.no_grad():
+            image = torch.as_tensor(image_tensor(view, self.p["image_size"]), device=self.torch_device)
+            maps = self.encoder(image[None])
+
+        def step(v):  # (B, V, 3) -> (B, V, 3): each vertex's displacement at its own position
+            expanded = [m.expand(len(v), *m.shape[1:]) for m in maps]
+            return self.field.diagonal(self._pixel_features(expanded, v, projection), v)
+
+        v, trace, uncertainty, init_spread = self._descend(step, query.body, rng, view.half_size_m, started)
+        trace.vertices = [view.to_world(x) for x in trace.vertices]
+        forward = view.to_world(v)
+        stages = {"forward": Mesh(forward, self.faces, name="lvd-image forward")}
+        if self.p["fit"] == "body":
+            from avatarbench.methods.body_fitting import fit_to_vertices
+
+            if query.body is None:
+                raise ValueError("lvd-image: a body fit needs the query's body model")
+            fit = fit_to_vertices(query.body, forward, steps=self.p["fit_vertices_steps"], device=self.device)
+            stages["body"] = Mesh(fit.vertices, query.body.faces, name="lvd-image body fit")
+        return Registration(stages, trace=trace, uncertainty=uncertainty, init_spread_m=init_spread)

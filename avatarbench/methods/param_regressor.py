@@ -1,0 +1,162 @@
+"""``param-regressor``: body shape and pose parameters regressed from one image in one pass.
+
+LVD's ResNet baseline (its Table 1 and Fig. 3): a CNN trained on the same images as LVD
+predicts the body model's parameters directly. Here a ResNet (`nn.resnet`, group norm) reads
+the view's normal map and silhouette and a linear head gives the shape (through the model's
+shape codec: Anny's phenotypes via a sigmoid), 24 rotations in the continuous 6D form (Zhou et
+al., CVPR 2019: two columns, Gram-Schmidt) and a translation. The root rotation is taken
+relative to the camera (as for LVD, the network never sees the yaw), so the posed body is
+turned into the view's normalised camera frame by the frontal camera's axes; the loss is the
+mean L1 distance to the ground-truth body vertices there, through `BodyModel.pose`.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from avatarbench.geometry import Mesh
+from avatarbench.methods.base import Method, MethodSpec, Query, Registration, TrainData
+from avatarbench.methods.lvd_image import check_view, image_tensor
+from avatarbench.methods.nn.progress import progress
+from avatarbench.methods.presets import load_presets
+
+__all__ = ["ParamRegressor", "rotation_6d_to_matrix"]
+
+REQUIRED = ("image_size", "channels", "blocks_per_stage", "epochs", "decay_epochs", "batch", "lr")
+FRONTAL = np.array([1.0, -1.0, -1.0])  # model axes (y up, facing +Z) seen by the yaw-0 camera
+
+
+def rotation_6d_to_matrix(x):
+    """(..., 6) -> (..., 3, 3) rotation matrices whose first two columns are the Gram-Schmidt
+    orthonormalisation of the two 3-vectors of ``x``."""
+    import torch
+
+    a, b = x[..., :3], x[..., 3:]
+    c1 = torch.nn.functional.normalize(a, dim=-1)
+    c2 = torch.nn.functional.normalize(b - (c1 * b).sum(-1, keepdim=True) * c1, dim=-1)
+    return torch.stack([c1, c2, torch.cross(c1, c2, dim=-1)], dim=-1)
+
+
+class ParamRegressor(Method):
+    """See the module docstring; parameters: the ``param-regressor`` keys of
+    ``methods/presets/lvd.yaml``."""
+
+    spec = MethodSpec(
+        name="param-regressor", title="Parameter regressor (ResNet)", task="registration", inputs=("image",),
+        paper="LVD's ResNet baseline: body shape and pose regressed from the image in one pass (Corona et al. 2022)",
+        presets=load_presets("lvd", "param-regressor"),
+    )
+    registration_stages = ("body",)
+
+    def __init__(self, seed: int = 0, device: str = "cpu", **params: Any):
+        import torch
+
+        super().__init__(seed=seed, device=device, **params)
+        missing = [k for k in REQUIRED if k not in params]
+        if missing:
+            raise ValueError(f"param-regressor: missing parameter(s) {missing}; start from a preset "
+                             f"({sorted(self.spec.presets)})")
+        self.p = dict(params)
+        self.torch_device = torch.device(device)
+        self.net = None
+        self.body = None
+        self._state: dict | None = None
+        self.losses: list[float] = []
+
+    def _build(self, body) -> None:
+        import torch
+
+        from avatarbench.methods.body_fitting import shape_codec
+        from avatarbench.methods.nn.resnet import ResNetEncoder
+
+        self.body = body
+        encode, self.decode_shape = shape_codec(body)
+        encoder = ResNetEncoder(4, tuple(self.p["channels"]), self.p["blocks_per_stage"])
+        head = torch.nn.Linear(encoder.feature_size, body.shape_size + 24 * 6 + 3)
+        with torch.no_grad():  # start at the default shape, no rotation, centred
+            head.weight.mul_(0.01)
+            head.bias.zero_()
+            head.bias[:body.shape_size] = encode(body.default_shape()[0]).float()
+            head.bias[body.shape_size:body.shape_size + 144] = torch.tensor([1.0, 0, 0, 0, 1, 0]).repeat(24)
+        self.net = torch.nn.Sequential(encoder, head).to(self.torch_device)
+        with torch.no_grad():
+            rest = body.rest_vertices(body.default_shape())[0]
+        self.rest_centre = rest.mean(0).to(self.torch_device)
+
+    def _vertices(self, images, half_size: float):
+        """(B, V, 3) body vertices in the views' normalised camera frames for images (B, 4, S, S)."""
+        import torch
+        from kornia.geometry.conversions import rotation_matrix_to_axis_angle
+
+        out = self.net(images).double()
+        s = self.body.shape_size
+        shape = self.decode_shape(out[:, :s])
+        mats = rotation_6d_to_matrix(out[:, s:s + 144].reshape(-1, 24, 6))
+        rotations = torch.cat([torch.zeros_like(mats[:, :1, :, 0]), rotation_matrix_to_axis_angle(mats[:, 1:])], 1)
+        posed = self.body.pose(shape, rotations).vertices - self.rest_centre
+        # the root rotation, relative to the camera, turns the body about the rest centre
+        v = torch.einsum("bij,bvj->bvi", mats[:, 0], posed) * torch.as_tensor(FRONTAL, device=posed.device)
+        return v / half_size + out[:, None, s + 144:]
+
+    def prepare(self, train: TrainData) -> None:
+        import torch
+
+        from avatarbench.methods.nn.schedule import constant_then_linear_decay
+
+        torch.manual_seed(self.seed)
+        rng = np.random.default_rng(self.seed)
+        frames = [f for s in train.subjects for f in s.frames]
+        if not frames or any(not f.views for f in frames):
+            raise ValueError("param-regressor trains on images: no frames, or frames without views")
+        views = [(f, v) for f in frames for v in f.views.values()]
+        half = views[0][1].half_size_m
+        images = np.stack([image_tensor(v, self.p["image_size"]) for _, v in progress(views, "param-regressor: views")])
+        targets = np.stack([v.to_view(f.body.vertices) for f, v in views])
+        self._build(train.subjects[0].body)
+        opt = torch.optim.Adam(self.net.parameters(), lr=self.p["lr"])
+        const, decay = self.p["epochs"], self.p["decay_epochs"]
+        sched = constant_then_linear_decay(opt, const, decay)
+        dev = self.torch_device
+        self.losses = []
+        for _ in progress(range(const + decay), "param-regressor: epochs"):
+            order = rng.permutation(len(views))
+            for s in range(0, len(order), self.p["batch"]):
+                idx = order[s:s + self.p["batch"]]
+                pred = self._vertices(torch.as_tensor(images[idx], device=dev), half)
+                loss = (pred - torch.as_tensor(targets[idx], device=dev)).norm(dim=-1).mean()
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                self.losses.append(float(loss.detach()))
+            sched.step()
+        self.net.eval()
+
+    def prepared_state(self) -> dict:
+        return {"net": self.net.state_dict(), "losses": self.losses}
+
+    def load_prepared_state(self, state: dict) -> None:
+        self._state = state  # the network is rebuilt at the first query, which brings the body model
+        self.losses = list(state.get("losses", []))
+        self.net = None
+
+    def fit(self, subject) -> None:
+        """Everything is learnt in `prepare`; nothing is fitted per subject."""
+
+    def predict(self, query: Query) -> Registration:
+        import torch
+
+        view = query.view
+        check_view(view)
+        if query.body is None:
+            raise ValueError("param-regressor: the query carries no body model")
+        if self.net is None:
+            if self._state is None:
+                raise RuntimeError("param-regressor: predict before prepare")
+            self._build(query.body)
+            self.net.load_state_dict(self._state["net"])
+            self.net.eval()
+        with torch.no_grad():
+            image = torch.as_tensor(image_tensor(view, self.p["image_size"]), device=self.torch_device)
+            v = self._vertices(image[None], view.half_size_m)[0].cpu().numpy()
+        return Registration({"body": Mesh(view.to_world(v), query.body.faces, name="param-regressor")})
