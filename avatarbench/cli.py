@@ -85,11 +85,12 @@ def cmd_metrics(args: argparse.Namespace) -> int:
         protocols = [get_protocol(p).name for p in protocols]
     except KeyError as exc:
         raise CommandError(exc.args[0]) from None
-    body_fits = [p for p in protocols if get_protocol(p).needs_body]
-    if body_fits and not args.demo:
-        raise CommandError(f"{body_fits[0]} scores a body fit against a ground-truth body and a joint regressor; "
-                           "use it from a suite or from Python (evaluate(..., gt_body=..., joint_regressor=...))")
-    protocols = [p for p in protocols if p not in body_fits]  # --demo: two meshes, no body to fit
+    joint_fits = [p for p in protocols if get_protocol(p).needs_joint_regressor]
+    if joint_fits and not args.demo:
+        raise CommandError(f"{joint_fits[0]} scores joints regressed from a body fit with the body model's joint "
+                           "regressor; use it from a suite or from Python (evaluate(..., gt_body=..., "
+                           "joint_regressor=...))")
+    protocols = [p for p in protocols if p not in joint_fits]  # --demo: two meshes, no body to fit
     try:
         gt = load_mesh(gt_path)
         # A broken prediction is scored with penalties; only an unreadable file is an error.
@@ -107,7 +108,9 @@ def cmd_metrics(args: argparse.Namespace) -> int:
         except (OSError, ValueError) as exc:
             raise CommandError(f"{args.gt_weights}: cannot read part weights ({exc})") from None
     try:
-        rows = [evaluate(pred, gt, p, gt_part_weights=weights, seed=args.seed) for p in protocols]
+        # a protocol that scores a body against a body (lvd-image-v1): the GT mesh is that body
+        rows = [evaluate(pred, gt, p, gt_part_weights=weights, seed=args.seed,
+                         gt_body=gt if get_protocol(p).needs_body else None) for p in protocols]
     except (MeshError, ValueError) as exc:
         raise CommandError(str(exc)) from None
     if args.json:

@@ -34,6 +34,14 @@ def test_metrics_json(mesh_files):
     assert row["v2v_recon_to_scan_mm"] == pytest.approx(10.0)
 
 
+def test_body_against_body_protocol_takes_the_gt_mesh_as_the_body(mesh_files):
+    pred, gt = mesh_files
+    r = run_cli("metrics", str(pred), str(gt), "--protocol", "lvd-image-v1", "--json")
+    assert r.returncode == 0, r.stderr
+    row = json.loads(r.stdout)
+    assert row["status"] == "ok" and row["v2v_mm"] == pytest.approx(10.0) and row["v2s_mm"] <= 10.0 + 1e-9
+
+
 def test_metrics_table_and_gt_weights(mesh_files, tmp_path):
     pred, gt = mesh_files
     weights = np.zeros((icosphere(0.3, 3).n_vertices, 24))
@@ -50,7 +58,7 @@ def test_demo_runs_every_mesh_pair_protocol(tmp_path):
     r = run_cli("metrics", "--demo", "--demo-dir", str(tmp_path), "--json")
     assert r.returncode == 0, r.stderr
     rows = json.loads(r.stdout)
-    assert [row["protocol"] for row in rows] == ["occnet-v1", "metaavatar-cape-v1", "lvd-v1"]
+    assert [row["protocol"] for row in rows] == ["occnet-v1", "metaavatar-cape-v1", "lvd-v1", "lvd-image-v1"]
     assert all(row["status"] == "ok" for row in rows)
     assert (tmp_path / "demo_pred.ply").exists() and (tmp_path / "demo_gt.ply").exists()
     assert 0.5 < rows[0]["iou"] < 1.0
@@ -68,7 +76,7 @@ def test_list_protocols():
     [
         (["metrics", "missing.ply", "gt.obj"], "missing.ply: no such file"),
         (["metrics", "pred.ply", "gt.obj", "--protocol", "nope"], "unknown protocol 'nope'"),
-        (["metrics", "pred.ply", "gt.obj", "--protocol", "lvd-registration-v1"], "scores a body fit"),
+        (["metrics", "pred.ply", "gt.obj", "--protocol", "lvd-registration-v1"], "scores joints regressed"),
         (["metrics", "pred.ply"], "give PRED and GT"),
         (["metrics", "pred.ply", "gt.obj", "--gt-weights", "w.npy"], "w.npy: cannot read part weights"),
     ],

@@ -36,7 +36,8 @@ class TableSpec:
     a column ``avg``: per subject the mean over the other columns (LVD Table 1's average over
     viewing angles). ``reported``
     names a table of `avatarbench.leaderboard.reported` printed beside this one (the paper's
-    own numbers on its own data, labelled as such).
+    own numbers on its own data, labelled as such). ``column_order`` lists column values to
+    show first, in that order (e.g. the registration stages); others follow as they appear.
     """
 
     name: str
@@ -49,6 +50,7 @@ class TableSpec:
     plot: str | None = None
     average: bool = False
     reported: str | None = None
+    column_order: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -123,7 +125,8 @@ def load_suite(name_or_path: str | Path) -> Suite:
                                     columns=t.get("columns", "split"), metrics=tuple(t["metrics"]),
                                     where={k: str(v) for k, v in (t.get("where") or {}).items()},
                                     source=t.get("source", "scores"), plot=t.get("plot"),
-                                    average=bool(t.get("average", False)), reported=t.get("reported")))
+                                    average=bool(t.get("average", False)), reported=t.get("reported"),
+                                    column_order=tuple(str(c) for c in t.get("column_order") or ())))
         except (KeyError, TypeError) as exc:
             raise SuiteError(f"{source}: bad table {t!r} ({exc})") from exc
         if tables[-1].source not in ("scores", "timings") or tables[-1].plot not in (None, *PLOTS):

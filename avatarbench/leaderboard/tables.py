@@ -57,7 +57,10 @@ def _wide(agg: pd.DataFrame, spec: TableSpec, ranked: set[str], digits: int,
     """Formatted cells and a same-shaped mask of the best ranked cells."""
     present = list(dict.fromkeys(agg["row"]))
     rows = [r for r in (row_order or []) if r in present] + [r for r in present if r not in (row_order or [])]
-    cols = [(m, c) for m in spec.metrics for c in dict.fromkeys(agg["column"])]
+    seen = list(dict.fromkeys(agg["column"]))
+    first = [c for c in seen if str(c) in spec.column_order]
+    first.sort(key=lambda c: spec.column_order.index(str(c)))
+    cols = [(m, c) for m in spec.metrics for c in first + [c for c in seen if c not in first]]
     text = pd.DataFrame("", index=rows, columns=pd.MultiIndex.from_tuples(cols))
     best = pd.DataFrame(False, index=rows, columns=text.columns)
     for (metric, col), g in agg.groupby(["metric", "column"], sort=False):

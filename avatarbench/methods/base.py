@@ -135,6 +135,9 @@ class Query:
         if "image" not in spec.inputs:
             return [(-1, cls.scan_of_frame(frame, body))]
         with_pose = "gt_pose" in spec.inputs
+        if with_pose and spec.ranked:
+            raise ValueError(f"{spec.name}: input 'gt_pose' gives the ground truth; only unranked references "
+                             "(MethodSpec(ranked=False)) may ask for it")
         return [(int(round(yaw)), cls.view_of_frame(frame, body, yaw, with_pose=with_pose))
                 for yaw in sorted(frame.views or ())]
 

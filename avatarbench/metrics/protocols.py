@@ -57,6 +57,7 @@ class Protocol:
     seed: int = 0
     uses_part_mask: bool = False
     needs_body: bool = False  # registration: scored against the GT body (`evaluate(gt_body=...)`)
+    needs_joint_regressor: bool = False  # joints regressed from body vertices (`evaluate(joint_regressor=...)`)
 
     @property
     def keys(self) -> list[str]:
@@ -218,6 +219,7 @@ PROTOCOLS: dict[str, Protocol] = {
             ) + _LVD_SCAN_METRICS,
             compute=_lvd_registration_v1,
             needs_body=True,
+            needs_joint_regressor=True,
         ),
         Protocol(
             name="lvd-image-v1",
@@ -271,8 +273,9 @@ def evaluate(
     ``"none"``.
 
     Registration protocols (``needs_body``) score a body fit: ``gt`` is the scan surface,
-    ``gt_body`` the ground-truth body on the prediction's topology and ``joint_regressor``
-    (24, V) the regressor of joints from body vertices.
+    ``gt_body`` the ground-truth body on the prediction's topology and, where the protocol
+    scores joints (``needs_joint_regressor``), ``joint_regressor`` (24, V) the regressor of
+    joints from body vertices.
     """
     proto = get_protocol(protocol)
     gt.validate()
@@ -289,8 +292,10 @@ def evaluate(
             if not mask.any():
                 raise ValueError("the part mask keeps no GT vertex")
         row["part_mask"] = "metaavatar-14" if mask is not None else "none"
-    if proto.needs_body:
-        if gt_body is None or joint_regressor is None:
+    if proto.needs_body and gt_body is None:
+        raise ValueError(f"protocol {proto.name} needs gt_body" + (" and joint_regressor" * proto.needs_joint_regressor))
+    if proto.needs_joint_regressor:
+        if joint_regressor is None:
             raise ValueError(f"protocol {proto.name} needs gt_body and joint_regressor")
         if joint_regressor.shape != (24, gt_body.n_vertices):
             raise ValueError(f"joint_regressor has shape {joint_regressor.shape}, expected (24, {gt_body.n_vertices})")

@@ -1,4 +1,5 @@
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -401,3 +402,8 @@ def test_image_cells_score_every_view_with_an_average_column(tmp_path):
     after = store.read("scores")
     after = after[(after.split == "test") & (after.metric == "v2v_mm")]
     assert np.array_equal(after.sort_values(["cell", "stage", "frame", "view"]).value.to_numpy(), before)
+    from avatarbench.leaderboard.site import build_site
+
+    page = build_site(tmp_path / "res", tmp_path / "site").read_text()
+    assert "lvd-image input: normal map" in page and (tmp_path / "site/img/thumb-lvd-image-input.png").stat().st_size
+    assert re.search(r"lvd-image body: test \w+ #\d+, view (0|90|180|270) deg", page)

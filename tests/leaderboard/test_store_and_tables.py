@@ -100,6 +100,11 @@ def test_average_column_is_each_subjects_mean_over_the_columns():
     assert agg.loc["avg", "mean"] == 4.5 and agg.loc["avg", "n"] == 2
     assert agg.loc["avg", "lo"] >= 2.0 and agg.loc["avg", "hi"] <= 7.0  # resampled over subject means
     assert "chamfer_cm ↓ avg" in render_table(aggregate(scores, spec), spec)
+    from dataclasses import replace
+
+    ordered = replace(spec, column_order=("avg", "v90"))
+    header = render_table(aggregate(scores, ordered), ordered).splitlines()[2]
+    assert header.index("↓ avg") < header.index("↓ v90") < header.index("↓ v0")  # listed first, then as seen
 
 
 def _descent_scores(with_seconds: bool) -> pd.DataFrame:

@@ -159,3 +159,15 @@ def test_bad_image_inputs_are_named(body):
         LVDImage(**LVDImage.spec.presets["smoke"]).predict(Query(None, None, None, None, body=body))
     with pytest.raises(ValueError, match="ground-truth pose"):
         MeanBody().predict(Query(None, None, None, None, body=body))
+    from dataclasses import replace
+
+    from avatarbench.datasets.frame import Frame
+
+    mesh = Mesh(np.eye(3), np.array([[0, 1, 2]]))
+    frame = Frame("s", "c", "a", 0, mesh, mesh, mesh, np.zeros((24, 3)), np.zeros(3), np.zeros((24, 4, 4)),
+                  np.zeros((24, 3)), views={0.0: None})
+    assert Query.registration_queries(frame, body, MeanBody.spec)[0][1].pose is not None
+    with pytest.raises(ValueError, match="only unranked references"):
+        Query.registration_queries(frame, body, replace(MeanBody.spec, ranked=True))
+    with pytest.raises(ValueError, match="no view at yaw 90"):
+        Query.view_of_frame(frame, body, 90)

@@ -20,6 +20,7 @@ tables:
     title: "Single-view body estimation (LVD Table 1 layout): V2V and V2S (mm) per viewing angle (degrees) and their average; body-model meshes"
     rows: method
     columns: view
+    column_order: [0, 90, 180, 270, avg]
     metrics: [v2v_mm, v2s_mm]
     where: {split: test, stage: body}
     average: true
@@ -27,6 +28,7 @@ tables:
     title: "LVD (image) before the body fit: V2V and V2S (mm) of the converged vertices per viewing angle"
     rows: method
     columns: view
+    column_order: [0, 90, 180, 270, avg]
     metrics: [v2v_mm, v2s_mm]
     where: {split: test, stage: forward}
     average: true

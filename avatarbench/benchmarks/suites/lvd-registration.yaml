@@ -18,6 +18,7 @@ tables:
     title: "Body registration (LVD Table 2 layout): joint and vertex error (cm), reconstruction <-> scan V2V / V2S (mm)"
     rows: method
     columns: stage
+    column_order: [forward, body, body+d]
     metrics: [joint_error_cm, vertex_error_cm, v2v_recon_to_scan_mm, v2s_recon_to_scan_mm, v2v_scan_to_recon_mm, v2s_scan_to_recon_mm]
     where: {split: test}
   - name: convergence

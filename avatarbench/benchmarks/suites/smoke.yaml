@@ -46,5 +46,6 @@ tables:
     title: Body registration of simulated scans (LVD Table 2 layout), every eighth frame
     rows: method
     columns: stage
+    column_order: [forward, body, body+d]
     metrics: [joint_error_cm, vertex_error_cm, v2s_recon_to_scan_mm, v2s_scan_to_recon_mm]
     where: {split: test}
