@@ -133,7 +133,7 @@ def test_third_party_method_via_entry_point_and_a_failing_method(plugin_path, sm
 
 
 def test_bad_suites_and_methods_give_clear_errors(tmp_path):
-    with pytest.raises(SuiteError, match="unknown suite 'nope'; shipped: lvd-registration, metaavatar, smoke"):
+    with pytest.raises(SuiteError, match="unknown suite 'nope'; shipped: lvd-image, lvd-registration, metaavatar, smoke"):
         load_suite("nope")
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: x\nprotocol: occnet-v1\nmethods: [body-lbs]\ndataset: {name: synthetic-cape}\ncolour: red\n")
@@ -296,7 +296,7 @@ def test_timing_table_and_budget_plot_from_stored_runs(smoke_run, tmp_path):
 
 
 def test_shipped_suites_load_and_name_known_methods_and_presets():
-    for name in ("smoke", "metaavatar", "lvd-registration"):
+    for name in ("smoke", "metaavatar", "lvd-registration", "lvd-image"):
         suite = load_suite(name)
         for m in suite.methods:
             assert m["preset"] in get_method(m["name"]).spec.presets, (name, m)
@@ -306,7 +306,10 @@ def test_shipped_suites_load_and_name_known_methods_and_presets():
     assert {m["name"] for m in load_suite("smoke").methods} >= {"lvd", "chamfer-fit"}
     reg = load_suite("lvd-registration")
     assert reg.dataset["preset"] == "fitting" and reg.registration["protocol"] == "lvd-registration-v1"
-    assert [t.plot for t in reg.tables] == [None, "convergence", None]
+    assert [t.plot for t in reg.tables] == [None, "convergence", "bars"] and reg.tables[0].reported == "lvd-table2"
+    image = load_suite("lvd-image")
+    assert image.registration["protocol"] == "lvd-image-v1" and image.tables[0].average
+    assert {m["name"] for m in image.methods} == {"lvd-image", "param-regressor", "mean-body"}
 
 
 REGISTRATION_SUITE = """
