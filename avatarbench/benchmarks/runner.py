@@ -243,7 +243,6 @@ def _score_registration(method, cell: Cell, query, frame, protocol, regressor, r
     from avatarbench.methods.base import Registration
     from avatarbench.metrics.protocols import evaluate
 
-    ref = frame
     w, c = time.perf_counter(), time.process_time()
     try:
         result = method.predict(query)
@@ -265,27 +264,27 @@ def _score_registration(method, cell: Cell, query, frame, protocol, regressor, r
                 extras["uncertainty"] = np.asarray(result.uncertainty, dtype=np.float64)
             sha = _save_prediction(mesh, mesh_dir / f"{stage}-{name}.npz", **extras)
         for m in protocol.metrics:
-            add("test", stage, -1, ref, m.key, row[m.key], m.unit, status, sha)
+            add("test", stage, -1, frame, m.key, row[m.key], m.unit, status, sha)
     if result is None:
         return
     if result.uncertainty is not None:
-        add("test", "forward", -1, ref, "uncertainty_mm", float(np.mean(result.uncertainty)) * 1000, "mm")
+        add("test", "forward", -1, frame, "uncertainty_mm", float(np.mean(result.uncertainty)) * 1000, "mm")
     if result.init_spread_m is not None:
-        add("test", "forward", -1, ref, "init_spread_mm", result.init_spread_m * 1000, "mm")
+        add("test", "forward", -1, frame, "init_spread_mm", result.init_spread_m * 1000, "mm")
     trace = result.trace
     if trace is not None:
-        add("test", "forward", -1, ref, "iterations", trace.iterations, "")
-        add("test", "forward", -1, ref, "converged", float(trace.converged), "", higher=True)
+        add("test", "forward", -1, frame, "iterations", trace.iterations, "")
+        add("test", "forward", -1, frame, "converged", float(trace.converged), "", higher=True)
         # a converged descent stays where it stopped: pad to _TRACE_LENGTH so every frame
         # contributes to every iteration's mean
         pad = max(0, _TRACE_LENGTH + 1 - len(trace.vertices))
         steps = list(zip(trace.vertices, trace.seconds)) + [(trace.vertices[-1], trace.seconds[-1])] * pad
         for k, (verts, seconds) in enumerate(steps):
             err = np.linalg.norm(verts - frame.body.vertices, axis=1) * 100
-            add("descent", "forward", k, ref, "descent_vertex_error_cm", err.mean(), "cm")
+            add("descent", "forward", k, frame, "descent_vertex_error_cm", err.mean(), "cm")
             for region, mask in regions.items():
-                add("descent", "forward", k, ref, f"descent_vertex_error_cm_{region}", err[mask].mean(), "cm")
-            add("descent", "forward", k, ref, "descent_seconds", seconds, "s")
+                add("descent", "forward", k, frame, f"descent_vertex_error_cm_{region}", err[mask].mean(), "cm")
+            add("descent", "forward", k, frame, "descent_seconds", seconds, "s")
 
 
 def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, eval_splits: tuple[str, ...],

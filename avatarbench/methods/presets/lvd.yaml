@@ -119,10 +119,10 @@ chamfer-fit:
 
 # LVD's image variant (`lvd-image`). `paper`: the supplementary's 256 x 256 input, a stacked
 # hourglass of 4 stacks with group norm and 256 channels (features 128 x 128, F = 1024), the
-# 3-layer weight-normalised MLP, Adam 1e-3, batch 4, 500 + 500 epochs. `cpu`: the lvd-image
-# suite on a 2-core CPU (64 x 64 input, 2 stacks of 32 channels, 8 + 4 epochs over 4 views of
-# every training frame). `smoke`: a
-# check that the pipeline learns.
+# 3-layer weight-normalised MLP, Adam 1e-3, batch 4, 500 + 500 epochs. `cpu`: sized down for
+# a CPU (64 x 64 input, 2 stacks of 32 channels, 8 + 4 epochs over 4 views of every training
+# frame); still more than two hours of training on 2 cores (one epoch: 229 s on one thread).
+# `smoke`: a check that the pipeline learns.
 #   image_size                 input side (the harness renders 256; area-averaged down)
 #   channels, n_stacks, depth  hourglass width, stacks, levels per hourglass
 #   fit                        none | body (the body model fitted to the converged vertices)
