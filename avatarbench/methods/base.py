@@ -196,6 +196,15 @@ class Method:
         self.device = device
         self.params = params
 
+    def require_params(self, params: dict, required) -> dict:
+        """``params`` as a dict, or a clear error naming the ``required`` keys it lacks and the
+        presets to start from."""
+        missing = [k for k in required if k not in params]
+        if missing:
+            raise ValueError(f"{self.spec.name}: missing parameter(s) {missing}; start from a preset "
+                             f"({sorted(self.spec.presets)})")
+        return dict(params)
+
     @classmethod
     def needs_prepare(cls) -> bool:
         """Whether the method overrides `prepare` (the harness skips it otherwise)."""

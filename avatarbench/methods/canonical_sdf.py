@@ -87,11 +87,7 @@ class CanonicalSDFAvatar(Method):
         import torch
 
         super().__init__(seed=seed, device=device, **params)
-        missing = [k for k in self.REQUIRED if k not in params]
-        if missing:
-            raise ValueError(f"{self.spec.name}: missing parameter(s) {missing}; start from a preset "
-                             f"({sorted(self.spec.presets)})")
-        self.p = dict(params)
+        self.p = self.require_params(params, self.REQUIRED)
         self.torch_device = torch.device(device)
         self.skinning = None
         self.model: torch.nn.Module | None = None

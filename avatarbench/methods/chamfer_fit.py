@@ -26,11 +26,7 @@ class ChamferFit(Method):
 
     def __init__(self, seed: int = 0, device: str = "cpu", **params: Any):
         super().__init__(seed=seed, device=device, **params)
-        missing = [k for k in ("fit_scan_steps", "fit_scan_points", "displacement_steps") if k not in params]
-        if missing:
-            raise ValueError(f"chamfer-fit: missing parameter(s) {missing}; start from a preset "
-                             f"({sorted(self.spec.presets)})")
-        self.p = dict(params)
+        self.p = self.require_params(params, ("fit_scan_steps", "fit_scan_points", "displacement_steps"))
 
     registration_stages = ("body", "body+d")
 

@@ -79,14 +79,11 @@ class VertexDescentMethod(Method):
 
         super().__init__(seed=seed, device=device, **params)
         name = self.spec.name
-        missing = [k for k in self.required if k not in params]
-        if missing:
-            raise ValueError(f"{name}: missing parameter(s) {missing}; start from a preset ({sorted(self.spec.presets)})")
+        self.p = self.require_params(params, self.required)
         if params["init"] not in INITS:
             raise ValueError(f"{name}: init must be one of {INITS}, got {params['init']!r}")
         if params["fit"] not in self.fits:
             raise ValueError(f"{name}: fit must be one of {self.fits}, got {params['fit']!r}")
-        self.p = dict(params)
         self.torch_device = torch.device(device)
         self.encoder = self.field = None
         self.faces: np.ndarray | None = None

@@ -53,11 +53,7 @@ class ParamRegressor(Method):
         import torch
 
         super().__init__(seed=seed, device=device, **params)
-        missing = [k for k in REQUIRED if k not in params]
-        if missing:
-            raise ValueError(f"param-regressor: missing parameter(s) {missing}; start from a preset "
-                             f"({sorted(self.spec.presets)})")
-        self.p = dict(params)
+        self.p = self.require_params(params, REQUIRED)
         self.torch_device = torch.device(device)
         self.net = None
         self.body = None
