@@ -200,7 +200,7 @@ def prediction_name(action: str, index: int, view: int = -1) -> str:
     return f"{action}-{index:04d}" + (f"-yaw{view:03d}" if view >= 0 else "")
 
 
-_TRACE_LENGTH = 10  # iterations every descent trace is reported over (LVD: converged within 10)
+_TRACE_LENGTH = 10  # the least a descent trace is reported over (LVD: converged within 10)
 
 
 def _registration_rows(cell: Cell, method, cls, dataset, body, weights, protocol, mesh_dir: Path,
@@ -275,9 +275,9 @@ def _score_registration(method, cell: Cell, query, frame, protocol, regressor, r
     if trace is not None:
         add("test", "forward", -1, frame, "iterations", trace.iterations, "")
         add("test", "forward", -1, frame, "converged", float(trace.converged), "", higher=True)
-        # a converged descent stays where it stopped: pad to _TRACE_LENGTH so every frame
-        # contributes to every iteration's mean
-        pad = max(0, _TRACE_LENGTH + 1 - len(trace.vertices))
+        # a converged descent stays where it stopped: pad to the method's iteration cap so
+        # every frame contributes to every iteration's mean
+        pad = max(0, max(_TRACE_LENGTH, trace.max_iterations) + 1 - len(trace.vertices))
         steps = list(zip(trace.vertices, trace.seconds)) + [(trace.vertices[-1], trace.seconds[-1])] * pad
         for k, (verts, seconds) in enumerate(steps):
             err = np.linalg.norm(verts - frame.body.vertices, axis=1) * 100

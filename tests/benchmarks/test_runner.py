@@ -348,7 +348,8 @@ def test_registration_cells_score_every_stage_and_the_descent(tmp_path):
     failed = test[test.frame_status == "failed"]
     assert len(failed) and failed.cell.nunique() == 1  # the cell with no scan points to fit
     descent = scores[(scores.split == "descent") & (scores.metric == "descent_vertex_error_cm")]
-    assert descent.groupby("frame")["iteration"].max().min() >= 10  # padded to 10 iterations
+    # every trace padded to the same length: max(10, the method's cap of 6 iterations)
+    assert descent.groupby("frame")["iteration"].max().eq(10).all()
     first, last = (descent[descent.iteration == k].value.mean() for k in (0, 10))
     assert last < first  # the descent moves towards the body
     table = render_table(aggregate(scores, suite.tables[0]), suite.tables[0])
@@ -383,7 +384,7 @@ def test_image_cells_score_every_view_with_an_average_column(tmp_path):
     from tests.methods.test_lvd_image import TINY_LVD_IMAGE
 
     path = tmp_path / "img.yaml"
-    path.write_text(IMAGE_SUITE % json.dumps(TINY_LVD_IMAGE))
+    path.write_text(IMAGE_SUITE % json.dumps({**TINY_LVD_IMAGE, "max_iterations": 12}))
     suite = load_suite(path)
     summary = run_suite(suite, results_dir=tmp_path / "res", data_dir=tmp_path / "data", progress=False)
     store = ResultsStore(tmp_path / "res")
@@ -394,6 +395,8 @@ def test_image_cells_score_every_view_with_an_average_column(tmp_path):
     assert set(test[test.method == "lvd-image"].stage) == {"forward", "body"}
     assert set(test[test.method == "mean-body"].stage) == {"body"}
     assert test.groupby(["method", "stage", "frame"]).size().eq(4).all()  # one row per view
+    descent = scores[(scores.split == "descent") & (scores.metric == "descent_vertex_error_cm")]
+    assert descent.groupby(["frame", "view"])["iteration"].max().eq(12).all()  # padded to the cap of 12
     agg = aggregate(scores, suite.tables[0])
     assert list(dict.fromkeys(agg.column)) == ["0", "90", "180", "270", "avg"]
     for (method, metric), g in agg.groupby(["row", "metric"]):

@@ -70,7 +70,7 @@ def test_one_iteration_with_an_oracle_lands_on_the_ground_truth():
     assert len(trace.vertices) == len(trace.seconds) == trace.iterations + 1
     _, stopped = vertex_descent(lambda v: torch.full_like(v, 0.1), torch.zeros_like(gt), tolerance=1e-6,
                                 max_iterations=3)
-    assert not stopped.converged and stopped.iterations == 3
+    assert not stopped.converged and stopped.iterations == 3 and stopped.max_iterations == 3
 
 
 def test_the_diagonal_read_equals_the_full_fields_diagonal():

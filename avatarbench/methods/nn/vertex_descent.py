@@ -59,12 +59,14 @@ class DisplacementField(nn.Module):
 @dataclass
 class DescentTrace:
     """Vertices after each iteration (iteration 0: the initialisation), seconds since the start
-    at each, the mean update norm of each iteration, and whether it converged."""
+    at each, the mean update norm of each iteration, whether it converged, and the iteration
+    cap it ran under (0: unknown)."""
 
     vertices: list[np.ndarray] = field(default_factory=list)
     seconds: list[float] = field(default_factory=list)
     mean_update: list[float] = field(default_factory=list)
     converged: bool = False
+    max_iterations: int = 0
 
     @property
     def iterations(self) -> int:
@@ -77,7 +79,7 @@ def vertex_descent(step: Callable[[torch.Tensor], torch.Tensor], start: torch.Te
     ``tolerance`` (same units) or ``max_iterations``. ``started``: a ``time.perf_counter()``
     value to count from (e.g. before the encoder ran, as LVD's convergence plot does)."""
     t0 = time.perf_counter() if started is None else started
-    trace = DescentTrace()
+    trace = DescentTrace(max_iterations=max_iterations)
     v = start
     trace.vertices.append(v[0].detach().cpu().numpy().astype(np.float64))
     trace.seconds.append(time.perf_counter() - t0)
