@@ -23,9 +23,26 @@ __all__ = [
     "atomic_write_bytes",
     "icosphere",
     "box",
+    "NormalisingCube",
 ]
 
 MESH_SUFFIXES = (".ply", ".obj", ".npz")
+
+
+@dataclass(frozen=True)
+class NormalisingCube:
+    """An axis-aligned cube that maps to [-1, 1]^3: x_n = (x - centre) / half_size (metres in,
+    unitless out). Networks that read coordinates (SDFs, voxel grids) work in such a cube; the
+    constructors of its subclasses say how the cube is placed."""
+
+    centre: np.ndarray
+    half_size: float
+
+    def normalise(self, x: np.ndarray) -> np.ndarray:
+        return (np.asarray(x) - self.centre) / self.half_size
+
+    def denormalise(self, x: np.ndarray) -> np.ndarray:
+        return np.asarray(x) * self.half_size + self.centre
 
 
 class MeshError(ValueError):

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from avatarbench.geometry import (
-    Mesh, MeshError, atomic_write_bytes, box, icosphere, load_mesh, sample_surface, save_mesh,
+    Mesh, MeshError, NormalisingCube, atomic_write_bytes, box, icosphere, load_mesh, sample_surface, save_mesh,
 )
 from avatarbench.metrics.distances import point_to_surface
 
@@ -130,3 +130,21 @@ def test_sample_surface_is_area_uniform():
     p, _ = sample_surface(b, 200_000, seed=0)
     on_caps = np.isclose(np.abs(p[:, 2]), 2.0).mean()
     assert on_caps == pytest.approx(2 / 18, abs=0.005)
+
+
+def test_normalising_cube_maps_its_corners_to_the_unit_cube_and_round_trips():
+    cube = NormalisingCube(np.array([1.0, 2.0, 3.0]), 0.5)
+    corners = np.array([[1.5, 2.5, 3.5], [0.5, 1.5, 2.5], [1.0, 2.0, 3.0]])
+    assert np.allclose(cube.normalise(corners), [[1, 1, 1], [-1, -1, -1], [0, 0, 0]])
+    x = np.random.default_rng(0).normal(size=(50, 3))
+    assert np.allclose(cube.denormalise(cube.normalise(x)), x)
+
+
+def test_canonical_box_pads_the_largest_side_of_the_body():
+    from avatarbench.methods.canonical_sdf import CanonicalBox
+
+    body = box(extents=(0.4, 1.6, 0.2), center=(0.1, 0.9, 0.0)).vertices
+    cube = CanonicalBox.of_body(body, pad=1.25)
+    assert np.allclose(cube.centre, [0.1, 0.9, 0.0]) and np.isclose(cube.half_size, 1.25 * 0.8)
+    n = cube.normalise(body)
+    assert np.isclose(np.abs(n[:, 1]).max(), 1 / 1.25) and np.abs(n).max() <= 1.0

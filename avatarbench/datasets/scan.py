@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from avatarbench.geometry import Mesh, sample_surface
+from avatarbench.geometry import Mesh, NormalisingCube, sample_surface
 
 __all__ = ["ScanSpec", "ScanBox", "scan_points", "distance_grid", "frame_with_scan", "check_scan", "subsample_points"]
 
@@ -45,12 +45,8 @@ class ScanSpec:
             raise ValueError(f"clutter_share must be in [0, 1), got {self.clutter_share}")
 
 
-@dataclass(frozen=True)
-class ScanBox:
+class ScanBox(NormalisingCube):
     """The cube a scan is normalised to: x_n = (x - centre) / half_size, in [-1, 1]^3."""
-
-    centre: np.ndarray
-    half_size: float
 
     @classmethod
     def of_points(cls, points: np.ndarray, half_size: float = 1.2) -> "ScanBox":
@@ -58,12 +54,6 @@ class ScanBox:
         points); the fixed ``half_size`` (metres) keeps body size, which fitting must recover."""
         lo, hi = np.percentile(points, [1, 99], axis=0)
         return cls(0.5 * (lo + hi), float(half_size))
-
-    def normalise(self, x: np.ndarray) -> np.ndarray:
-        return (np.asarray(x) - self.centre) / self.half_size
-
-    def denormalise(self, x: np.ndarray) -> np.ndarray:
-        return np.asarray(x) * self.half_size + self.centre
 
 
 def scan_points(

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
-from avatarbench.geometry import Mesh, sample_surface
+from avatarbench.geometry import Mesh, NormalisingCube, sample_surface
 from avatarbench.methods.base import Method, Query, SubjectData, TrainData
 from avatarbench.methods.nn.progress import progress
 
@@ -44,23 +44,14 @@ def load_presets(method: str) -> dict[str, dict[str, Any]]:
     return load("metaavatar", method)
 
 
-@dataclass(frozen=True)
-class CanonicalBox:
-    """Normalisation of a subject's canonical space: x_n = (x - centre) / scale."""
-
-    centre: np.ndarray
-    scale: float
+class CanonicalBox(NormalisingCube):
+    """Normalisation of a subject's canonical space: x_n = (x - centre) / half_size."""
 
     @classmethod
     def of_body(cls, rest_vertices: np.ndarray, pad: float = 1.25) -> "CanonicalBox":
+        """The cube around the rest body's bounding box, its largest side padded by ``pad``."""
         lo, hi = rest_vertices.min(0), rest_vertices.max(0)
         return cls(0.5 * (lo + hi), float(pad * 0.5 * (hi - lo).max()))
-
-    def normalise(self, x: np.ndarray) -> np.ndarray:
-        return (x - self.centre) / self.scale
-
-    def denormalise(self, x: np.ndarray) -> np.ndarray:
-        return x * self.scale + self.centre
 
 
 @dataclass(frozen=True, eq=False)

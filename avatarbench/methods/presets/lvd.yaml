@@ -121,8 +121,9 @@ chamfer-fit:
 # hourglass of 4 stacks with group norm and 256 channels (features 128 x 128, F = 1024), the
 # 3-layer weight-normalised MLP, Adam 1e-3, batch 4, 500 + 500 epochs. `cpu`: sized down for
 # a CPU (64 x 64 input, 2 stacks of 32 channels, 20 + 8 epochs over 4 views of every training
-# frame: over an hour of training on 2 shared cores; with 8 + 4 the loss was still falling 7%
-# per epoch and LVD lost to the regressor).
+# frame: 77 min of training alone on 2 cores; with 8 + 4 the loss was still falling 7% per
+# epoch and LVD lost to the regressor at 0 degrees, with 20 + 8 it ties there and wins on
+# average, the loss still falling 3% per epoch).
 # `smoke`: a check that the pipeline learns.
 #   image_size                 input side (the harness renders 256; area-averaged down)
 #   channels, n_stacks, depth  hourglass width, stacks, levels per hourglass

@@ -6,7 +6,7 @@
 # fine-tuning 12 frames per step with the pose encoder at 1e-4. The official skinning networks use
 # 200k Adam iterations of 12 frames; the grid is 256^3.
 #
-# `smoke`: sized for a 2-core CPU (the whole smoke suite with the four methods in about 6
+# `smoke`: sized for a 2-core CPU (the whole smoke suite, LVD included, in about 8.5
 # minutes): narrower networks, far fewer iterations, skinning networks that correct the nearest
 # body point's weights (`skinning_body_prior`), and, except for MetaAvatar's hypernetwork (whose
 # many outputs per weight move together, so it keeps the paper's 1e-6), learning rates raised so
@@ -119,12 +119,12 @@ mlp:
     sdf_hidden: 2
     activation: softplus
     geometric_init: true
-    meta_epochs: 20
+    meta_epochs: 60        # 20 + 24 lost the hands and feet (Chamfer 1.8 cm); see README
     meta_batch: 3
     inner_steps: 6
     inner_lr: 1.0e-4
     outer_lr: 2.0e-3
-    finetune_epochs: 24
+    finetune_epochs: 72
     finetune_lr: 1.0e-4
 
 posenc:
