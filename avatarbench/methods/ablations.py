@@ -2,7 +2,9 @@
 
 Each reads the canonical point and the 23 relative joint rotations as unit quaternions (92
 features), concatenated: `mlp` with raw xyz, `posenc` with the 8-frequency positional encoding
-of xyz, `siren` a SIREN with SIREN's initialisation. All are meta-learned with Alg. 2 with
+of xyz, `siren` a SIREN with SIREN's initialisation (``first_layer_fan_in: all``, the default:
+the first layer's bound 1/n counts all 95 inputs; ``point``, the smoke preset's deviation,
+draws the point's 3 columns with the bound of a 3-input SIREN). All are meta-learned with Alg. 2 with
 phi* = 0 (no static initialisation) and fine-tuned like MetaAvatar (supplementary Sec. 4).
 The MLPs use ReLU (``activation: softplus`` gives IGR's softplus with beta 100, smoother
 gradients but about 4x slower on CPU) and may start from IGR's geometric (sphere)
@@ -109,6 +111,18 @@ class PoseSiren(_PoseConditioned):
                       presets=load_presets("siren"))
 
     def build_network(self, in_features: int) -> "torch.nn.Module":
+        import torch
+
         from avatarbench.methods.nn.siren import Siren
 
-        return Siren(in_features, self.p["sdf_width"], self.p["sdf_hidden"], 1)
+        net = Siren(in_features, self.p["sdf_width"], self.p["sdf_hidden"], 1)
+        fan_in = self.p.get("first_layer_fan_in", "all")
+        if fan_in == "point":
+            # SIREN's first-layer bound 1/n over the point's 3 inputs and the 92 of the pose
+            # leaves the point's frequencies ~30x below a 3-input SIREN's: too smooth for hands
+            n = self.point_features
+            with torch.no_grad():
+                net.layers[0].weight[:, :n].uniform_(-1.0 / n, 1.0 / n)
+        elif fan_in != "all":
+            raise ValueError(f"siren: first_layer_fan_in must be 'all' or 'point', got {fan_in!r}")
+        return net

@@ -121,3 +121,15 @@ def test_fit_keeps_reprojecting_depth_points_and_names_frames_without_any(tiny):
 
     with pytest.raises(ValueError, match="without depth_points"):
         method.fit(replace(subject, frames=tuple(replace(f, depth_points=None) for f in subject.frames)))
+
+
+def test_siren_first_layer_fan_in_sets_the_bound_of_the_point_columns():
+    smoke = PoseSiren.spec.presets["smoke"]
+    torch.manual_seed(0)
+    faithful = PoseSiren(**{**smoke, "first_layer_fan_in": "all"}).build().layers[0].weight.detach()
+    point = PoseSiren(**{**smoke, "first_layer_fan_in": "point"}).build().layers[0].weight.detach()
+    assert faithful.shape == point.shape == (smoke["sdf_width"], 3 + 92)
+    assert faithful.abs().max() <= 1 / 95  # SIREN's 1/n over every input
+    assert 1 / 95 < point[:, :3].abs().max() <= 1 / 3 and point[:, 3:].abs().max() <= 1 / 95
+    with pytest.raises(ValueError, match="first_layer_fan_in"):
+        PoseSiren(**{**smoke, "first_layer_fan_in": "xyz"}).build()

@@ -99,6 +99,8 @@ metaavatar:
 # The ablations: Alg. 2 with phi* = 0 (no static initialisation), beta 1e-5, alpha 1e-4, 100 epochs.
 # Their depth and width are not given by the paper or the official code; the SDF's (5 x 256) is used.
 # activation (MLP, PosEnc): relu (default) or softplus (IGR's, beta 100; smooth but slower).
+# first_layer_fan_in (SIREN): all (SIREN's 1/n over point + pose, default) or point (the point's
+# columns drawn with the bound of a 3-input SIREN, so the SDF can resolve hands and feet).
 # geometric_init: IGR's sphere initialisation of the MLP / PosEnc networks (not SIREN).
 # smoke: Alg. 2 with Adam as the outer optimiser moves each weight by about outer_lr per
 # iteration, so from scratch it needs many short iterations (meta_batch frames per inner step).
@@ -156,3 +158,4 @@ siren:
     outer_lr: 2.0e-4
     finetune_epochs: 48
     finetune_lr: 5.0e-5
+    first_layer_fan_in: point   # deviation: the point's columns as in a 3-input SIREN (see README)
