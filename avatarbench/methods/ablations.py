@@ -2,10 +2,10 @@
 
 Each reads the canonical point and the 23 relative joint rotations as unit quaternions (92
 features), concatenated: `mlp` with raw xyz, `posenc` with the 8-frequency positional encoding
-of xyz, `siren` a SIREN with SIREN's initialisation (``first_layer_fan_in: all``, the default:
-the first layer's bound 1/n counts all 95 inputs; ``point``, the smoke preset's deviation,
-draws the point's 3 columns with the bound of a 3-input SIREN). All are meta-learned with Alg. 2 with
-phi* = 0 (no static initialisation) and fine-tuned like MetaAvatar (supplementary Sec. 4).
+of xyz, `siren` a SIREN with SIREN's initialisation (``first_layer_fan_in: all``, the
+default: the first layer's bound 1/n counts all 95 inputs; ``point``, the smoke preset's
+deviation, draws the point's 3 columns with the bound of a 3-input SIREN). All are
+meta-learned with Alg. 2 with phi* = 0 (no static initialisation) and fine-tuned like MetaAvatar (supplementary Sec. 4).
 The MLPs use ReLU (``activation: softplus`` gives IGR's softplus with beta 100, smoother
 gradients but about 4x slower on CPU) and may start from IGR's geometric (sphere)
 initialisation (``geometric_init``; the smoke preset uses it, as so few steps cannot grow a
