@@ -5,7 +5,8 @@ features), concatenated: `mlp` with raw xyz, `posenc` with the 8-frequency posit
 of xyz, `siren` a SIREN with SIREN's initialisation (``first_layer_fan_in: all``, the
 default: the first layer's bound 1/n counts all 95 inputs; ``point``, the smoke preset's
 deviation, draws the point's 3 columns with the bound of a 3-input SIREN). All are
-meta-learned with Alg. 2 with phi* = 0 (no static initialisation) and fine-tuned like MetaAvatar (supplementary Sec. 4).
+meta-learned with Alg. 2 with phi* = 0 (no static initialisation) and fine-tuned like
+MetaAvatar (supplementary Sec. 4).
 The MLPs use ReLU (``activation: softplus`` gives IGR's softplus with beta 100, smoother
 gradients but about 4x slower on CPU) and may start from IGR's geometric (sphere)
 initialisation (``geometric_init``; the smoke preset uses it, as so few steps cannot grow a
@@ -13,7 +14,7 @@ surface from PyTorch's default init). Their depth and width are not in the paper
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from avatarbench.methods.base import MethodSpec
 from avatarbench.methods.canonical_sdf import CanonicalSDFAvatar, Field, load_presets
@@ -110,19 +111,22 @@ class PoseSiren(_PoseConditioned):
     spec = MethodSpec(name="siren", title="SIREN (ablation)", inputs=("depth",), paper=_PAPER.format("SIREN"),
                       presets=load_presets("siren"))
 
+    def __init__(self, seed: int = 0, device: str = "cpu", **params: Any):
+        super().__init__(seed=seed, device=device, **params)
+        self.first_layer_fan_in = self.p.get("first_layer_fan_in", "all")
+        if self.first_layer_fan_in not in ("all", "point"):
+            raise ValueError(f"siren: first_layer_fan_in must be 'all' or 'point', got {self.first_layer_fan_in!r}")
+
     def build_network(self, in_features: int) -> "torch.nn.Module":
         import torch
 
         from avatarbench.methods.nn.siren import Siren
 
         net = Siren(in_features, self.p["sdf_width"], self.p["sdf_hidden"], 1)
-        fan_in = self.p.get("first_layer_fan_in", "all")
-        if fan_in == "point":
+        if self.first_layer_fan_in == "point":
             # SIREN's first-layer bound 1/n over the point's 3 inputs and the 92 of the pose
             # leaves the point's frequencies ~30x below a 3-input SIREN's: too smooth for hands
             n = self.point_features
             with torch.no_grad():
                 net.layers[0].weight[:, :n].uniform_(-1.0 / n, 1.0 / n)
-        elif fan_in != "all":
-            raise ValueError(f"siren: first_layer_fan_in must be 'all' or 'point', got {fan_in!r}")
         return net

@@ -131,5 +131,5 @@ def test_siren_first_layer_fan_in_sets_the_bound_of_the_point_columns():
     assert faithful.shape == point.shape == (smoke["sdf_width"], 3 + 92)
     assert faithful.abs().max() <= 1 / 95  # SIREN's 1/n over every input
     assert 1 / 95 < point[:, :3].abs().max() <= 1 / 3 and point[:, 3:].abs().max() <= 1 / 95
-    with pytest.raises(ValueError, match="first_layer_fan_in"):
-        PoseSiren(**{**smoke, "first_layer_fan_in": "xyz"}).build()
+    with pytest.raises(ValueError, match="first_layer_fan_in"):  # named when constructed, not at prepare
+        PoseSiren(**{**smoke, "first_layer_fan_in": "xyz"})
