@@ -291,9 +291,10 @@ def cmd_methods(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from avatarbench.benchmarks import metrics_speed
+    from avatarbench.benchmarks import metrics_speed, neural_speed
 
-    return metrics_speed.main(repeats=args.repeats, quick=args.quick)
+    bench = {"metrics": metrics_speed, "neural": neural_speed}[args.target]
+    return bench.main(repeats=args.repeats, quick=args.quick)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -371,7 +372,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_data)
 
     b = sub.add_parser("bench", help="speed benchmarks against named peer libraries")
-    b.add_argument("target", choices=["metrics"], help="what to benchmark")
+    b.add_argument("target", choices=["metrics", "neural"],
+                   help="metrics: metric kernels vs trimesh / scipy; neural: SDF training step with and without "
+                        "denormals, coarse-to-fine grid vs every sample, VTK vs libigl marching cubes")
     b.add_argument("--repeats", type=int, default=5, help="timed repeats per case (median shown)")
     b.add_argument("--quick", action="store_true", help="smaller meshes and fewer points")
     b.set_defaults(func=cmd_bench)

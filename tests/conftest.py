@@ -1,7 +1,10 @@
 import numpy as np
 import pytest
 
+from avatarbench.benchmarks.denormals import flush_denormals
 from avatarbench.geometry import Mesh
+
+flush_denormals()  # as the CLI and the runner do, before torch starts its threads
 
 
 @pytest.fixture

@@ -14,3 +14,17 @@ def test_quick_benchmark_reports_every_peer():
         assert ratio.endswith("x") and float(ratio[:-1]) > 0
     for protocol in ("occnet-v1", "metaavatar-cape-v1", "lvd-v1"):
         assert protocol in text
+
+
+def test_quick_neural_benchmark_reports_every_peer():
+    from avatarbench.benchmarks import neural_speed
+
+    out = io.StringIO()
+    assert neural_speed.main(repeats=1, quick=True, out=out) == 0
+    text = out.getvalue()
+    for peer in ("denormals kept", "every sample", "libigl"):
+        line = next(line for line in text.splitlines() if peer in line)
+        ratio = line.split()[-1]
+        assert ratio.endswith("x") and float(ratio[:-1]) > 0
+    fine, dense = (int(n.replace(",", "")) for n in text.rsplit("coarse-to-fine ", 1)[1].split(", every sample "))
+    assert fine < dense == 65 ** 3

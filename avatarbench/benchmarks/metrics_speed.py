@@ -26,8 +26,9 @@ import numpy as np
 from avatarbench.geometry import Mesh, icosphere, sample_surface
 
 
-def _median_seconds(fn, repeats: int) -> float:
-    fn()  # warm-up: imports, first-touch allocations
+def _median_seconds(fn, repeats: int, warm_up: bool = True) -> float:
+    if warm_up:
+        fn()  # imports, first-touch allocations
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from avatarbench.benchmarks.denormals import flush_denormals
 from avatarbench.benchmarks.suite import Suite
 
 __all__ = ["Cell", "expand_cells", "run_suite", "RunSummary"]
@@ -300,6 +301,7 @@ def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, e
     from avatarbench.methods.registry import get_method
     from avatarbench.metrics.protocols import evaluate, get_protocol
 
+    flush_denormals()  # a worker process: before its first torch operation
     store = ResultsStore(results_dir)
     started = datetime.now(timezone.utc)
     t0 = time.perf_counter()
@@ -394,6 +396,7 @@ def run_suite(suite: Suite, *, results_dir: str | Path, data_dir: str | Path | N
     from avatarbench.datasets.synthetic import SyntheticCape, synthesize
     from avatarbench.leaderboard.store import ResultsStore
 
+    flush_denormals()  # before data generation starts torch's threads
     ds = suite.dataset
     if ds.get("name") != "synthetic-cape":
         raise ValueError(f"suite {suite.name!r}: dataset {ds.get('name')!r} is not supported yet (synthetic-cape is)")

@@ -7,8 +7,9 @@ default: the first layer's bound 1/n counts all 95 inputs; ``point``, the smoke 
 deviation, draws the point's 3 columns with the bound of a 3-input SIREN). All are
 meta-learned with Alg. 2 with phi* = 0 (no static initialisation) and fine-tuned like
 MetaAvatar (supplementary Sec. 4).
-The MLPs use ReLU (``activation: softplus`` gives IGR's softplus with beta 100, smoother
-gradients but about 4x slower on CPU) and may start from IGR's geometric (sphere)
+The MLPs use ReLU (``activation: softplus`` gives IGR's softplus with beta 100: smoother
+gradients, at 1.7x the cost of a ReLU step on CPU once denormals are flushed, see
+`avatarbench.benchmarks.denormals`) and may start from IGR's geometric (sphere)
 initialisation (``geometric_init``; the smoke preset uses it, as so few steps cannot grow a
 surface from PyTorch's default init). Their depth and width are not in the paper.
 """

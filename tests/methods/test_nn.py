@@ -207,3 +207,24 @@ def test_extraction_of_an_analytic_sdf_is_watertight_and_in_place():
     assert grazing.vertices[:, 2].max() > 0.97 and grazing.validate().is_watertight
     with pytest.raises(ExtractionError, match="no zero crossing"):
         extract_mesh(lambda x: x.norm(dim=-1) + 1.0, resolution=17)
+
+
+def test_coarse_to_fine_keeps_parts_thinner_than_a_coarse_cell():
+    # a sphere with a finger: a capsule of radius 0.02, a sixth of the coarsest cell (0.125 at
+    # 129 samples with coarse 8), out to x = 0.82, its axis between the coarse samples (y = z =
+    # 0.06), so that no coarse sample is inside it
+    def sdf(x):
+        ball = x.norm(dim=-1) - 0.3
+        t = x[:, 0].clamp(0.0, 0.8)[:, None]
+        axis = torch.cat([t, torch.full_like(x[:, 1:], 0.06)], dim=-1)
+        finger = (x - axis).norm(dim=-1) - 0.02
+        return torch.minimum(ball, finger)
+
+    dense, n_dense = evaluate_grid(sdf, resolution=129, coarse=1)
+    for coarse in (4, 8):
+        sparse, n_sparse = evaluate_grid(sdf, resolution=129, coarse=coarse)
+        np.testing.assert_array_equal(np.sign(dense), np.sign(sparse))
+        assert n_sparse < 0.2 * n_dense
+    mesh = extract_mesh(sdf, resolution=129, coarse=8)
+    assert mesh.validate().is_watertight
+    assert mesh.vertices[:, 0].max() == pytest.approx(0.82, abs=0.01)  # the finger's tip

@@ -2,10 +2,12 @@
 largest connected component.
 
 The grid spans a box (the normalised canonical cube [-1, 1]^3 by default). With ``coarse``
-factor c, the SDF is first evaluated on a grid c times coarser; only the fine samples of
-coarse cells that straddle the surface, or whose corner values are within half a coarse cell
-diagonal of zero (with a one-cell margin), are evaluated by the network, the rest take the coarse grid's trilinear
-value (whose sign is right away from the surface). Marching cubes is VTK's flying edges
+factor c, the SDF is first evaluated on a grid c times coarser, then refined in steps of 2 (as
+Occupancy Networks' MISE does): at each step the network evaluates only the samples of cells
+that straddle the surface, with a one-cell margin, and on the coarsest grid also of cells whose
+corner values are within half a cell diagonal of zero, so that parts thinner than a coarse cell
+are not lost. The other samples take the trilinear value of the coarser grid (whose sign is
+right away from the surface). Marching cubes is VTK's flying edges
 (pyvista; measured fastest here) or libigl's; the outermost grid layer is clamped positive so
 every surface is closed, and faces are oriented outwards (SDF negative inside). Of the closed
 components, the largest that is not mostly on the box's border is kept (a learned SDF that is
@@ -42,7 +44,8 @@ def evaluate_grid(sdf: Callable[[torch.Tensor], torch.Tensor], *, lo=(-1.0, -1.0
                   device: str | torch.device = "cpu") -> tuple[np.ndarray, int]:
     """SDF values on a ``resolution``^3 grid of samples from ``lo`` to ``hi`` (indexed
     [x, y, z]), and the number of network queries made. ``coarse`` <= 1 evaluates every
-    sample. ``resolution`` - 1 is rounded up to a multiple of ``coarse``."""
+    sample; a power of 2 refines in steps of 2 (an odd factor in one step). ``resolution`` - 1
+    is rounded up to a multiple of ``coarse``."""
     from scipy import ndimage
 
     lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
@@ -50,25 +53,32 @@ def evaluate_grid(sdf: Callable[[torch.Tensor], torch.Tensor], *, lo=(-1.0, -1.0
         idx = np.stack(np.meshgrid(*[np.arange(resolution)] * 3, indexing="ij"), -1).reshape(-1, 3)
         step = (hi - lo) / (resolution - 1)
         return _eval_points(sdf, lo + idx * step, batch, device).reshape([resolution] * 3), len(idx)
-    nc = -(-(resolution - 1) // coarse) + 1
-    resolution = (nc - 1) * coarse + 1
-    coarse_values, queries = evaluate_grid(sdf, lo=lo, hi=hi, resolution=nc, coarse=1, batch=batch, device=device)
+    # refine in steps of 2 (8 -> 4 -> 2 -> 1), so each level evaluates a band a few of its own
+    # cells thick around the previous level's surface, not a few of the coarsest cells
+    factor = 2 if coarse % 2 == 0 else coarse
+    resolution = -(-(resolution - 1) // coarse) * coarse + 1
+    nc = (resolution - 1) // factor + 1
+    coarse_values, queries = evaluate_grid(sdf, lo=lo, hi=hi, resolution=nc, coarse=coarse // factor, batch=batch,
+                                           device=device)
     step_c = (hi - lo) / (nc - 1)
     corners = np.stack([coarse_values[i:nc - 1 + i, j:nc - 1 + j, k:nc - 1 + k]
                         for i in (0, 1) for j in (0, 1) for k in (0, 1)])
-    near = np.abs(corners).min(0) < 0.5 * np.linalg.norm(step_c)  # within reach for a metric SDF
     crossing = (corners.min(0) <= 0) & (corners.max(0) >= 0)
-    active = ndimage.binary_dilation(near | crossing, iterations=1)
+    if coarse == factor:  # the coarsest grid may miss thin parts: also refine cells near zero
+        crossing |= np.abs(corners).min(0) < 0.5 * np.linalg.norm(step_c)  # within reach for a metric SDF
+    active = ndimage.binary_dilation(crossing, iterations=1)
     fine = torch.nn.functional.interpolate(torch.as_tensor(coarse_values)[None, None], size=(resolution,) * 3,
                                            mode="trilinear", align_corners=True)[0, 0].numpy()
     # fine samples of active cells, including their far faces
+    cells = active.repeat(factor, 0).repeat(factor, 1).repeat(factor, 2)  # fine cells of active cells
     mask = np.zeros((resolution,) * 3, dtype=bool)
-    ci = np.argwhere(active)
-    for off in np.stack(np.meshgrid(*[np.arange(coarse + 1)] * 3, indexing="ij"), -1).reshape(-1, 3):
-        mask[tuple((ci * coarse + off).T)] = True
+    for i in (0, 1):  # ... and their corner samples (whole-array shifts: fancy indexing is 10x slower)
+        for j in (0, 1):
+            for k in (0, 1):
+                mask[i:resolution - 1 + i, j:resolution - 1 + j, k:resolution - 1 + k] |= cells
     idx = np.argwhere(mask)
     step = (hi - lo) / (resolution - 1)
-    fine[tuple(idx.T)] = _eval_points(sdf, lo + idx * step, batch, device)
+    fine[mask] = _eval_points(sdf, lo + idx * step, batch, device)
     return fine, queries + len(idx)
 
 

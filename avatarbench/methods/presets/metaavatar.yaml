@@ -42,7 +42,7 @@ common:
     finetune_batch: 12
     reprojection_threshold_m: 0.02
     resolution: 257
-    coarse: 4
+    coarse: 8
   smoke: &common_smoke
     skinning_width: 128
     skinning_steps: 300
@@ -56,8 +56,8 @@ common:
     finetune_epochs: 24
     finetune_batch: 12
     reprojection_threshold_m: 0.02
-    resolution: 129
-    coarse: 4
+    resolution: 257      # as paper: Chamfer is vertex to vertex, so the grid's spacing adds to it
+    coarse: 8
 
 metaavatar:
   paper:
@@ -121,7 +121,7 @@ mlp:
     sdf_hidden: 2
     activation: softplus
     geometric_init: true
-    meta_epochs: 60        # 20 + 24 lost the hands and feet (Chamfer 1.8 cm); see README
+    meta_epochs: 100       # the paper's count for the ablations; 20 lost the hands and feet, see README
     meta_batch: 3
     inner_steps: 6
     inner_lr: 1.0e-4
