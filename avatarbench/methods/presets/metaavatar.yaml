@@ -6,12 +6,12 @@
 # fine-tuning 12 frames per step with the pose encoder at 1e-4. The official skinning networks use
 # 200k Adam iterations of 12 frames; the grid is 256^3.
 #
-# `smoke`: sized for a 2-core CPU (the whole smoke suite, LVD included, in about 8.5
+# `smoke`: sized for a 2-core CPU (the whole smoke suite, LVD included, in about 8
 # minutes): narrower networks, far fewer iterations, skinning networks that correct the nearest
-# body point's weights (`skinning_body_prior`), and, except for MetaAvatar's hypernetwork (whose
-# many outputs per weight move together, so it keeps the paper's 1e-6), learning rates raised so
-# that so few steps move the weights at all. Numbers from `smoke` are a check that the pipeline
-# learns, not a reproduction.
+# body point's weights (`skinning_body_prior`), and learning rates raised so that so few steps
+# move the weights at all (MetaAvatar's Alg. 2 only to 1e-5, a tenth of the ablations': the
+# hypernetwork's many outputs per weight move together). Numbers from `smoke` are a check that
+# the pipeline learns, not a reproduction.
 #
 # Keys shared by all four methods:
 #   sdf_width, sdf_hidden       the SDF network (hidden width, number of hidden layers)
@@ -86,9 +86,9 @@ metaavatar:
     static_inner_steps: 6
     static_inner_lr: 1.0e-4
     static_outer_lr: 1.0e-3
-    meta_epochs: 2
-    inner_lr: 1.0e-6       # as the paper: the hypernetwork's many outputs move together
-    outer_lr: 1.0e-6
+    meta_epochs: 10        # 2 epochs at the paper's 1e-6 left Alg. 2 a no-op; see README
+    inner_lr: 1.0e-5
+    outer_lr: 1.0e-5
     hyper_hidden: 32
     hyper_layers: 2
     pose_features: 6
