@@ -80,7 +80,7 @@ def sdf_step_seconds(repeats: int, threads: int = 2) -> float:
 
 
 def _step_in_subprocess(flush: bool, repeats: int) -> float:
-    code = ("import sys, json\n"
+    code = ("import json\n"
             "from avatarbench.benchmarks.denormals import flush_denormals\n"
             f"if {flush}: flush_denormals()\n"
             "from avatarbench.benchmarks.neural_speed import sdf_step_seconds\n"
