@@ -138,7 +138,21 @@ def cmd_data(args: argparse.Namespace) -> int:
         elif args.data_command == "preview":
             from avatarbench.datasets.preview import preview_grid
 
-            print(preview_grid(args.dir, args.out, n_frames=args.frames))
+            print(preview_grid(args.dir, args.out, n_frames=args.frames, strip=args.strip))
+        elif args.data_command == "stats":
+            from avatarbench.datasets.stats import dataset_stats
+            from avatarbench.datasets.synthetic import SyntheticCape
+
+            dataset = SyntheticCape(args.dir)
+            stats = dataset.manifest.get("stats")
+            if stats is None or args.recompute:
+                stats = dataset_stats(dataset, progress=not args.quiet)
+            print_dataset_stats(stats, as_json=args.json)
+        elif args.data_command == "clip":
+            from avatarbench.datasets.preview import sequence_clip
+
+            print(sequence_clip(args.dir, args.out, subject=args.subject, action=args.action, cloth_type=args.cloth,
+                                fps=args.fps, size=args.size))
     except (DatasetError, BodyModelError) as exc:
         raise CommandError(str(exc)) from None
     return 0
@@ -168,6 +182,9 @@ def print_dataset_info(dataset) -> None:
     print(f"  body model: {m['body_model']['name']} {m['body_model']['topology']} "
           f"({m['body_model']['n_vertices']} vertices)")
     print(f"  frames: {n_frames} kept, {m['dropped_frames']} dropped for self-intersection")
+    engines = sorted({seq["simulation"]["engine"] for cloths in m.get("sequences", {}).values()
+                      for actions in cloths.values() for seq in actions.values() if seq.get("simulation")})
+    print(f"  garments: {m.get('garments', 'layer')}" + (f" ({', '.join(engines)})" if engines else ""))
     for s in m["subjects"]:
         print(f"  {s['id']} ({s['split']}): {', '.join(s['cloth_types'])}")
     sp = m["splits"]
@@ -175,6 +192,24 @@ def print_dataset_info(dataset) -> None:
     print(f"  interpolation: frames t % {sp['interpolation']['every']} == {sp['interpolation']['offset']}; "
           f"budgets: {', '.join(str(b) for b in sp['budgets'])}")
     print(f"  content sha256: {m['content_sha256']}")
+
+
+_STATS_COLUMNS = ("cloth_type", "split", "frames", "offset_mean_mm", "offset_p95_mm", "pose_dependent_share",
+                  "nearest_frame_chamfer_cm", "body_lbs_chamfer_cm")
+
+
+def print_dataset_stats(stats: dict, *, as_json: bool = False) -> None:
+    """The `data stats` table (Markdown) and the targets, or the whole dict as JSON."""
+    if as_json:
+        print(json.dumps(stats, indent=1))
+        return
+    print("| " + " | ".join(_STATS_COLUMNS) + " |")
+    print("|" + "---|" * len(_STATS_COLUMNS))
+    for row in stats["rows"]:
+        print("| " + " | ".join(_format_value(row.get(c, "")) for c in _STATS_COLUMNS) + " |")
+    print()
+    for key, value in stats["targets"].items():
+        print(f"{key}: {_format_value(value)}")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -369,6 +404,22 @@ def build_parser() -> argparse.ArgumentParser:
     prev.add_argument("dir", help="the dataset folder")
     prev.add_argument("--out", required=True, help="PNG file to write")
     prev.add_argument("--frames", type=int, default=6, help="frames (columns) to show")
+    prev.add_argument("--strip", type=int, default=6,
+                      help="frames of one loose-garment sequence in a motion strip below the grid (0: none)")
+    st = dsub.add_parser("stats", help="clothing offset, pose-dependent share and re-posing residual per cloth type "
+                                       "and split")
+    st.add_argument("dir", help="the dataset folder")
+    st.add_argument("--recompute", action="store_true", help="recompute instead of reading manifest.json")
+    st.add_argument("--json", action="store_true", help="print JSON")
+    st.add_argument("--quiet", action="store_true", help="no progress bar")
+    clip = dsub.add_parser("clip", help="write a shaded video (MP4) of one sequence, clothed beside the body")
+    clip.add_argument("dir", help="the dataset folder")
+    clip.add_argument("--subject", required=True, help="subject id, e.g. subject02")
+    clip.add_argument("--action", required=True, help="action, e.g. walk")
+    clip.add_argument("--cloth", help="cloth type (default: the subject's first)")
+    clip.add_argument("--out", required=True, help="video file to write (.mp4)")
+    clip.add_argument("--fps", type=float, help="playback frame rate (default: the sequence's recorded rate)")
+    clip.add_argument("--size", type=int, default=320, help="frame height in pixels (default 320)")
     d.set_defaults(func=cmd_data)
 
     b = sub.add_parser("bench", help="speed benchmarks against named peer libraries")

@@ -22,7 +22,9 @@ import numpy as np
 
 __all__ = ["check_method", "TINY_DATASET"]
 
-TINY_DATASET = {"frames_per_action": 4, "interpolation_every": 2, "interpolation_offset": 1}
+# A smoke dataset that builds in seconds for contract checks: few frames, and the static
+# clothing layer instead of the cloth simulation (which takes a minute for the smoke preset).
+TINY_DATASET = {"frames_per_action": 4, "interpolation_every": 2, "interpolation_offset": 1, "garments": "layer"}
 
 
 def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | None = None, seed: int = 0,

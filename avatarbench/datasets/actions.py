@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from avatarbench.datasets.skeleton import N_PARTS, SMPL_PART_NAMES, part_index
 
-__all__ = ["ACTIONS", "action_poses", "JOINT_LIMITS_DEG"]
+__all__ = ["ACTIONS", "ACTION_SECONDS", "action_poses", "action_pose_at", "JOINT_LIMITS_DEG"]
 
 # largest rotation angle per part (degrees); poses are clipped to these
 JOINT_LIMITS_DEG = {
@@ -108,7 +108,10 @@ def _run(b, p):
     _walk(b, p, speed=1.6)
     b.spine_bend(10)
     for side in ("left", "right"):
-        b.elbow_flex(side, 50)
+        # about 50 degrees in all: at a sprinter's 90 the body model's own skinning folds the
+        # inside of the elbow through itself (on the 13k-vertex topology, over 0.5% of the
+        # vertices already at 75 degrees)
+        b.elbow_flex(side, 20)
 
 
 def _squat(b, p):
@@ -196,6 +199,30 @@ ACTIONS: dict[str, Callable[[_PoseBuilder, float], None]] = {
 }  # fmt: skip
 
 
+# Length of one cycle of each motion in seconds, so that motions are continuous in time and
+# frames are recorded at a frame rate (frames per cycle / these seconds). `random_pose` is not
+# a motion: its frames are independent poses, with no time between them.
+ACTION_SECONDS: dict[str, float] = {
+    "walk": 1.2, "run": 0.8, "squat": 2.4, "arm_raise": 2.0, "twist": 2.0, "jumping_jacks": 1.2,
+    "kick": 2.4, "reach": 3.0, "bend": 3.0, "random_pose": 0.0,
+}  # fmt: skip
+
+
+def action_pose_at(action: str, phase: float, rest_joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations (24, 3) axis-angle and translation (3,) of an action at a phase (a fraction of
+    its cycle; only its fractional part counts), for any phase, so a simulator can drive the
+    body between recorded frames."""
+    if action not in ACTIONS:
+        raise KeyError(f"unknown action {action!r}; known: {', '.join(ACTIONS)}")
+    p = float(phase) % 1.0
+    builder = _PoseBuilder(rest_joints)
+    ACTIONS[action](builder, p)
+    transl = np.zeros(3)
+    if action == "jumping_jacks":
+        transl[1] = 0.06 * np.sin(np.pi * ((2 * p) % 1.0))
+    return builder.rotvecs(), transl
+
+
 def action_poses(action: str, n_frames: int, rest_joints: np.ndarray, *, cycles: int = 1,
                  phase: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Rotations (T, 24, 3) axis-angle and translations (T, 3) of an action over ``n_frames``.
@@ -211,10 +238,5 @@ def action_poses(action: str, n_frames: int, rest_joints: np.ndarray, *, cycles:
     rot = np.zeros((n_frames, N_PARTS, 3))
     transl = np.zeros((n_frames, 3))
     for t in range(n_frames):
-        p = (phase + cycles * t / n_frames) % 1.0
-        builder = _PoseBuilder(rest_joints)
-        ACTIONS[action](builder, p)
-        rot[t] = builder.rotvecs()
-        if action == "jumping_jacks":
-            transl[t, 1] = 0.06 * np.sin(np.pi * ((2 * p) % 1.0))
+        rot[t], transl[t] = action_pose_at(action, phase + cycles * t / n_frames, rest_joints)
     return rot, transl

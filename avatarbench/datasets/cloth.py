@@ -19,35 +19,43 @@ from avatarbench.datasets.skeleton import part_index
 from avatarbench.geometry import Mesh
 from avatarbench.metrics.volume import self_intersecting_vertices
 
-__all__ = ["CLOTH_TYPES", "Garment", "ClothLayer", "limb_coordinates"]
+__all__ = ["CLOTH_TYPES", "LOOSE_CLOTH_TYPES", "GARMENT_KINDS", "Garment", "ClothLayer", "limb_coordinates"]
 
 MM = 1e-3
 
 
 @dataclass(frozen=True)
 class Garment:
-    """A garment's coverage and thickness.
+    """A garment's coverage, thickness and fit.
 
     ``torso``: covers the trunk (pelvis to collars; ``"upper"`` from the hips up, ``"lower"``
     from the waist down, ``"both"``); ``sleeve``/``leg``: how far down the arm (shoulder 0 ->
     wrist 1) or the leg (hip 0 -> ankle 1) it reaches, 0 for none; ``thickness`` in metres.
+    ``ease``: metres of slack between the body and the simulated cloth (0: a tight garment
+    that follows the body; a few centimetres: a loose one that hangs and swings,
+    `avatarbench.datasets.cloth_sim`).
     """
 
     torso: str
     sleeve: float
     leg: float
     thickness: float
+    ease: float = 0.0
 
 
-# CAPE's cloth types plus one loose type (a long coat over trousers, standing in for the blazer).
+# CAPE's cloth types plus two loose ones: a long coat over trousers (standing in for the
+# blazer) and `baggy`, an oversized long-sleeved top over wide-legged trousers.
 CLOTH_TYPES: dict[str, tuple[Garment, ...]] = {
     "minimal": (Garment("lower", 0.0, 0.12, 3 * MM),),
     "shortshort": (Garment("upper", 0.35, 0.0, 6 * MM), Garment("lower", 0.0, 0.38, 7 * MM)),
     "shortlong": (Garment("upper", 0.35, 0.0, 6 * MM), Garment("lower", 0.0, 1.0, 7 * MM)),
     "longshort": (Garment("upper", 1.0, 0.0, 6 * MM), Garment("lower", 0.0, 0.38, 7 * MM)),
     "longlong": (Garment("upper", 1.0, 0.0, 6 * MM), Garment("lower", 0.0, 1.0, 7 * MM)),
-    "coat": (Garment("lower", 0.0, 1.0, 7 * MM), Garment("both", 1.0, 0.5, 20 * MM)),
+    "coat": (Garment("lower", 0.0, 1.0, 7 * MM), Garment("both", 1.0, 0.5, 20 * MM, ease=25 * MM)),
+    "baggy": (Garment("upper", 1.0, 0.0, 8 * MM, ease=25 * MM), Garment("lower", 0.0, 1.0, 8 * MM, ease=30 * MM)),
 }
+GARMENT_KINDS = {"upper": "top", "lower": "trousers", "both": "coat"}  # a garment's name by its torso coverage
+LOOSE_CLOTH_TYPES = tuple(name for name, garments in CLOTH_TYPES.items() if any(g.ease > 0 for g in garments))
 
 MIN_OFFSET, MAX_OFFSET = 3 * MM, 30 * MM
 EDGE_WIDTH = 0.04  # soft garment edges, as a fraction of the limb length
@@ -191,8 +199,11 @@ class ClothLayer:
         loose = 1.0 + 0.1 * np.sin(rest_vertices @ k + phase).sum(axis=1)
         thickness = np.zeros(len(rest_vertices))
         coverage = np.zeros(len(rest_vertices))
-        for g in CLOTH_TYPES[cloth_type]:
+        self.garments = CLOTH_TYPES[cloth_type]
+        self.garment_coverage = []  # (V,) soft coverage of each garment, in `garments` order
+        for g in self.garments:
             c = _coverage(g, limb, heights, waist, hips, neckline)
+            self.garment_coverage.append(c)
             thickness = np.maximum(thickness, c * g.thickness)
             coverage = np.maximum(coverage, c)
         self.coverage = coverage
@@ -253,6 +264,20 @@ class ClothLayer:
             amplitude = WRINKLE_AMPLITUDE * min(angle / (np.pi / 2), 1.3)
             height += amplitude * window * side * ripple
         return self._smooth_field(height * self.coverage, 2)
+
+    def garment_owner(self) -> np.ndarray:
+        """(V,) int: index into `garments` of the outermost (thickest) garment covering each
+        vertex at least half, -1 for bare skin."""
+        coverage = np.stack(self.garment_coverage)
+        thickness = np.array([g.thickness for g in self.garments])
+        covering = coverage >= 0.5
+        return np.where(covering.any(axis=0), np.argmax(np.where(covering, thickness[:, None], -1.0), axis=0), -1)
+
+    def static_displacement(self) -> np.ndarray:
+        """(V, 3) the garments' thickness alone (no wrinkles), along the rest normals, capped
+        like `displacement`: what a vertex outside the simulated cloth pieces keeps."""
+        offset = np.minimum(np.minimum(self.thickness, MAX_OFFSET), CLEARANCE_SHARE * self.clearance)
+        return offset[:, None] * self.normals
 
     def displacement(self, rotations: np.ndarray) -> np.ndarray:
         """(V, 3) canonical-pose clothing displacement for a pose: thickness plus wrinkles,

@@ -23,7 +23,7 @@ import numpy as np
 from avatarbench.geometry import Mesh
 
 __all__ = ["Camera", "DepthImage", "raycast", "rasterize", "render_depth", "depth_to_points", "depth_frame",
-           "normal_image", "metaavatar_camera",
+           "normal_image", "shaded_image", "metaavatar_camera",
            "frame_with_depth"]
 
 
@@ -263,6 +263,27 @@ def normal_image(mesh: Mesh, camera: Camera, *, background: int = 255) -> np.nda
     shade = np.clip(-n_cam[:, 2], 0.0, 1.0)[:, None]  # facing the camera = bright
     rgb = np.full((face.size, 3), float(background))
     rgb[hit] = (0.5 * (n_cam * np.array([1, -1, -1]) + 1.0)) * (80 + 175 * shade)
+    return np.clip(rgb, 0, 255).astype(np.uint8).reshape(camera.height, camera.width, 3)
+
+
+def shaded_image(mesh: Mesh, camera: Camera, colors: np.ndarray | None = None, *,
+                 background: int = 255) -> np.ndarray:
+    """(H, W, 3) uint8 image of ``mesh`` lit by a lamp at the camera (Lambert, with an ambient
+    term), flat-shaded per face, in per-vertex ``colors`` (V, 3) in [0, 1] (a face takes the
+    mean of its corners; default light grey): for previews and clips a person watches."""
+    image = rasterize(mesh, camera)
+    face = image.face.reshape(-1)
+    hit = face >= 0
+    n_cam = mesh.face_normals()[face[hit]] @ camera.cam_to_world[:3, :3]
+    shade = 0.3 + 0.7 * np.clip(-n_cam[:, 2], 0.0, 1.0)
+    if colors is None:
+        colors = np.full((mesh.n_vertices, 3), 0.8)
+    colors = np.asarray(colors, dtype=np.float64)
+    if colors.shape != (mesh.n_vertices, 3):
+        raise ValueError(f"colors must have shape ({mesh.n_vertices}, 3), got {colors.shape}")
+    face_rgb = colors[mesh.faces].mean(axis=1)
+    rgb = np.full((face.size, 3), float(background))
+    rgb[hit] = 255.0 * face_rgb[face[hit]] * shade[:, None]
     return np.clip(rgb, 0, 255).astype(np.uint8).reshape(camera.height, camera.width, 3)
 
 

@@ -12,6 +12,8 @@ Layout under the data directory::
     synthetic-cape/<preset>-seed<seed>-<version>/
         manifest.json  faces.npy  skinning_weights.npy
         <subject>/<cloth>/<action>/<frame:04d>.npz   (keys: `avatarbench.datasets.frame.FRAME_KEYS`)
+        <subject>/<cloth>/garments.npy   (V,) int8: which garment of the subject's
+                                         ``garments[cloth]`` list covers each vertex, -1 bare
 
 The version is a hash of the generator's version and every parameter; an existing dataset of
 the same version is reused, and one folder never holds two versions. A dataset is built in a
@@ -43,7 +45,7 @@ from avatarbench.metrics.volume import self_intersecting_vertices
 __all__ = ["SyntheticPreset", "PRESETS", "synthesize", "SyntheticCape", "FrameRef", "default_data_dir",
            "GENERATOR_VERSION", "BUDGETS"]
 
-GENERATOR_VERSION = "5"
+GENERATOR_VERSION = "6"
 DATASET_NAME = "synthetic-cape"
 BUDGETS = (1, 2, 5, 10, 20, "one")  # subsampling rates of the fine-tuning frames; "one": 1 per sequence
 
@@ -70,6 +72,13 @@ class SyntheticPreset:
     max_self_intersecting_share: float = 0.005  # of the mesh's vertices; grazing contacts stay
     shape_spread: str = "moderate"  # `sample_adult_shapes`: "moderate" (CAPE-like) or "wide" (fitting)
     n_val_subjects: int = 0  # validation subjects (after the training ones), split "val"
+    # "simulated": garments are cloth simulated by MuJoCo against the moving body
+    # (`avatarbench.datasets.cloth_sim`); "layer": a static layer plus bend wrinkles posed by
+    # the body's skinning (independent poses, as `random_pose` frames are, cannot be simulated)
+    garments: str = "simulated"
+    # cloth type of each test subject, in order (empty: the round robin over cloth types), so
+    # that the held-out subjects can be chosen to include the loose types
+    test_cloth_types: tuple[str, ...] = ()
 
     def __post_init__(self):
         from avatarbench.datasets.actions import ACTIONS
@@ -82,9 +91,21 @@ class SyntheticPreset:
             raise DatasetError(f"preset {self.name!r}: finetune_actions must be a proper subset of actions")
         if self.outfits_per_subject > len(self.cloth_types):
             raise DatasetError(f"preset {self.name!r}: more outfits per subject than cloth types")
+        if self.test_cloth_types:
+            if len(self.test_cloth_types) != self.n_test_subjects or self.outfits_per_subject != 1:
+                raise DatasetError(f"preset {self.name!r}: test_cloth_types needs one cloth type per test subject "
+                                   "and one outfit per subject")
+            if not set(self.test_cloth_types) <= set(self.cloth_types):
+                raise DatasetError(f"preset {self.name!r}: test_cloth_types must be among cloth_types")
+        if self.garments not in ("simulated", "layer"):
+            raise DatasetError(f"preset {self.name!r}: garments must be 'simulated' or 'layer', got {self.garments!r}")
+        if self.garments == "simulated" and "random_pose" in self.actions:
+            raise DatasetError(f"preset {self.name!r}: random_pose frames are independent poses and cannot be "
+                               "simulated; use garments='layer'")
 
 
 PRESETS: dict[str, SyntheticPreset] = {
+    # the held-out subject (the third, by the round robin over cloth types) wears the loose coat
     "smoke": SyntheticPreset(
         name="smoke", topology="notoes_collapse10pc", n_train_subjects=2, n_test_subjects=1,
         cloth_types=("shortlong", "coat"), outfits_per_subject=1,
@@ -93,8 +114,9 @@ PRESETS: dict[str, SyntheticPreset] = {
     ),
     "default": SyntheticPreset(
         name="default", topology="anny-noeyes-notongue", n_train_subjects=10, n_test_subjects=4,
-        cloth_types=("minimal", "shortshort", "shortlong", "longshort", "longlong", "coat"), outfits_per_subject=1,
-        actions=("walk", "run", "squat", "arm_raise", "twist", "jumping_jacks", "kick", "reach", "bend"),
+        cloth_types=("minimal", "shortshort", "shortlong", "longshort", "longlong", "coat", "baggy"),
+        test_cloth_types=("coat", "baggy", "shortshort", "longlong"),  # two loose, two tight
+        outfits_per_subject=1, actions=("walk", "run", "squat", "arm_raise", "twist", "jumping_jacks", "kick", "reach", "bend"),
         finetune_actions=("walk", "squat", "arm_raise", "twist", "jumping_jacks", "reach"),
         frames_per_action=20,
     ),
@@ -106,12 +128,14 @@ PRESETS: dict[str, SyntheticPreset] = {
         name="fitting", topology="notoes_collapse10pc", n_train_subjects=48, n_test_subjects=12,
         n_val_subjects=6, cloth_types=("minimal", "shortshort", "shortlong", "longshort", "longlong", "coat"),
         outfits_per_subject=1, actions=("random_pose", "walk"), finetune_actions=("walk",), frames_per_action=8,
-        shape_spread="wide",
+        shape_spread="wide", garments="layer",
     ),
 }
 
 
-_HASHED_WHEN_SET = ("shape_spread", "n_val_subjects")
+_HASHED_WHEN_SET = ("shape_spread", "n_val_subjects", "test_cloth_types")
+GARMENT_LABELS = "garments.npy"
+SIM_TOPOLOGY = "notoes_collapse10pc"  # the coarse body garments are cut from and simulated on
 
 
 def default_data_dir() -> Path:
@@ -120,7 +144,8 @@ def default_data_dir() -> Path:
 
 
 def dataset_version(preset: SyntheticPreset, seed: int) -> str:
-    """Hash of the generator version, the preset's parameters, the seed and Anny's version."""
+    """Hash of the generator version, the preset's parameters, the seed and the versions of
+    Anny and (for simulated garments) MuJoCo."""
     from importlib.metadata import version
 
     fields = dataclasses.asdict(preset)
@@ -129,6 +154,8 @@ def dataset_version(preset: SyntheticPreset, seed: int) -> str:
             del fields[f.name]
     payload = {"generator": GENERATOR_VERSION, "preset": fields, "seed": int(seed),
                "anny": version("anny")}
+    if preset.garments == "simulated":  # another engine version may fold the cloth differently
+        payload["mujoco"] = version("mujoco")
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -168,10 +195,9 @@ def synthesize(
     """
     from tqdm import tqdm
 
-    from avatarbench.datasets.actions import action_poses
     from avatarbench.datasets.anny_body import AnnyBody, sample_adult_shapes
-    from avatarbench.datasets.cloth import ClothLayer
-    from avatarbench.datasets.lbs import skin
+    from avatarbench.datasets.cloth import CLOTH_TYPES, GARMENT_KINDS
+    from avatarbench.datasets.dressing import LayerOutfit, SimulatedOutfit
 
     preset = resolve_preset(preset, overrides)
     version = dataset_version(preset, seed)
@@ -193,59 +219,52 @@ def synthesize(
         rng = np.random.default_rng(seed)
         n_subjects = preset.n_train_subjects + preset.n_val_subjects + preset.n_test_subjects
         shapes = sample_adult_shapes(n_subjects, seed=seed, spread=preset.shape_spread)
-        weights_t = torch.as_tensor(body.skinning_weights)
         atomic_write_bytes(work / "faces.npy", _npy_bytes(body.faces))
         atomic_write_bytes(work / "skinning_weights.npy", _npy_bytes(body.skinning_weights))
         content = hashlib.sha256()
-        subjects, frames_stats, dropped = [], {}, 0
+        subjects, frames_stats, sequences, dropped = [], {}, {}, 0
         plan = []
         first_outfit = int(rng.integers(len(preset.cloth_types)))
+        n_held_in = preset.n_train_subjects + preset.n_val_subjects
         for s in range(n_subjects):
             # round-robin over cloth types, so every type is worn when subjects allow it
             outfits = [(first_outfit + s * preset.outfits_per_subject + k) % len(preset.cloth_types)
                        for k in range(preset.outfits_per_subject)]
+            if preset.test_cloth_types and s >= n_held_in:  # the preset names the test subjects' outfits
+                outfits = [preset.cloth_types.index(preset.test_cloth_types[s - n_held_in])]
             for o in sorted(outfits):
                 for action in preset.actions:
                     plan.append((s, preset.cloth_types[o], action, float(rng.uniform())))
         bar = tqdm(total=len(plan) * preset.frames_per_action, desc=f"synthetic-cape {preset.name}",
                    unit="frame", disable=not progress, file=sys.stderr)
-        layers: dict[tuple[int, str], ClothLayer] = {}
-        rest_cache = {}
+        outfits: dict[tuple[int, str], object] = {}
+        coarse = None
+        if preset.garments == "simulated":
+            coarse = body if preset.topology == SIM_TOPOLOGY else AnnyBody(SIM_TOPOLOGY)
         for s, cloth, action, phase in plan:
             sid = f"subject{s:02d}"
-            if s not in rest_cache:
-                v, j = body.rest_state(shapes[s : s + 1])
-                rest_cache[s] = (v[0].numpy(), j[0].numpy())
-                subjects.append({
-                    "id": sid, "split": _subject_split(s, preset),
-                    "shape": shapes[s].tolist(), "cloth_types": [],
-                })
-            rest, joints = rest_cache[s]
-            if (s, cloth) not in layers:
-                normals = Mesh(rest, body.faces).vertex_normals()
-                layer = ClothLayer(cloth, rest, normals, joints, body.skinning_weights, body.faces,
-                                   seed=seed * 1000 + s * 10 + preset.cloth_types.index(cloth))
-                thinned = layer.fit_to_body(body.faces)
-                layers[(s, cloth)] = layer
+            if s >= len(subjects):
+                subjects.append({"id": sid, "split": _subject_split(s, preset), "shape": shapes[s].tolist(),
+                                 "cloth_types": []})
+            if (s, cloth) not in outfits:
+                outfit_seed = seed * 1000 + s * 10 + preset.cloth_types.index(cloth)
+                if coarse is None:
+                    outfit = LayerOutfit(body, shapes[s : s + 1], cloth, seed=outfit_seed)
+                else:
+                    outfit = SimulatedOutfit(body, coarse, shapes[s : s + 1], cloth, seed=outfit_seed)
+                outfits = {k: v for k, v in outfits.items() if k[0] == s}  # one subject's outfits at a time
+                outfits[(s, cloth)] = outfit
                 subjects[s]["cloth_types"].append(cloth)
-                subjects[s].setdefault("garment_thinning_steps", {})[cloth] = thinned
-            layer = layers[(s, cloth)]
-            rot, transl = action_poses(action, preset.frames_per_action, joints,
-                                       cycles=preset.cycles_per_action, phase=phase)
-            posed = body.pose(shapes[s : s + 1].expand(len(rot), -1), torch.as_tensor(rot), torch.as_tensor(transl))
-            # keep the lowest foot on the floor of the rest pose
-            floor = rest[:, 1].min()
+                subjects[s].setdefault("garment_thinning_steps", {})[cloth] = outfit.thinning_steps
+                subjects[s].setdefault("garments", {})[cloth] = [GARMENT_KINDS[g.torso] for g in CLOTH_TYPES[cloth]]
+                atomic_write_bytes(work / sid / cloth / GARMENT_LABELS,
+                                   _npy_bytes(outfit.garment_labels.astype(np.int8)))
+            outfit = outfits[(s, cloth)]
+            seq = outfit.sequence(action, preset.frames_per_action, cycles=preset.cycles_per_action, phase=phase)
             seq_stats = []
-            for t in range(len(rot)):
-                v_cano = rest + layer.displacement(rot[t])
-                v_body = posed.vertices[t].numpy()
-                v_posed = skin(torch.as_tensor(v_cano)[None], weights_t, posed.bone_transforms[t : t + 1])[0].numpy()
-                lift = floor - min(v_body[:, 1].min(), v_posed[:, 1].min()) if action != "jumping_jacks" else 0.0
-                shift = np.array([0.0, lift, 0.0])
-                tr = posed.bone_transforms[t].numpy().copy()
-                tr[:, :3, 3] += shift
-                clothed = Mesh(v_posed + shift, body.faces)
-                crossing = int((self_intersecting_vertices(clothed) & ~layer.crossing_at_rest).sum())
+            for t in range(len(seq.pose)):
+                clothed = Mesh(seq.v_posed[t], body.faces)
+                crossing = int((self_intersecting_vertices(clothed) & ~outfit.crossing_at_rest).sum())
                 keep = crossing <= preset.max_self_intersecting_share * body.n_vertices
                 seq_stats.append({"index": t, "self_intersecting_vertices": crossing, "kept": bool(keep)})
                 if not keep:
@@ -253,16 +272,18 @@ def synthesize(
                     bar.update(1)
                     continue
                 arrays = {
-                    "v_posed": (v_posed + shift).astype(np.float32), "v_body": (v_body + shift).astype(np.float32),
-                    "v_cano": v_cano.astype(np.float32), "pose": rot[t].astype(np.float32),
-                    "transl": (transl[t] + shift).astype(np.float32), "bone_transforms": tr.astype(np.float32),
-                    "joints": (posed.joints[t].numpy() + shift).astype(np.float32),
+                    "v_posed": seq.v_posed[t].astype(np.float32), "v_body": seq.v_body[t].astype(np.float32),
+                    "v_cano": seq.v_cano[t].astype(np.float32), "pose": seq.pose[t].astype(np.float32),
+                    "transl": seq.transl[t].astype(np.float32),
+                    "bone_transforms": seq.bone_transforms[t].astype(np.float32),
+                    "joints": seq.joints[t].astype(np.float32),
                 }
                 for k in sorted(arrays):
                     content.update(arrays[k].tobytes())
                 atomic_write_bytes(work / sid / cloth / action / f"{t:04d}.npz", _npz_bytes(**arrays))
                 bar.update(1)
             frames_stats.setdefault(sid, {}).setdefault(cloth, {})[action] = seq_stats
+            sequences.setdefault(sid, {}).setdefault(cloth, {})[action] = {"fps": seq.fps, "simulation": seq.simulation}
         bar.close()
         manifest = {
             "dataset": DATASET_NAME, "version": version, "generator_version": GENERATOR_VERSION,
@@ -280,9 +301,14 @@ def synthesize(
                 "interpolation": {"every": preset.interpolation_every, "offset": preset.interpolation_offset},
                 "budgets": list(BUDGETS),
             },
-            "frames": frames_stats, "dropped_frames": dropped,
+            "garments": preset.garments, "frames": frames_stats, "sequences": sequences, "dropped_frames": dropped,
             "build_seconds": round(time.perf_counter() - started, 2),
         }
+        atomic_write_bytes(work / "manifest.json", json.dumps(manifest, indent=1).encode())
+        from avatarbench.datasets.stats import dataset_stats
+
+        manifest["stats"] = dataset_stats(SyntheticCape(work))
+        manifest["build_seconds"] = round(time.perf_counter() - started, 2)
         atomic_write_bytes(work / "manifest.json", json.dumps(manifest, indent=1).encode())
         os.replace(work, final)
     except BaseException:
@@ -414,6 +440,14 @@ class SyntheticCape:
             seq = [r for r in pool if (r.cloth_type, r.action) == key]
             out += seq[:: int(budget)]
         return out
+
+    def garment_labels(self, subject: str, cloth_type: str) -> tuple[np.ndarray, list[str]]:
+        """(V,) int8 garment index per vertex (-1 bare) and the garments' names, for one
+        subject in one cloth type."""
+        path = self.path / subject / cloth_type / GARMENT_LABELS
+        if not path.is_file():
+            raise DatasetError(f"{path}: no garment labels")
+        return np.load(path, allow_pickle=False), self.subject(subject)["garments"][cloth_type]
 
     def load(self, ref: FrameRef) -> Frame:
         path = self.path / ref.subject / ref.cloth_type / ref.action / f"{ref.index:04d}.npz"

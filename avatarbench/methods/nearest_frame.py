@@ -3,21 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from avatarbench.datasets.lbs import pose_distance, skin_numpy
 from avatarbench.geometry import Mesh
 from avatarbench.methods.base import Method, MethodSpec, Query, SubjectData
-
-
-def pose_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Sum over the 23 non-root parts of the geodesic angle between rotations (radians).
-
-    ``a`` (24, 3) against ``b`` (N, 24, 3) axis-angle; returns (N,)."""
-    from scipy.spatial.transform import Rotation
-
-    ra = Rotation.from_rotvec(a[1:])
-    out = np.empty(len(b))
-    for i, pose in enumerate(b):
-        out[i] = (Rotation.from_rotvec(pose[1:]) * ra.inv()).magnitude().sum()
-    return out
 
 
 class NearestFrame(Method):
@@ -34,7 +22,5 @@ class NearestFrame(Method):
 
     def predict(self, query: Query) -> Mesh:
         best = int(np.argmin(pose_distance(query.pose, self._poses)))
-        blended = np.einsum("vj,jrc->vrc", self._weights, query.bone_transforms)
-        v = self._canonical[best]
-        posed = np.einsum("vrc,vc->vr", blended[:, :3, :3], v) + blended[:, :3, 3]
-        return Mesh(posed, self._faces, name="nearest-frame")
+        return Mesh(skin_numpy(self._canonical[best], self._weights, query.bone_transforms), self._faces,
+                    name="nearest-frame")

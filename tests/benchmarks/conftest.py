@@ -8,7 +8,7 @@ import pytest
 TINY_SUITE = """
 name: tiny
 description: smoke suite on tiny data, for tests
-dataset: {name: synthetic-cape, preset: smoke, seed: 0, overrides: {frames_per_action: 5, interpolation_every: 3, interpolation_offset: 1}}
+dataset: {name: synthetic-cape, preset: smoke, seed: 0, overrides: {frames_per_action: 5, interpolation_every: 3, interpolation_offset: 1, garments: layer}}
 protocol: metaavatar-cape-v1
 methods: [%s]
 budgets: [1, one]

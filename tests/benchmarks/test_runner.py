@@ -314,7 +314,7 @@ def test_shipped_suites_load_and_name_known_methods_and_presets():
 
 REGISTRATION_SUITE = """
 name: tiny-registration
-dataset: {name: synthetic-cape, preset: smoke, seed: 0, overrides: {frames_per_action: 5, interpolation_every: 3, interpolation_offset: 1}}
+dataset: {name: synthetic-cape, preset: smoke, seed: 0, overrides: {frames_per_action: 5, interpolation_every: 3, interpolation_offset: 1, garments: layer}}
 registration: {frame_stride: 10}
 methods:
   - {name: lvd, preset: smoke, params: %s}
@@ -366,7 +366,7 @@ def test_registration_cells_score_every_stage_and_the_descent(tmp_path):
 
 IMAGE_SUITE = """
 name: tiny-image
-dataset: {name: synthetic-cape, preset: smoke, seed: 0, overrides: {frames_per_action: 5, interpolation_every: 3, interpolation_offset: 1}}
+dataset: {name: synthetic-cape, preset: smoke, seed: 0, overrides: {frames_per_action: 5, interpolation_every: 3, interpolation_offset: 1, garments: layer}}
 registration: {protocol: lvd-image-v1, frame_stride: 10}
 methods:
   - {name: lvd-image, preset: smoke, params: %s}

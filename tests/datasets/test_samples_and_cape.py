@@ -65,7 +65,8 @@ def test_scan_points_with_noise_holes_and_clutter():
 
 def test_cape_reader_on_files_written_from_synthetic_data(tmp_path):
     data = SyntheticCape(synthesize("smoke", seed=0, data_dir=tmp_path / "data", progress=False,
-                                    overrides={"frames_per_action": 4, "interpolation_every": 2, "interpolation_offset": 1}))
+                                    overrides={"frames_per_action": 4, "interpolation_every": 2, "interpolation_offset": 1,
+                                               "garments": "layer"}))
     ref = next(data.frame_refs())
     subject = data.subject(ref.subject)
     anny = AnnyBody(data.manifest["body_model"]["topology"])

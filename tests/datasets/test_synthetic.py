@@ -16,7 +16,10 @@ from avatarbench.datasets.synthetic import SyntheticCape, synthesize
 from avatarbench.geometry import Mesh, icosphere
 from avatarbench.metrics.distances import point_to_surface
 
-TINY = {"frames_per_action": 6, "interpolation_every": 3, "interpolation_offset": 1}
+# smoke's subjects and cloth types with short motions, simulated: about half a minute
+TINY = {"frames_per_action": 6, "interpolation_every": 3, "interpolation_offset": 1,
+        "actions": ("walk", "run", "jumping_jacks"), "finetune_actions": ("walk", "jumping_jacks")}
+LAYER = {**TINY, "garments": "layer"}  # the static layer: seconds
 
 
 @pytest.fixture(scope="module")
@@ -39,11 +42,12 @@ def rest(body):
 
 def test_frames_are_watertight_registered_and_consistent(dataset):
     refs = list(dataset.frame_refs())
-    assert len(refs) == 3 * 4 * 6 - dataset.manifest["dropped_frames"]
+    assert len(refs) == 3 * 3 * 6 - dataset.manifest["dropped_frames"]
+    assert dataset.manifest["dropped_frames"] <= 0.2 * 3 * 3 * 6
     weights = torch.as_tensor(dataset.skinning_weights)
     from avatarbench.datasets.lbs import skin
 
-    for ref in refs[::7]:
+    for ref in refs:
         f = dataset.load(ref)
         assert f.clothed.validate().is_watertight
         assert f.clothed.n_vertices == f.body.n_vertices == f.canonical.n_vertices == 1229
@@ -104,26 +108,32 @@ def test_actions_stay_within_joint_limits(rest):
         action_poses("moonwalk", 3, joints)
 
 
-def test_generation_is_deterministic_and_reused(dataset, tmp_path):
-    again = SyntheticCape(synthesize("smoke", seed=0, data_dir=tmp_path, overrides=TINY, progress=False))
+def test_generation_is_deterministic_across_processes_and_reused(dataset, tmp_path):
+    code = ("import sys; from avatarbench.datasets.synthetic import synthesize; "
+            f"print(synthesize('smoke', seed=0, data_dir=sys.argv[1], overrides={TINY!r}, progress=False))")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    again = SyntheticCape(r.stdout.strip().splitlines()[-1])
     assert again.manifest["content_sha256"] == dataset.manifest["content_sha256"]
     ref = next(dataset.frame_refs())
     np.testing.assert_array_equal(again.load(ref).clothed.vertices, dataset.load(ref).clothed.vertices)
     stamp = (again.path / "manifest.json").stat().st_mtime_ns
     assert synthesize("smoke", seed=0, data_dir=tmp_path, overrides=TINY, progress=False) == again.path
     assert (again.path / "manifest.json").stat().st_mtime_ns == stamp  # reused, not rewritten
-    other = synthesize("smoke", seed=1, data_dir=tmp_path, overrides=TINY, progress=False)
-    assert other != again.path and SyntheticCape(other).manifest["content_sha256"] != dataset.manifest["content_sha256"]
+    layered = synthesize("smoke", seed=0, data_dir=tmp_path, overrides=LAYER, progress=False)
+    other = synthesize("smoke", seed=1, data_dir=tmp_path, overrides=LAYER, progress=False)
+    assert len({again.path, layered, other}) == 3
+    assert SyntheticCape(other).manifest["content_sha256"] != SyntheticCape(layered).manifest["content_sha256"]
     assert not list((tmp_path / "synthetic-cape").glob(".*partial*"))
 
 
-def test_a_dataset_of_another_version_is_not_overwritten(dataset, tmp_path):
-    path = synthesize("smoke", seed=0, data_dir=tmp_path, overrides=TINY, progress=False)
+def test_a_dataset_of_another_version_is_not_overwritten(tmp_path):
+    path = synthesize("smoke", seed=0, data_dir=tmp_path, overrides=LAYER, progress=False)
     manifest = json.loads((path / "manifest.json").read_text())
     manifest["version"] = "something-else"
     (path / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(DatasetError, match="holds version something-else"):
-        synthesize("smoke", seed=0, data_dir=tmp_path, overrides=TINY, progress=False)
+        synthesize("smoke", seed=0, data_dir=tmp_path, overrides=LAYER, progress=False)
 
 
 def test_splits_follow_metaavatar(dataset):
@@ -136,6 +146,7 @@ def test_splits_follow_metaavatar(dataset):
     assert not set(fine) & set(inter)
     assert {r.action for r in extra} == set(sp["test_actions"]) and not {r.action for r in extra} & set(sp["finetune_actions"])
     assert all(r.index % 3 == 1 for r in inter)
+    assert all(r.index % 3 != 1 for r in fine)
     assert len(dataset.split_frames(test, "finetune", budget=2)) < len(fine)
     one = dataset.split_frames(test, "finetune", budget="one")
     assert len(one) == len({(r.cloth_type, r.action) for r in fine})
@@ -201,7 +212,7 @@ def test_bad_dataset_folders_give_clear_errors(tmp_path, dataset):
         synthesize("smoke", data_dir=tmp_path, overrides={"n_subjects": 3})
 
 
-def test_cli_synth_info_and_preview(tmp_path):
+def test_cli_synth_info_preview_stats_and_clip_on_smoke(tmp_path):
     r = subprocess.run([sys.executable, "-m", "avatarbench.cli", "data", "synth", "--data-dir", str(tmp_path), "--quiet"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
@@ -215,8 +226,76 @@ def test_cli_synth_info_and_preview(tmp_path):
     from PIL import Image
 
     img = np.asarray(Image.open(out))
-    assert img.shape == (480, 480, 3)
+    assert img.shape == (2 * 240 + 8 + 240, 6 * 160, 3)  # 3 columns above, a strip of 6 frames below
     assert (img < 250).any(axis=2).mean() > 0.05  # bodies were drawn, not a blank image
+    _check_stats_against_a_direct_computation(SyntheticCape(folder), folder)
+    _check_clip(SyntheticCape(folder), folder, tmp_path)
+
+
+def _check_stats_against_a_direct_computation(data, folder):
+    """`data stats` (stored in the manifest at generation) against the `nearest-frame` and
+    `body-lbs` adapters scored by `evaluate` under metaavatar-cape-v1, and offsets from the frames."""
+    from avatarbench.datasets.cloth import LOOSE_CLOTH_TYPES
+    from avatarbench.methods.base import Query, SubjectData
+    from avatarbench.methods.nearest_frame import NearestFrame
+    from avatarbench.metrics import evaluate
+
+    r = subprocess.run([sys.executable, "-m", "avatarbench.cli", "data", "stats", folder, "--json", "--recompute",
+                        "--quiet"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    stats = json.loads(r.stdout)
+    assert stats == data.manifest["stats"]  # recomputed = stored at generation
+    rows = {(row["cloth_type"], row["split"]): row for row in stats["rows"]}
+    test = data.splits["test_subjects"][0]
+    cloth = data.subject(test)["cloth_types"][0]
+    assert cloth in LOOSE_CLOTH_TYPES  # smoke's held-out subject wears a loose garment
+    weights = data.skinning_weights
+    method = NearestFrame()
+    fit = [data.load(x) for x in data.split_frames(test, "finetune")]
+    method.fit(SubjectData(test, cloth, None, None, weights, data.faces, tuple(fit)))
+    for split in ("interpolation", "extrapolation"):
+        nearest, body = [], []
+        for ref in data.split_frames(test, split):
+            f = data.load(ref)
+            pred = method.predict(Query(f.pose, f.transl, f.bone_transforms, f.joints))
+            nearest.append(evaluate(pred, f.clothed, "metaavatar-cape-v1", gt_part_weights=weights)["chamfer_cm"])
+            body.append(evaluate(f.body, f.clothed, "metaavatar-cape-v1", gt_part_weights=weights)["chamfer_cm"])
+        row = rows[(cloth, split)]
+        assert row["nearest_frame_chamfer_cm"] == pytest.approx(np.mean(nearest), abs=1e-3)
+        assert row["body_lbs_chamfer_cm"] == pytest.approx(np.mean(body), abs=1e-3)
+    assert rows[(cloth, "extrapolation")]["nearest_frame_chamfer_cm"] >= 0.3  # re-posing cannot explain it
+    train = data.splits["train_subjects"][0]
+    tcloth = data.subject(train)["cloth_types"][0]
+    frames = [data.load(x) for x in data.split_frames(train, "train")]
+    offsets = np.stack([np.linalg.norm(f.clothed.vertices - f.body.vertices, axis=1) for f in frames])
+    covered = offsets.mean(axis=0) > 2e-3
+    cano = np.stack([f.canonical.vertices for f in frames])
+    deviation = np.linalg.norm(cano - cano.mean(axis=0), axis=2)[:, covered].mean()
+    row = rows[(tcloth, "train")]
+    assert row["offset_mean_mm"] == pytest.approx(offsets[:, covered].mean() * 1000, abs=1e-2)
+    assert row["pose_dependent_share"] == pytest.approx(deviation / offsets[:, covered].mean(), abs=1e-3)
+
+
+def _check_clip(data, folder, tmp_path):
+    import imageio_ffmpeg
+
+    test = data.splits["test_subjects"][0]
+    clip = tmp_path / "clip.mp4"
+    r = subprocess.run([sys.executable, "-m", "avatarbench.cli", "data", "clip", folder, "--subject", test,
+                        "--action", "walk", "--out", str(clip), "--size", "160"], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    kept = [x for x in data.frame_refs(test) if x.action == "walk"]
+    reader = imageio_ffmpeg.read_frames(str(clip))
+    meta = reader.__next__()
+    frames = [np.frombuffer(b, np.uint8).reshape(meta["size"][1], meta["size"][0], 3) for b in reader]
+    assert len(frames) == len(kept) and meta["size"] == (2 * 96, 160)
+    assert meta["fps"] == pytest.approx(data.manifest["sequences"][test][data.subject(test)["cloth_types"][0]]["walk"]["fps"],
+                                        rel=0.01)
+    assert np.abs(frames[0].astype(int) - frames[len(frames) // 2]).mean() > 1.0  # the body moves
+    bad = subprocess.run([sys.executable, "-m", "avatarbench.cli", "data", "clip", folder, "--subject", test,
+                          "--action", "moonwalk", "--out", str(clip)], capture_output=True, text=True)
+    assert bad.returncode == 2 and "no frames of action 'moonwalk'" in bad.stderr
 
 
 def test_metaavatar_cameras_turn_45_degrees_per_test_frame(dataset):

@@ -1,0 +1,160 @@
+"""Garments simulated by MuJoCo: gravity, sliding, bounded and deterministic motion."""
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from avatarbench.datasets.actions import ACTION_SECONDS, action_poses
+from avatarbench.datasets.anny_body import LIGHT_TOPOLOGY, AnnyBody
+from avatarbench.datasets.cloth import LOOSE_CLOTH_TYPES, ClothLayer
+from avatarbench.datasets.cloth_sim import SIM_TIMESTEP, GarmentRig, drive_schedule
+from avatarbench.datasets.dressing import SimulatedOutfit
+from avatarbench.datasets.lbs import axis_angle_to_matrix, forward_kinematics
+from avatarbench.datasets.skeleton import SMPL_PARENTS, part_index
+from avatarbench.datasets.synthetic import PRESETS
+from avatarbench.geometry import Mesh
+
+
+@pytest.fixture(scope="module")
+def light():
+    body = AnnyBody(LIGHT_TOPOLOGY)
+    v, j = body.rest_state(body.default_shape())
+    return body, v[0].numpy(), j[0].numpy()
+
+
+def _transforms(rotations: np.ndarray, joints: np.ndarray, transl: np.ndarray) -> np.ndarray:
+    mats = axis_angle_to_matrix(torch.as_tensor(rotations))
+    tr, _ = forward_kinematics(mats, torch.as_tensor(joints)[None].expand(len(rotations), -1, -1), SMPL_PARENTS)
+    tr = tr.numpy()
+    tr[:, :, :3, 3] += transl[:, None]
+    return tr
+
+
+def _canonical(rig: GarmentRig, weights, rest, transforms: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """Garment vertices unposed through their body vertices' blended transforms."""
+    g = rig.vertices
+    blended = np.einsum("vj,jrc->vrc", weights[g], transforms)
+    body = np.einsum("vrc,vc->vr", blended[:, :3, :3], rest[g]) + blended[:, :3, 3]
+    return np.linalg.solve(blended[:, :3, :3], (positions - body)[..., None])[..., 0]
+
+
+def test_loose_garments_hang_along_world_gravity_not_the_body(light):
+    """The same joint rotations upright and upside down give different canonical coats: the
+    slack falls towards the world's -Y. The static layer, which only sees joint rotations,
+    gives identical ones."""
+    body, rest, joints = light
+    layer = ClothLayer("coat", rest, Mesh(rest, body.faces).vertex_normals(), joints, body.skinning_weights,
+                       body.faces, seed=0)
+    rig = GarmentRig(layer, rest, body.faces, body.skinning_weights, joints)
+    steps = int(0.6 / SIM_TIMESTEP)
+    canonical = []
+    for flip in (0.0, np.pi):
+        rot = np.zeros((steps, 24, 3))
+        rot[:, part_index("pelvis")] = [0.0, 0.0, flip]  # about the body's front-back axis
+        tr = _transforms(rot, joints, np.zeros((steps, 3)))
+        sim = rig.simulate(tr, [steps - 1])
+        canonical.append(_canonical(rig, body.skinning_weights, rest, tr[-1], sim.positions[0]))
+    coat = np.concatenate([np.full(len(p.vertices), p.ease > 0) for p in rig.pieces])
+    difference = np.linalg.norm(canonical[0] - canonical[1], axis=1)[coat]
+    assert difference.mean() >= 0.005, difference.mean()
+    # upside down, the coat's slack falls towards the head: up in the canonical frame
+    assert canonical[1][coat, 1].mean() > canonical[0][coat, 1].mean() + 0.005
+    upright, flipped = np.zeros((24, 3)), np.zeros((24, 3))
+    flipped[part_index("pelvis")] = [0.0, 0.0, np.pi]
+    np.testing.assert_array_equal(layer.displacement(upright), layer.displacement(flipped))
+
+
+@pytest.mark.parametrize("cloth", ["shortlong", "baggy"])
+def test_a_shirt_hem_rises_when_the_arms_go_up(light, cloth):
+    body, rest, joints = light
+    outfit = SimulatedOutfit(body, body, body.default_shape(), cloth, seed=0)
+    seq = outfit.sequence("arm_raise", 10)  # arms down at frame 0, up at frame 5
+    top = next(p for p in outfit.rig.pieces if p.name.startswith("top"))
+    trunk = np.isin(body.skinning_weights[top.vertices].argmax(axis=1),
+                    [part_index(p) for p in ("pelvis", "spine1", "spine2", "spine3")])
+    heights = rest[top.vertices, 1]
+    hem = top.vertices[trunk & (heights < heights[trunk].min() + 0.03)]
+    assert len(hem) >= 4
+    rise = seq.v_cano[5, hem, 1].mean() - seq.v_cano[0, hem, 1].mean()
+    assert rise >= 0.005, rise
+    # and it comes back down when the arms do
+    assert seq.v_cano[9, hem, 1].mean() < seq.v_cano[5, hem, 1].mean() - 0.003
+
+
+def test_frames_are_recorded_at_a_frame_rate_on_the_action_poses(light):
+    _, _, joints = light
+    rot, transl, record, fps = drive_schedule("walk", 6, joints, phase=0.25)
+    assert fps == pytest.approx(6 / ACTION_SECONDS["walk"])
+    np.testing.assert_allclose(np.diff(record) * SIM_TIMESTEP, 1 / fps, atol=SIM_TIMESTEP)
+    expected, expected_transl = action_poses("walk", 6, joints, phase=0.25)
+    np.testing.assert_allclose(rot[record], expected, atol=1e-9)  # 0.2 s a frame: whole steps
+    np.testing.assert_allclose(transl[record], expected_transl, atol=1e-9)
+    assert np.abs(rot[0]).max() == 0.0  # the sequence starts at rest, where the cloth settles
+    # the body moves smoothly into the first pose: no jump between steps before it
+    assert np.abs(np.diff(rot[: record[0] + 1], axis=0)).max() < 0.02
+    with pytest.raises(ValueError, match="not a motion"):
+        drive_schedule("random_pose", 4, joints)
+
+
+def _every_simulated_action() -> list[str]:
+    return sorted({a for p in PRESETS.values() if p.garments == "simulated" for a in p.actions})
+
+
+@pytest.mark.parametrize("action", _every_simulated_action())
+def test_the_simulator_stays_finite_and_bounded_on_every_preset_action(light, action):
+    """The loosest garment on every action any simulated preset uses: finite positions, no
+    vertex moving more than 5 cm in a 4 ms step (12.5 m/s), cloth near its body vertices."""
+    body, _, _ = light
+    outfit = SimulatedOutfit(body, body, body.default_shape(), LOOSE_CLOTH_TYPES[0], seed=1)
+    seq = outfit.sequence(action, 8, phase=0.3)
+    assert np.isfinite(seq.v_posed).all()
+    assert seq.simulation["max_step_move_m"] < 0.05, seq.simulation
+    offset = np.linalg.norm(seq.v_posed - seq.v_body, axis=2)
+    assert offset.max() < 0.25  # tethered: nothing flies off the body
+
+
+def test_simulation_is_deterministic(light):
+    body, _, _ = light
+    a = SimulatedOutfit(body, body, body.default_shape(), "coat", seed=2).sequence("run", 4)
+    b = SimulatedOutfit(body, body, body.default_shape(), "coat", seed=2).sequence("run", 4)
+    np.testing.assert_array_equal(a.v_posed, b.v_posed)
+    np.testing.assert_array_equal(a.v_cano, b.v_cano)
+
+
+def test_pieces_hang_from_where_garments_hold(light):
+    body, rest, joints = light
+    layer = ClothLayer("shortlong", rest, Mesh(rest, body.faces).vertex_normals(), joints, body.skinning_weights,
+                       body.faces, seed=0)
+    rig = GarmentRig(layer, rest, body.faces, body.skinning_weights, joints)
+    names = sorted(p.name.rstrip("0123456789") for p in rig.pieces)
+    assert names == ["top", "trousers"]
+    for piece in rig.pieces:
+        assert piece.pinned.any() and not piece.pinned.all()
+        pinned_heights = rest[piece.vertices[piece.pinned], 1]
+        assert pinned_heights.min() > np.median(rest[piece.vertices, 1])  # held at the top
+        if piece.name.startswith("trousers"):  # the waistband, on the pelvis and lower spine
+            parts = set(piece.pin_parts[piece.pinned])
+            assert parts <= {part_index("pelvis"), part_index("spine1"), part_index("left_hip"),
+                             part_index("right_hip")}, parts
+    # tight garments get little rope, loose ones up to a decimetre
+    assert max(p.tether.max() for p in rig.pieces) < 0.02
+    coat = GarmentRig(ClothLayer("coat", rest, Mesh(rest, body.faces).vertex_normals(), joints,
+                                 body.skinning_weights, body.faces, seed=0), rest, body.faces, body.skinning_weights,
+                      joints)
+    assert max(p.tether.max() for p in coat.pieces) > 0.08
+
+
+def test_garments_on_a_finer_topology_follow_the_simulated_coarse_body():
+    """The default topology is dressed by carrying the coarse simulation onto it: the fine
+    clothed frame lies on the coarse clothed frame's surface (within the coarse mesh's own
+    approximation of the fine body)."""
+    from avatarbench.metrics.distances import point_to_surface
+
+    fine, coarse = AnnyBody(), AnnyBody(LIGHT_TOPOLOGY)
+    shape = fine.default_shape()
+    seq_fine = SimulatedOutfit(fine, coarse, shape, "coat", seed=0).sequence("walk", 3)
+    seq_coarse = SimulatedOutfit(coarse, coarse, shape, "coat", seed=0).sequence("walk", 3)
+    body_gap = point_to_surface(seq_fine.v_body[1], Mesh(seq_coarse.v_body[1], coarse.faces))
+    cloth_gap = point_to_surface(seq_fine.v_posed[1], Mesh(seq_coarse.v_posed[1], coarse.faces))
+    assert np.median(cloth_gap) < np.median(body_gap) + 0.004
+    assert np.isfinite(seq_fine.v_posed).all() and seq_fine.v_posed.shape[1] == fine.n_vertices
