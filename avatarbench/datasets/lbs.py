@@ -12,10 +12,7 @@ from typing import Sequence
 
 import torch
 
-__all__ = ["axis_angle_to_matrix", "PosedBody", "forward_kinematics", "skin", "skin_numpy", "pose_feature",
-           "pose_distance"]
-
-import numpy as np
+__all__ = ["axis_angle_to_matrix", "PosedBody", "forward_kinematics", "skin", "pose_feature"]
 
 _SMALL_ANGLE = 1e-4
 
@@ -101,23 +98,3 @@ def pose_feature(rotations: torch.Tensor) -> torch.Tensor:
     (B, 9 * (J - 1))."""
     eye = torch.eye(3, dtype=rotations.dtype, device=rotations.device)
     return (rotations[:, 1:] - eye).reshape(rotations.shape[0], -1)
-
-
-def skin_numpy(vertices: np.ndarray, weights: np.ndarray, transforms: np.ndarray) -> np.ndarray:
-    """`skin` for one mesh in numpy: rest ``vertices`` (V, 3), ``weights`` (V, J), bone
-    ``transforms`` (J, 4, 4) -> posed (V, 3)."""
-    blended = np.einsum("vj,jrc->vrc", weights, transforms)
-    return np.einsum("vrc,vc->vr", blended[:, :3, :3], vertices) + blended[:, :3, 3]
-
-
-def pose_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Sum over the 23 non-root parts of the geodesic angle between rotations (radians).
-
-    ``a`` (24, 3) against ``b`` (N, 24, 3) axis-angle; returns (N,)."""
-    from scipy.spatial.transform import Rotation
-
-    ra = Rotation.from_rotvec(np.asarray(a)[1:])
-    out = np.empty(len(b))
-    for i, pose in enumerate(b):
-        out[i] = (Rotation.from_rotvec(pose[1:]) * ra.inv()).magnitude().sum()
-    return out

@@ -29,14 +29,15 @@ def garment_colors(clothed: np.ndarray, body: np.ndarray, labels: np.ndarray | N
                    names: list[str] | None = None) -> np.ndarray:
     """(V, 3) per-vertex colours: skin where the clothed vertex is within `GARMENT_MM` of its
     body vertex, cloth beyond (blended over 2 mm); with the dataset's garment ``labels`` (V,)
-    and their ``names``, each garment in its own colour (a coat, a top, trousers)."""
+    and their ``names`` instead, each garment in its own colour (a coat, a top, trousers) and
+    skin where the labels say bare."""
     offset_mm = np.linalg.norm(clothed - body, axis=1) * 1000.0
     a = np.clip((offset_mm - GARMENT_MM) / 2.0, 0.0, 1.0)[:, None]
     cloth = np.broadcast_to(CLOTH, clothed.shape).copy()
     if labels is not None and names is not None:
         for i, name in enumerate(names):
             cloth[labels == i] = GARMENT_COLORS.get(name, CLOTH)
-        a = np.maximum(a, (labels >= 0)[:, None].astype(np.float64))
+        a = (labels >= 0)[:, None].astype(np.float64)  # the labels say where each garment is
     return (1 - a) * SKIN + a * cloth
 
 

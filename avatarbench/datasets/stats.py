@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from avatarbench.datasets.lbs import pose_distance, skin_numpy
+from avatarbench.datasets.lbs_numpy import pose_distance, skin_numpy
 
 __all__ = ["dataset_stats", "stats_targets", "COVERED_MM"]
 

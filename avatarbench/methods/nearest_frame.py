@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from avatarbench.datasets.lbs import pose_distance, skin_numpy
+from avatarbench.datasets.lbs_numpy import pose_distance, skin_numpy
 from avatarbench.geometry import Mesh
 from avatarbench.methods.base import Method, MethodSpec, Query, SubjectData
 

@@ -103,12 +103,14 @@ def _every_simulated_action() -> list[str]:
 @pytest.mark.parametrize("action", _every_simulated_action())
 def test_the_simulator_stays_finite_and_bounded_on_every_preset_action(light, action):
     """The loosest garment on every action any simulated preset uses: finite positions, no
-    vertex moving more than 5 cm in a 4 ms step (12.5 m/s), cloth near its body vertices."""
+    vertex moving more than 10 cm in a 4 ms step (a diverging cloth moves metres; the most
+    measured on `default` is 5.7 cm, cloth snapping back round an arm in jumping jacks), cloth
+    near its body vertices."""
     body, _, _ = light
     outfit = SimulatedOutfit(body, body, body.default_shape(), LOOSE_CLOTH_TYPES[0], seed=1)
     seq = outfit.sequence(action, 8, phase=0.3)
     assert np.isfinite(seq.v_posed).all()
-    assert seq.simulation["max_step_move_m"] < 0.05, seq.simulation
+    assert seq.simulation["max_step_move_m"] < 0.10, seq.simulation
     offset = np.linalg.norm(seq.v_posed - seq.v_body, axis=2)
     assert offset.max() < 0.25  # tethered: nothing flies off the body
 
@@ -158,3 +160,32 @@ def test_garments_on_a_finer_topology_follow_the_simulated_coarse_body():
     cloth_gap = point_to_surface(seq_fine.v_posed[1], Mesh(seq_coarse.v_posed[1], coarse.faces))
     assert np.median(cloth_gap) < np.median(body_gap) + 0.004
     assert np.isfinite(seq_fine.v_posed).all() and seq_fine.v_posed.shape[1] == fine.n_vertices
+
+
+def test_trousers_pull_flat_over_a_bending_knee_and_bunch_behind_it(light):
+    """Fold pattern follows the pose at the cloth's scale: as the knee bends in a squat the
+    trouser leg is pulled tight over the kneecap and gathers in the back of the knee."""
+    body, rest, joints = light
+    outfit = SimulatedOutfit(body, body, body.default_shape(), "longlong", seed=0)
+    seq = outfit.sequence("squat", 10)  # knee 0 degrees at frame 0, 26-68 at frames 2-4
+    normals = Mesh(rest, body.faces).vertex_normals()
+    knee = (np.linalg.norm(rest - joints[part_index("left_knee")], axis=1) < 0.09) & (outfit.garment_labels >= 0)
+    front, back = knee & (normals[:, 2] > 0.3), knee & (normals[:, 2] < -0.3)
+    offset = np.einsum("tvc,vc->tv", seq.v_cano - rest, normals)  # off the body along its normal
+    bent = slice(2, 5)
+    assert offset[bent, front].mean() < 0.5 * offset[0, front].mean()
+    assert offset[bent, back].mean() > 1.5 * offset[0, back].mean()
+
+
+def test_a_shirt_hem_turns_around_the_waist_in_a_twist(light):
+    body, rest, _ = light
+    outfit = SimulatedOutfit(body, body, body.default_shape(), "shortlong", seed=0)
+    seq = outfit.sequence("twist", 10)  # the spine twists one way (frames 1-4), then the other (6-9)
+    top = next(p for p in outfit.rig.pieces if p.name.startswith("top"))
+    trunk = np.isin(body.skinning_weights[top.vertices].argmax(axis=1),
+                    [part_index(p) for p in ("pelvis", "spine1", "spine2", "spine3")])
+    heights = rest[top.vertices, 1]
+    hem = top.vertices[trunk & (heights < heights[trunk].min() + 0.03)]
+    turn = np.arctan2(seq.v_cano[:, hem, 0], seq.v_cano[:, hem, 2]) - np.arctan2(rest[hem, 0], rest[hem, 2])
+    shift = (np.unwrap(turn, axis=0) * np.linalg.norm(rest[hem][:, [0, 2]], axis=1)).mean(axis=1)  # metres
+    assert shift[3] > 0.01 and shift[8] < -0.01  # the hem turns with the twist, both ways

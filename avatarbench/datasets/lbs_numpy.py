@@ -1,0 +1,27 @@
+"""Linear blend skinning and pose distances in numpy, for code that must not import torch
+(method listing, data statistics); `avatarbench.datasets.lbs` is the torch counterpart."""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["skin_numpy", "pose_distance"]
+
+
+def skin_numpy(vertices: np.ndarray, weights: np.ndarray, transforms: np.ndarray) -> np.ndarray:
+    """`skin` for one mesh in numpy: rest ``vertices`` (V, 3), ``weights`` (V, J), bone
+    ``transforms`` (J, 4, 4) -> posed (V, 3)."""
+    blended = np.einsum("vj,jrc->vrc", weights, transforms)
+    return np.einsum("vrc,vc->vr", blended[:, :3, :3], vertices) + blended[:, :3, 3]
+
+
+def pose_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Sum over the 23 non-root parts of the geodesic angle between rotations (radians).
+
+    ``a`` (24, 3) against ``b`` (N, 24, 3) axis-angle; returns (N,)."""
+    from scipy.spatial.transform import Rotation
+
+    ra = Rotation.from_rotvec(np.asarray(a)[1:])
+    out = np.empty(len(b))
+    for i, pose in enumerate(b):
+        out[i] = (Rotation.from_rotvec(pose[1:]) * ra.inv()).magnitude().sum()
+    return out
