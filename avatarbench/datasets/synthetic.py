@@ -37,6 +37,7 @@ from typing import Iterator
 import numpy as np
 import torch
 
+from avatarbench.datasets.anny_body import LIGHT_TOPOLOGY
 from avatarbench.datasets.errors import DatasetError
 from avatarbench.datasets.frame import Frame, load_frame_npz
 from avatarbench.geometry import Mesh, atomic_write_bytes
@@ -105,10 +106,10 @@ class SyntheticPreset:
 
 
 PRESETS: dict[str, SyntheticPreset] = {
-    # the held-out subject (the third, by the round robin over cloth types) wears the loose coat
     "smoke": SyntheticPreset(
         name="smoke", topology="notoes_collapse10pc", n_train_subjects=2, n_test_subjects=1,
         cloth_types=("shortlong", "coat"), outfits_per_subject=1,
+        test_cloth_types=("coat",),  # the held-out subject wears the loose garment
         actions=("walk", "squat", "arm_raise", "kick"), finetune_actions=("walk", "squat", "arm_raise"),
         frames_per_action=10, interpolation_every=5, interpolation_offset=2,
     ),
@@ -116,7 +117,8 @@ PRESETS: dict[str, SyntheticPreset] = {
         name="default", topology="anny-noeyes-notongue", n_train_subjects=10, n_test_subjects=4,
         cloth_types=("minimal", "shortshort", "shortlong", "longshort", "longlong", "coat", "baggy"),
         test_cloth_types=("coat", "baggy", "shortshort", "longlong"),  # two loose, two tight
-        outfits_per_subject=1, actions=("walk", "run", "squat", "arm_raise", "twist", "jumping_jacks", "kick", "reach", "bend"),
+        outfits_per_subject=1,
+        actions=("walk", "run", "squat", "arm_raise", "twist", "jumping_jacks", "kick", "reach", "bend"),
         finetune_actions=("walk", "squat", "arm_raise", "twist", "jumping_jacks", "reach"),
         frames_per_action=20,
     ),
@@ -135,7 +137,7 @@ PRESETS: dict[str, SyntheticPreset] = {
 
 _HASHED_WHEN_SET = ("shape_spread", "n_val_subjects", "test_cloth_types")
 GARMENT_LABELS = "garments.npy"
-SIM_TOPOLOGY = "notoes_collapse10pc"  # the coarse body garments are cut from and simulated on
+SIM_TOPOLOGY = LIGHT_TOPOLOGY  # the coarse body garments are cut from and simulated on
 
 
 def default_data_dir() -> Path:
@@ -237,7 +239,7 @@ def synthesize(
                     plan.append((s, preset.cloth_types[o], action, float(rng.uniform())))
         bar = tqdm(total=len(plan) * preset.frames_per_action, desc=f"synthetic-cape {preset.name}",
                    unit="frame", disable=not progress, file=sys.stderr)
-        outfits: dict[tuple[int, str], object] = {}
+        dressed: dict[tuple[int, str], object] = {}  # the current subject's outfits
         coarse = None
         if preset.garments == "simulated":
             coarse = body if preset.topology == SIM_TOPOLOGY else AnnyBody(SIM_TOPOLOGY)
@@ -246,20 +248,20 @@ def synthesize(
             if s >= len(subjects):
                 subjects.append({"id": sid, "split": _subject_split(s, preset), "shape": shapes[s].tolist(),
                                  "cloth_types": []})
-            if (s, cloth) not in outfits:
+            if (s, cloth) not in dressed:
                 outfit_seed = seed * 1000 + s * 10 + preset.cloth_types.index(cloth)
                 if coarse is None:
                     outfit = LayerOutfit(body, shapes[s : s + 1], cloth, seed=outfit_seed)
                 else:
                     outfit = SimulatedOutfit(body, coarse, shapes[s : s + 1], cloth, seed=outfit_seed)
-                outfits = {k: v for k, v in outfits.items() if k[0] == s}  # one subject's outfits at a time
-                outfits[(s, cloth)] = outfit
+                dressed = {k: v for k, v in dressed.items() if k[0] == s}  # one subject at a time
+                dressed[(s, cloth)] = outfit
                 subjects[s]["cloth_types"].append(cloth)
                 subjects[s].setdefault("garment_thinning_steps", {})[cloth] = outfit.thinning_steps
                 subjects[s].setdefault("garments", {})[cloth] = [GARMENT_KINDS[g.torso] for g in CLOTH_TYPES[cloth]]
                 atomic_write_bytes(work / sid / cloth / GARMENT_LABELS,
                                    _npy_bytes(outfit.garment_labels.astype(np.int8)))
-            outfit = outfits[(s, cloth)]
+            outfit = dressed[(s, cloth)]
             seq = outfit.sequence(action, preset.frames_per_action, cycles=preset.cycles_per_action, phase=phase)
             seq_stats = []
             for t in range(len(seq.pose)):
