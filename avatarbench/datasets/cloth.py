@@ -273,15 +273,17 @@ class ClothLayer:
         covering = coverage >= 0.5
         return np.where(covering.any(axis=0), np.argmax(np.where(covering, thickness[:, None], -1.0), axis=0), -1)
 
+    def _along_normals(self, offset: np.ndarray) -> np.ndarray:
+        """(V,) outward offsets capped at `MAX_OFFSET` and a share of the clearance, as (V, 3)."""
+        offset = np.minimum(np.minimum(offset, MAX_OFFSET), CLEARANCE_SHARE * self.clearance)
+        return offset[:, None] * self.normals
+
     def static_displacement(self) -> np.ndarray:
         """(V, 3) the garments' thickness alone (no wrinkles), along the rest normals, capped
         like `displacement`: what a vertex outside the simulated cloth pieces keeps."""
-        offset = np.minimum(np.minimum(self.thickness, MAX_OFFSET), CLEARANCE_SHARE * self.clearance)
-        return offset[:, None] * self.normals
+        return self._along_normals(self.thickness)
 
     def displacement(self, rotations: np.ndarray) -> np.ndarray:
         """(V, 3) canonical-pose clothing displacement for a pose: thickness plus wrinkles,
         along the rest normals, capped at `MAX_OFFSET`."""
-        offset = np.minimum(self.thickness + self.wrinkles(rotations), MAX_OFFSET)
-        offset = np.minimum(offset, CLEARANCE_SHARE * self.clearance)
-        return offset[:, None] * self.normals
+        return self._along_normals(self.thickness + self.wrinkles(rotations))

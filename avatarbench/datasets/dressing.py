@@ -207,7 +207,7 @@ class SimulatedOutfit:
         sim = self.rig.simulate(transforms, record)
         tr = transforms[record]
         # canonical displacement on the coarse body: the static layer, replaced where simulated
-        coarse_d = np.broadcast_to(self.layer.static_displacement(), (len(record),) + self.coarse_rest.shape).copy()
+        coarse_d = np.broadcast_to(self._static, (len(record),) + self.coarse_rest.shape).copy()
         g = self.rig.vertices
         bl = _blend(self.coarse.skinning_weights[g], tr)
         posed_body = np.einsum("tvrc,vc->tvr", bl[..., :3, :3], self.coarse_rest[g]) + bl[..., :3, 3]

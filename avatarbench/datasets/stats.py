@@ -21,11 +21,11 @@ from __future__ import annotations
 import numpy as np
 
 from avatarbench.datasets.lbs_numpy import pose_distance, skin_numpy
+from avatarbench.metrics.protocols import M_TO_CM, M_TO_MM
 
 __all__ = ["dataset_stats", "stats_targets", "COVERED_MM"]
 
 COVERED_MM = 2.0
-M_TO_CM, M_TO_MM = 100.0, 1000.0
 
 
 def _chamfer_cm(gt: np.ndarray, pred: np.ndarray, faces: np.ndarray, mask: np.ndarray) -> float:
