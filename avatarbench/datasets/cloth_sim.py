@@ -6,8 +6,8 @@ is placed off the rest body by the garment's thickness plus its ease (the slack 
 garment). Each piece is a MuJoCo 2D flex whose vertices are particles with three slide joints,
 held together by edge-length equality constraints (cloth barely stretches), pulled by gravity
 along the world's -Y, and held where garments hold: an upper garment's collar band to the
-neck, collar and chest bones, a lower garment's waistband to the pelvis, a leg piece under a
-coat at its top. The body is a set of kinematic (mocap) bones, one per part, each carrying the
+neck, collar and chest bones, a lower garment's waistband to the pelvis and lower spine, a
+leg piece under a coat at its top (each held vertex to its own part's bone). The body is a set of kinematic (mocap) bones, one per part, each carrying the
 convex hull of its part's rest vertices; the simulator moves them along the action every step,
 and the cloth collides with them, with friction, so it slides over the body and is dragged by
 it. What comes out per recorded frame is every garment vertex's world position; the dataset

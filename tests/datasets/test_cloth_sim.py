@@ -177,15 +177,60 @@ def test_trousers_pull_flat_over_a_bending_knee_and_bunch_behind_it(light):
     assert offset[bent, back].mean() > 1.5 * offset[0, back].mean()
 
 
-def test_a_shirt_hem_turns_around_the_waist_in_a_twist(light):
-    body, rest, _ = light
+@pytest.fixture(scope="module")
+def shortlong_twist(light):
+    body = light[0]
     outfit = SimulatedOutfit(body, body, body.default_shape(), "shortlong", seed=0)
-    seq = outfit.sequence("twist", 10)  # the spine twists one way (frames 1-4), then the other (6-9)
+    return outfit, outfit.sequence("twist", 10)  # the spine twists one way (frames 1-4), then the other (6-9)
+
+
+def _turn_about_vertical_m(v_cano: np.ndarray, rest: np.ndarray) -> np.ndarray:
+    """(T,) mean arc length in metres that vertices (T, n, 3) have turned about the body's
+    vertical axis from their rest positions (n, 3), counter-clockwise seen from above."""
+    turn = np.arctan2(v_cano[..., 0], v_cano[..., 2]) - np.arctan2(rest[:, 0], rest[:, 2])
+    return (np.unwrap(turn, axis=0) * np.linalg.norm(rest[:, [0, 2]], axis=1)).mean(axis=1)
+
+
+def test_a_shirt_hem_turns_around_the_waist_in_a_twist(light, shortlong_twist):
+    body, rest, _ = light
+    outfit, seq = shortlong_twist
     top = next(p for p in outfit.rig.pieces if p.name.startswith("top"))
     trunk = np.isin(body.skinning_weights[top.vertices].argmax(axis=1),
                     [part_index(p) for p in ("pelvis", "spine1", "spine2", "spine3")])
     heights = rest[top.vertices, 1]
     hem = top.vertices[trunk & (heights < heights[trunk].min() + 0.03)]
-    turn = np.arctan2(seq.v_cano[:, hem, 0], seq.v_cano[:, hem, 2]) - np.arctan2(rest[hem, 0], rest[hem, 2])
-    shift = (np.unwrap(turn, axis=0) * np.linalg.norm(rest[hem][:, [0, 2]], axis=1)).mean(axis=1)  # metres
+    shift = _turn_about_vertical_m(seq.v_cano[:, hem], rest[hem])
     assert shift[3] > 0.01 and shift[8] < -0.01  # the hem turns with the twist, both ways
+
+
+def test_a_waistband_shifts_around_the_waist_in_a_twist(light, shortlong_twist):
+    """The trousers' waistband is held by the waist above the hips and the pelvis below: as
+    the spine twists, its top turns over the skin with the waist, both ways."""
+    _, rest, _ = light
+    outfit, seq = shortlong_twist
+    trousers = next(p for p in outfit.rig.pieces if p.name.startswith("trousers"))
+    heights = rest[trousers.vertices, 1]
+    band = trousers.vertices[heights > heights.max() - 0.02]
+    assert len(band) >= 8
+    shift = _turn_about_vertical_m(seq.v_cano[:, band], rest[band])
+    assert shift[3] > 0.005 and shift[8] < -0.005, shift
+
+
+def test_loose_sleeves_hang_under_the_arm_and_slide_down_it_as_it_rises(light):
+    """Gravity acts across a hanging or level arm and along a raised one: a baggy sleeve sags
+    (the cloth stands further off the arm's underside than off its top), and once the arm is
+    raised past level the forearm's sleeve slides down it, towards the elbow."""
+    body, rest, joints = light
+    outfit = SimulatedOutfit(body, body, body.default_shape(), "baggy", seed=0)
+    seq = outfit.sequence("arm_raise", 10)  # shoulders raised 0, 10, 38, 72, 100, 110 degrees at frames 0-5
+    part = body.skinning_weights.argmax(axis=1)
+    sleeve = np.isin(part, [part_index("left_shoulder"), part_index("left_elbow")]) & (outfit.garment_labels >= 0)
+    for frame, ratio in ((0, 1.5), (2, 2.0)):  # the arm hanging in the rest A-pose, then raised 38 degrees
+        normals = Mesh(seq.v_body[frame], body.faces).vertex_normals()
+        gap = np.linalg.norm(seq.v_posed[frame] - seq.v_body[frame], axis=1)
+        top, under = sleeve & (normals[:, 1] > 0.5), sleeve & (normals[:, 1] < -0.5)
+        assert gap[under].mean() > ratio * gap[top].mean(), (frame, gap[under].mean(), gap[top].mean())
+    forearm = (part == part_index("left_elbow")) & (outfit.garment_labels >= 0)
+    to_wrist = joints[part_index("left_wrist")] - joints[part_index("left_elbow")]
+    along = ((seq.v_cano[:, forearm] - rest[forearm]) @ (to_wrist / np.linalg.norm(to_wrist))).mean(axis=1)
+    assert along[0] > -0.004 and along[3:6].min() < -0.008, along
