@@ -1,7 +1,8 @@
 """The ``avatarbench`` command. Thin: parse arguments, call the library, print.
 
-Bad input (a missing file, a broken mesh, an unknown protocol) ends with a one-line
-``avatarbench: error: ...`` on stderr and exit code 2.
+Exit codes: 0 success; 1 the command ran but found a problem (``run``: a cell failed, every
+one listed at the end; ``check``: a damaged cell); 2 bad input (a missing file, a broken mesh,
+an unknown protocol, a suite typo), with a one-line ``avatarbench: error: ...`` on stderr.
 """
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+EXIT_OK = 0
+EXIT_PROBLEM_FOUND = 1
 EXIT_BAD_INPUT = 2
 
 
@@ -48,16 +51,53 @@ def _write_demo_meshes(folder: Path) -> tuple[Path, Path]:
     return save_mesh(pred, folder / "demo_pred.ply"), save_mesh(gt, folder / "demo_gt.ply")
 
 
-def _warn_about_degenerate_faces(role: str, mesh) -> None:
+# protocols on meshes in any units (Occupancy Networks' normalised shapes); the others score
+# people in metres
+_UNITLESS_PROTOCOLS = {"occnet-v1"}
+BODY_SIZE_LIMIT_M = 5.0  # a person's bounding-box diagonal is about 2 m
+SIZE_RATIO_LIMIT = 10.0
+
+
+def _note(message: str) -> None:
+    print(f"note: {message}", file=sys.stderr)
+
+
+def _mesh_checks(role: str, mesh) -> bool | None:
+    """Warn about degenerate faces and holes; return whether the mesh is watertight (None
+    when it is empty or invalid: its row says why)."""
     from avatarbench.geometry import MeshError
 
     try:
         report = mesh.validate()
     except MeshError:
-        return  # an invalid prediction is reported in its row
+        return None
     if report.n_degenerate_faces:
-        print(f"note: {role} {mesh.name} has {report.n_degenerate_faces} degenerate faces "
-              f"(of {report.n_faces})", file=sys.stderr)
+        _note(f"{role} {mesh.name} has {report.n_degenerate_faces} degenerate faces (of {report.n_faces})")
+    watertight = report.n_boundary_edges == 0 and report.n_nonmanifold_edges == 0
+    if not watertight:
+        _note(f"{role} {mesh.name} is not watertight ({report.n_boundary_edges} boundary and "
+              f"{report.n_nonmanifold_edges} non-manifold edges): its inside is ill-defined, so a protocol's "
+              "IoU is sampled by winding numbers instead of exact")
+    return watertight
+
+
+def _warn_about_units(pred, gt, protocols: list[str]) -> None:
+    import numpy as np
+
+    sizes = {}
+    for role, mesh in (("prediction", pred), ("ground truth", gt)):
+        if mesh.n_vertices and np.isfinite(mesh.vertices).all():
+            sizes[role] = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
+    if len(sizes) == 2 and min(sizes.values()) > 0:
+        ratio = max(sizes.values()) / min(sizes.values())
+        if ratio > SIZE_RATIO_LIMIT:
+            _note(f"the prediction's bounding box ({sizes['prediction']:.4g}) and the ground truth's "
+                  f"({sizes['ground truth']:.4g}) differ in size by {ratio:.0f}x: are both in the same units?")
+    body_sized = [p for p in protocols if p not in _UNITLESS_PROTOCOLS]
+    for role, size in sizes.items():
+        if body_sized and size > BODY_SIZE_LIMIT_M:
+            _note(f"the {role}'s bounding box spans {size:.4g} units; {body_sized[0]} expects a person in metres "
+                  f"(under {BODY_SIZE_LIMIT_M:g} m): millimetres or centimetres?")
 
 
 def cmd_metrics(args: argparse.Namespace) -> int:
@@ -93,12 +133,17 @@ def cmd_metrics(args: argparse.Namespace) -> int:
     protocols = [p for p in protocols if p not in joint_fits]  # --demo: two meshes, no body to fit
     try:
         gt = load_mesh(gt_path)
-        # A broken prediction is scored with penalties; only an unreadable file is an error.
-        pred = load_mesh(pred_path, validate=False)
+        # A broken, empty or faceless prediction is scored with penalties; only an unreadable
+        # file is an error.
+        pred = load_mesh(pred_path, validate=False, allow_no_faces=True)
     except MeshError as exc:
         raise CommandError(str(exc)) from None
-    for role, mesh in (("ground truth", gt), ("prediction", pred)):
-        _warn_about_degenerate_faces(role, mesh)
+    watertight = {role: _mesh_checks(role, mesh) for role, mesh in (("ground truth", gt), ("prediction", pred))}
+    _warn_about_units(pred, gt, protocols)
+    masked = [p for p in protocols if get_protocol(p).uses_part_mask]
+    if masked and not args.gt_weights:
+        _note(f"{masked[0]} scores only the ground truth's body parts that MetaAvatar keeps (no hands, feet or "
+              "head); without --gt-weights every vertex is scored (part_mask: none)")
     weights = None
     if args.gt_weights:
         import numpy as np
@@ -113,6 +158,10 @@ def cmd_metrics(args: argparse.Namespace) -> int:
                          gt_body=gt if get_protocol(p).needs_body else None) for p in protocols]
     except (MeshError, ValueError) as exc:
         raise CommandError(str(exc)) from None
+    for row in rows:
+        row["watertight"] = watertight["prediction"]
+        if row.get("iou_method") == "sampled-fallback":
+            _note(f"{row['protocol']}: exact IoU fell back to sampling ({row.get('iou_reason') or 'no reason given'})")
     if args.json:
         print(json.dumps(rows if len(rows) > 1 else rows[0], indent=2))
     else:
@@ -214,6 +263,7 @@ def print_dataset_stats(stats: dict, *, as_json: bool = False) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from avatarbench.benchmarks.runner import run_suite
+    from avatarbench.metrics.volume import FALLBACK_POINTS
     from avatarbench.benchmarks.suite import SuiteError, load_suite
     from avatarbench.datasets.errors import DatasetError
     from avatarbench.methods.registry import MethodNotFound
@@ -226,10 +276,37 @@ def cmd_run(args: argparse.Namespace) -> int:
                             progress=not args.quiet)
     except (SuiteError, DatasetError, MethodNotFound, ValueError) as exc:
         raise CommandError(exc.args[0] if exc.args else str(exc)) from None
-    print(f"{suite.name}: {summary.total} cells, {summary.ran} run, {summary.skipped} already stored, "
+    repaired = f", {len(summary.repaired)} of them damaged and re-run" if summary.repaired else ""
+    print(f"{suite.name}: {summary.total} cells, {summary.ran} run{repaired}, {summary.skipped} already stored, "
           f"{summary.failed} failed; results in {args.results}", file=sys.stderr)
     _print_suite_tables(suite, args.results, "md")
-    return 1 if summary.failed else 0
+    for method, (fallbacks, frames) in summary.iou_fallbacks.items():
+        if fallbacks:
+            print(f"note: {method}: exact IoU fell back to sampling {FALLBACK_POINTS:,} points on {fallbacks} of "
+                  f"{frames} frames, because those predictions cross themselves (mesh booleans need a surface that "
+                  "does not); this is what makes such a run slow", file=sys.stderr)
+    if summary.failures:
+        print(f"failed cells ({len(summary.failures)}; the full tracebacks are in {args.results}/runs/<cell>.parquet, "
+              "column error):", file=sys.stderr)
+        for method, label, key, error in summary.failures:
+            print(f"  {label} [cell {key}]: {error}", file=sys.stderr)
+    return EXIT_PROBLEM_FOUND if summary.failed else EXIT_OK
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    from avatarbench.leaderboard.store import DAMAGED_REMEDY, ResultsStore
+
+    root = Path(args.results)
+    if not root.is_dir():
+        raise CommandError(f"{root}: no such results directory")
+    checks = ResultsStore(root).checks()
+    damaged = [c for c in checks if c.status == "damaged"]
+    failed = [c for c in checks if c.status == "failed"]
+    for c in damaged:
+        print(f"damaged: cell {c.key}: {c.problem}")
+    print(f"{root}: {len(checks)} cells, {len(checks) - len(damaged) - len(failed)} ok, {len(failed)} failed, "
+          f"{len(damaged)} damaged" + (f"; {DAMAGED_REMEDY}" if damaged else ""), file=sys.stderr)
+    return EXIT_PROBLEM_FOUND if damaged else EXIT_OK
 
 
 def _print_suite_tables(suite, results: str, fmt: str, plot_dir: str | None = None) -> None:
@@ -237,16 +314,20 @@ def _print_suite_tables(suite, results: str, fmt: str, plot_dir: str | None = No
 
     from avatarbench.geometry import atomic_write_bytes
     from avatarbench.leaderboard.store import ResultsStore
-    from avatarbench.leaderboard.tables import aggregate, render_table, suite_plots, table_rows
+    from avatarbench.leaderboard.tables import (aggregate, current_revision_runs, render_table, suite_plots,
+                                                table_rows)
     from avatarbench.methods.registry import get_method
 
     store = ResultsStore(results)
     names = [m["name"] for m in suite.methods]
     scores, runs, timings = store.read("scores"), store.read("runs"), store.read("timings")
-    if not scores.empty:
-        scores = scores[scores["method"].isin(names)]
     if not runs.empty:
-        runs = runs[runs["method"].isin(names)]
+        runs, stale = current_revision_runs(runs[runs["method"].isin(names)])
+        for protocol, n in stale.items():
+            print(f"note: {n} stored cells were scored under an earlier revision of {protocol} and are left out; "
+                  "`avatarbench run` runs them again", file=sys.stderr)
+    if not scores.empty:
+        scores = scores[scores["cell"].isin(runs["cell"])] if not runs.empty else scores.iloc[0:0]
     ranked = {m["name"] for m in suite.methods if get_method(m["name"]).spec.ranked}
     for spec in suite.tables:
         title = spec.title
@@ -254,8 +335,9 @@ def _print_suite_tables(suite, results: str, fmt: str, plot_dir: str | None = No
             devices = sorted(set(runs["device"].dropna().astype(str)))
             cpu = runs["cpu"].dropna().iloc[0] if "cpu" in runs.columns and runs["cpu"].notna().any() else ""
             title = f"{spec.title} (device: {', '.join(devices)}{'; ' + cpu if cpu else ''})"
-        print(render_table(aggregate(table_rows(spec, scores, runs, timings), spec), replace(spec, title=title),
-                           fmt=fmt, ranked=ranked, row_order=names))
+        spec = replace(spec, title=title, column_order=spec.column_order or tuple(suite.order(spec.columns)))
+        print(render_table(aggregate(table_rows(spec, scores, runs, timings), spec), spec,
+                           fmt=fmt, ranked=ranked, row_order=suite.order(spec.rows)))
         if spec.reported:
             from avatarbench.leaderboard.reported import render_reported
 
@@ -268,7 +350,7 @@ def _print_suite_tables(suite, results: str, fmt: str, plot_dir: str | None = No
 
 
 def cmd_table(args: argparse.Namespace) -> int:
-    from avatarbench.benchmarks.suite import SuiteError, load_suite
+    from avatarbench.benchmarks.suite import SuiteError
     from avatarbench.leaderboard.store import StoreError
 
     if args.reported:
@@ -283,8 +365,13 @@ def cmd_table(args: argparse.Namespace) -> int:
         return 0
     if not args.suite:
         raise CommandError("give a suite (or --reported for the papers' own numbers)")
+    from avatarbench.benchmarks.suite import stored_suite
+    from avatarbench.leaderboard.store import ResultsStore
+
     try:
-        suite = load_suite(args.suite)
+        suite, note = stored_suite(args.suite, ResultsStore(args.results, warn=lambda m: None).read("runs"))
+        if note:
+            print(f"note: {note}; the tables follow the file as it is now", file=sys.stderr)
         _print_suite_tables(suite, args.results, args.format, args.plots)
     except (SuiteError, StoreError, ValueError) as exc:
         raise CommandError(str(exc)) from None
@@ -292,11 +379,14 @@ def cmd_table(args: argparse.Namespace) -> int:
 
 
 def cmd_rescore(args: argparse.Namespace) -> int:
-    from avatarbench.benchmarks.rescore import rescore
+    from avatarbench.benchmarks.rescore import RescoreError, rescore
     from avatarbench.leaderboard.store import StoreError
 
     try:
         n = rescore(args.results, protocol=args.protocol)
+    except RescoreError as exc:
+        print(f"avatarbench: error: {exc}", file=sys.stderr)
+        return EXIT_PROBLEM_FOUND
     except (StoreError, KeyError, ValueError) as exc:
         raise CommandError(exc.args[0] if exc.args else str(exc)) from None
     print(f"rescored {n} cells in {args.results}", file=sys.stderr)
@@ -384,6 +474,10 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--results", default="avatarbench-results")
     lb.add_argument("--out", default="site", help="output folder (index.html and img/)")
     lb.set_defaults(func=cmd_leaderboard)
+
+    ck = sub.add_parser("check", help="list damaged cells in a results store (exit code 1 if any)")
+    ck.add_argument("--results", default="avatarbench-results")
+    ck.set_defaults(func=cmd_check)
 
     ms = sub.add_parser("methods", help="list the registered methods")
     ms.set_defaults(func=cmd_methods)

@@ -10,6 +10,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -126,16 +127,44 @@ class Mesh:
         norm = np.linalg.norm(n, axis=1, keepdims=True)
         return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
 
-    def vertex_normals(self) -> np.ndarray:
-        """(V, 3) unit vertex normals: the area-weighted mean of incident face normals.
+    def vertex_normals(self, weighting: Literal["area", "angle"] = "area") -> np.ndarray:
+        """(V, 3) unit vertex normals: the normalised weighted sum of incident face normals.
 
-        A vertex with no incident (non-degenerate) face gets a zero normal.
+        ``n_v = normalise(sum_{f ni v} w_{f,v} * nhat_f)`` over the faces f that use vertex v,
+        with ``nhat_f`` the unit face normal (right-hand rule) and the weight
+
+        * ``"area"`` (default): ``w_{f,v} = area_f`` in m^2;
+        * ``"angle"``: ``w_{f,v} = theta_{f,v}``, the interior angle in radians of face f at
+          its corner v (Thuermer & Wuethrich 1998). This is what trimesh's ``vertex_normals``
+          computes (checked for 3.9.24, pinned by MetaAvatar's evaluation, and 5.2.5), so
+          protocols reproducing MetaAvatar use it. Unlike area weighting, a thin sliver
+          contributes little at its sharp corners however long it is.
+
+        A vertex with no incident non-degenerate face gets a zero normal (degenerate faces
+        have a zero normal and contribute nothing under either weighting).
+
+        Returns:
+            (V, 3) float64, unit length or zero, unitless.
         """
+        if weighting not in ("area", "angle"):
+            raise ValueError(f"weighting must be 'area' or 'angle', got {weighting!r}")
         t = self.triangles()
-        weighted = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])  # |.| = 2 * area
+        cross = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])  # |.| = 2 * area, along nhat
         acc = np.zeros_like(self.vertices)
-        for corner in range(3):
-            np.add.at(acc, self.faces[:, corner], weighted)
+        if weighting == "area":
+            for corner in range(3):
+                np.add.at(acc, self.faces[:, corner], cross)
+        else:
+            double_area = np.linalg.norm(cross, axis=1)
+            unit = np.divide(cross, double_area[:, None], out=np.zeros_like(cross),
+                             where=double_area[:, None] > 0)
+            for corner in range(3):
+                e1 = t[:, (corner + 1) % 3] - t[:, corner]
+                e2 = t[:, (corner + 2) % 3] - t[:, corner]
+                # atan2(|e1 x e2|, e1 . e2) keeps sliver angles accurate where arccos of a
+                # cosine near 1 would round them to 0; |e1 x e2| is the same at every corner.
+                angle = np.arctan2(double_area, np.einsum("ij,ij->i", e1, e2))
+                np.add.at(acc, self.faces[:, corner], angle[:, None] * unit)
         norm = np.linalg.norm(acc, axis=1, keepdims=True)
         return np.divide(acc, norm, out=np.zeros_like(acc), where=norm > 0)
 
@@ -204,13 +233,21 @@ class Mesh:
 
 
 # -- I/O --------------------------------------------------------------------------------------
+def _umask() -> int:
+    mask = os.umask(0o022)  # reading the umask means setting it; put it straight back
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file in the same folder and a rename,
-    so a reader never sees a half-written file and an existing file survives a crash."""
+    so a reader never sees a half-written file and an existing file survives a crash. The file
+    gets the permissions of a plain ``open``: 0666 less the process's umask."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp creates 0600, private to the writer
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
@@ -222,12 +259,14 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         raise
 
 
-def load_mesh(path: str | os.PathLike, *, validate: bool = True) -> Mesh:
+def load_mesh(path: str | os.PathLike, *, validate: bool = True, allow_no_faces: bool = False) -> Mesh:
     """Read a triangle mesh from PLY, OBJ (through trimesh, unprocessed) or NPZ.
 
     NPZ files hold ``vertices`` (V, 3) and ``faces`` (F, 3). Errors name the file: missing
-    file, unknown suffix, unreadable content, point clouds without faces, and (with
-    ``validate``) the content problems of `Mesh.validate`.
+    file, unknown suffix, unreadable content, point clouds without faces (unless
+    ``allow_no_faces``: then an empty file or a point cloud loads as a mesh with no faces,
+    for scoring as empty or failed), and (with ``validate``) the content problems of
+    `Mesh.validate`.
     """
     path = Path(path)
     name = str(path)
@@ -257,7 +296,14 @@ def load_mesh(path: str | os.PathLike, *, validate: bool = True) -> Mesh:
         faces = getattr(loaded, "faces", None)
         vertices = getattr(loaded, "vertices", None)
         if faces is None or len(faces) == 0:
-            raise MeshError(f"{name}: no faces (an empty mesh or a point cloud)")
+            if not allow_no_faces:
+                raise MeshError(f"{name}: no faces (an empty mesh or a point cloud)")
+            try:  # forced to a mesh, a point cloud loses its points: read them as they are
+                vertices = getattr(trimesh.load(path, process=False), "vertices", None)
+            except Exception:
+                vertices = None
+            vertices = np.zeros((0, 3)) if vertices is None else np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+            faces = np.zeros((0, 3), dtype=np.int64)
         mesh = Mesh(np.asarray(vertices), np.asarray(faces), name=name)
     if validate:
         mesh.validate()

@@ -58,7 +58,8 @@ def test_demo_runs_every_mesh_pair_protocol(tmp_path):
     r = run_cli("metrics", "--demo", "--demo-dir", str(tmp_path), "--json")
     assert r.returncode == 0, r.stderr
     rows = json.loads(r.stdout)
-    assert [row["protocol"] for row in rows] == ["occnet-v1", "metaavatar-cape-v1", "lvd-v1", "lvd-image-v1"]
+    assert [row["protocol"] for row in rows] == ["occnet-v1", "metaavatar-cape-v1", "metaavatar-cape-bidirectional-v1",
+                                                      "lvd-v1", "lvd-image-v1"]
     assert all(row["status"] == "ok" for row in rows)
     assert (tmp_path / "demo_pred.ply").exists() and (tmp_path / "demo_gt.ply").exists()
     assert 0.5 < rows[0]["iou"] < 1.0
@@ -116,3 +117,60 @@ def test_degenerate_faces_are_reported(tmp_path):
     r = run_cli("metrics", str(tmp_path / "pred.npz"), str(tmp_path / "gt.ply"), "--protocol", "lvd-v1")
     assert r.returncode == 0, r.stderr
     assert "has 2 degenerate faces" in r.stderr
+
+
+def _metrics_json(pred, gt, *extra):
+    r = run_cli("metrics", str(pred), str(gt), "--json", *extra)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout), r.stderr
+
+
+def test_an_empty_ply_is_empty_and_a_point_cloud_is_failed(tmp_path):
+    import trimesh
+
+    gt = save_mesh(icosphere(0.3, 2), tmp_path / "gt.ply")
+    (tmp_path / "empty.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
+                                        "property float z\nelement face 0\nproperty list uchar int vertex_indices\n"
+                                        "end_header\n")
+    row, _ = _metrics_json(tmp_path / "empty.ply", gt)
+    assert row["status"] == "empty" and row["iou"] == 0.0
+    trimesh.PointCloud(icosphere(0.3, 2).vertices).export(tmp_path / "cloud.ply")
+    row, _ = _metrics_json(tmp_path / "cloud.ply", gt)
+    assert row["status"] == "failed" and "point cloud" in row["error"] and "162 vertices" in row["error"]
+    assert row["iou"] == 0.0
+
+
+def test_an_open_mesh_is_flagged_not_watertight(tmp_path):
+    sphere = icosphere(0.3, 3)
+    gt = save_mesh(sphere, tmp_path / "gt.ply")
+    pred = save_mesh(sphere.__class__(sphere.vertices, sphere.faces[10:]), tmp_path / "open.ply")
+    row, err = _metrics_json(pred, gt, "--protocol", "lvd-v1")
+    assert row["watertight"] is False and "is not watertight" in err and "boundary" in err
+    row, err = _metrics_json(gt, gt, "--protocol", "lvd-v1")
+    assert row["watertight"] is True and "watertight" not in err
+
+
+def test_an_iou_fallback_says_why_and_stores_the_reason(tmp_path):
+    sphere = icosphere(0.3, 3)
+    gt = save_mesh(sphere, tmp_path / "gt.ply")
+    pred = save_mesh(sphere.__class__(sphere.vertices, sphere.faces[10:]), tmp_path / "open.ply")  # a hole
+    row, err = _metrics_json(pred, gt, "--protocol", "metaavatar-cape-v1")
+    assert row["iou_method"] == "sampled-fallback" and "not a closed oriented 2-manifold" in row["iou_reason"]
+    assert "exact IoU fell back to sampling (" in err and "not a closed oriented 2-manifold" in err
+    row, err = _metrics_json(gt, gt, "--protocol", "metaavatar-cape-v1")
+    assert row["iou_method"] == "exact" and row["iou_reason"] is None and "fell back" not in err
+
+
+def test_units_and_the_part_mask_are_warned_about(tmp_path):
+    sphere = icosphere(0.3, 2)
+    gt = save_mesh(sphere, tmp_path / "gt.ply")
+    mm = save_mesh(sphere.with_vertices(sphere.vertices * 1000), tmp_path / "mm.ply")
+    _, err = _metrics_json(mm, gt, "--protocol", "lvd-v1")
+    assert "differ in size by 1000x" in err and "expects a person in metres" in err
+    _, err = _metrics_json(mm, mm, "--protocol", "occnet-v1")  # any units, same size: nothing to say
+    assert "note:" not in err
+    _, err = _metrics_json(gt, gt, "--protocol", "metaavatar-cape-v1")
+    assert "without --gt-weights every vertex is scored" in err
+    np.save(tmp_path / "w.npy", np.zeros(sphere.n_vertices, dtype=np.int64) + 9)  # part 9: spine3, kept
+    _, err = _metrics_json(gt, gt, "--protocol", "metaavatar-cape-v1", "--gt-weights", str(tmp_path / "w.npy"))
+    assert "gt-weights" not in err

@@ -6,7 +6,13 @@ smoothly perturbed copy as the prediction) and the same 100k near-surface querie
 * point-to-surface: `SurfaceIndex` (libigl AABB, Morton-ordered queries) vs the same without
   ordering, vs `trimesh.proximity.closest_point`, and vs scipy's KD-tree nearest *vertex* (the
   inexact shortcut some evaluation scripts take);
-* inside tests for sampled IoU: libigl fast winding number vs `trimesh.Trimesh.contains`;
+* inside tests for sampled IoU, on icospheres of 5k / 20k / 82k / 328k faces and both body
+  meshes with 100k points uniform in the bounding box: `inside` (``method="auto"``: embree's
+  nearest crossing on these closed meshes, scene cached on the mesh) vs
+  `trimesh.Trimesh.contains` (embree ray parity, intersector cached on the Trimesh) and vs the
+  fast winding number (``method="winding"``, libigl); the same with the per-mesh setup
+  included (a fresh mesh each run); and how often each agrees with the winding number
+  (``--quick``: the sphere and its subdivision only, 20k points);
 * whole protocols: `evaluate` under each protocol on the body pair, and exact vs sampled IoU;
 * a MetaAvatar depth frame (250 x 250 render, kornia unprojection, 5000 points with normals):
   the numpy rasteriser vs embree ray casting (scene build included: every frame is a new mesh).
@@ -66,7 +72,7 @@ def main(repeats: int = 5, quick: bool = False, out=sys.stdout) -> int:
 
     from avatarbench.metrics.distances import SurfaceIndex, nearest_neighbor
     from avatarbench.metrics.protocols import PROTOCOLS, evaluate
-    from avatarbench.metrics.volume import inside, iou
+    from avatarbench.metrics.volume import iou
 
     rng = np.random.default_rng(0)
     n_queries = 20_000 if quick else 100_000
@@ -98,11 +104,9 @@ def main(repeats: int = 5, quick: bool = False, out=sys.stdout) -> int:
         record(label, "scipy nearest vertex (inexact)", _median_seconds(
             lambda: nearest_neighbor(queries, mesh.vertices), repeats), n_queries, "peer")
 
-        label = f"inside {mesh.n_faces // 1000}k faces"
-        lo, hi = mesh.bounds()
-        box_pts = rng.uniform(lo, hi, size=(n_queries, 3))
-        record(label, "avatarbench fast winding number", _median_seconds(lambda: inside(mesh, box_pts), repeats), n_queries)
-        record(label, "trimesh contains", _median_seconds(lambda: tm.contains(box_pts), repeats), n_queries, "peer")
+    spheres = [] if quick else [icosphere(0.5, s) for s in (4, 5, 6, 7)]  # quick: body is one
+    agreement = [_time_inside(m, rng.uniform(*m.bounds(), size=(n_queries, 3)), repeats, record)
+                 for m in spheres + meshes]
 
     for name in PROTOCOLS:  # registration protocols add two vertex means to lvd-v1: not timed
         if not PROTOCOLS[name].needs_body:
@@ -122,7 +126,52 @@ def main(repeats: int = 5, quick: bool = False, out=sys.stdout) -> int:
 
     _print_table(rows, out)
     print("points/s of a depth frame row: frames per second", file=out)
+    _print_agreement(agreement, n_queries, out)
     return 0
+
+
+def _time_inside(mesh: Mesh, points: np.ndarray, repeats: int, record) -> tuple:
+    """Time `inside` against trimesh's `contains` on ``points``; return the agreement row."""
+    import trimesh
+
+    from avatarbench.metrics.volume import _auto_method, _RayInside, inside
+
+    label = f"inside {round(mesh.n_faces / 1000)}k faces"
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    n = len(points)
+    record(label, "avatarbench inside (auto)", _median_seconds(
+        lambda: inside(mesh, points), repeats), n)
+    record(label, "trimesh contains", _median_seconds(
+        lambda: tm.contains(points), repeats), n, "peer")
+    record(label, "avatarbench winding number", _median_seconds(
+        lambda: inside(mesh, points, method="winding"), repeats), n, "peer")
+    v, f = mesh.vertices, mesh.faces
+    record(label + " +setup", "avatarbench inside (auto)", _median_seconds(
+        lambda: inside(Mesh(v, f), points), repeats), n)
+    record(label + " +setup", "trimesh contains", _median_seconds(
+        lambda: trimesh.Trimesh(v, f, process=False).contains(points), repeats), n, "peer")
+    ours, theirs = inside(mesh, points), tm.contains(points)
+    winding = inside(mesh, points, method="winding")
+    rays = _RayInside.cached(mesh)
+    counts = rays.last_counts if rays is not None and _auto_method(mesh) == "ray" else None
+    return (label, _auto_method(mesh), int(np.count_nonzero(ours != winding)),
+            int(np.count_nonzero(theirs != winding)), counts)
+
+
+def _print_agreement(agreement, n_queries: int, out) -> None:
+    print(f"\ninside tests against the winding number on {n_queries} points uniform in the "
+          "bounding box. auto: the test method='auto' used; differ: answers unlike the winding "
+          "number's; recast: points cast again along a 2nd / 3rd pair of directions; winding: "
+          "points no pair of rays settled", file=out)
+    header = (f"{'case':<28} {'auto':>8} {'ours differ':>12} {'agree':>9} {'trimesh differ':>15} "
+              f"{'recast':>12} {'winding':>8}")
+    print(header, file=out)
+    print("-" * len(header), file=out)
+    for label, method, ours, theirs, counts in agreement:
+        recast = f"{counts[1]} / {counts[2]}" if counts else "-"
+        left = f"{counts[3]}" if counts else "-"
+        print(f"{label:<28} {method:>8} {ours:>12} {1 - ours / n_queries:>9.4%} {theirs:>15} "
+              f"{recast:>12} {left:>8}", file=out)
 
 
 def _print_table(rows, out) -> None:

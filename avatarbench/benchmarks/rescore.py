@@ -1,22 +1,71 @@
 """Recompute metrics from the predicted meshes a run stored, without re-running any method:
-after a metric fix (same protocol, same cells) or under another protocol (new cells)."""
+after a metric fix (same protocol, same cells), under another protocol (new cells), or to
+rebuild a cell whose scores file was lost or damaged."""
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-__all__ = ["rescore"]
+__all__ = ["rescore", "RescoreError"]
+
+_DEFAULT_EVAL_SPLITS = ("interpolation", "extrapolation")  # runs stored before the splits were recorded
+_FRAME_KEYS = ["method", "subject", "cloth_type", "budget", "seed", "split", "stage", "iteration", "view", "action",
+               "frame"]
+
+
+class RescoreError(ValueError):
+    """Some cells could not be rescored; the message names each and what is missing.
+    ``written`` is how many cells were rescored before."""
+
+    def __init__(self, message: str, written: int):
+        super().__init__(message)
+        self.written = written
+
+
+def _stored_scores(store, key: str) -> pd.DataFrame | None:
+    """The cell's score rows, or None when the file is missing, unreadable or short."""
+    from avatarbench.leaderboard.store import StoreError
+
+    state = store.check(key)
+    if state is None or state.problem is not None:
+        return None
+    try:
+        return store.read_cell("scores", key)
+    except StoreError:
+        return None
+
+
+def _frames_from_dataset(run, dataset) -> pd.DataFrame:
+    """The (split, action, frame) rows an avatar cell scored, from the dataset: every frame of
+    its evaluation splits, as the runner visits them. Every one had a mesh unless it failed."""
+    splits = json.loads(run["eval_splits"]) if isinstance(run.get("eval_splits"), str) else _DEFAULT_EVAL_SPLITS
+    rows = []
+    for split in splits:
+        for ref in dataset.split_frames(run["subject"], split):
+            if ref.cloth_type == run["cloth_type"]:
+                rows.append({"method": run["method"], "subject": run["subject"], "cloth_type": run["cloth_type"],
+                             "budget": str(run["budget"]), "seed": int(run["seed"]), "split": split, "stage": "",
+                             "iteration": -1, "view": -1, "action": ref.action, "frame": ref.index,
+                             "mesh_sha256": None})
+    return pd.DataFrame(rows)
 
 
 def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
     """Rescore every finished cell; returns how many cells were written.
 
+    Each prediction is read from ``meshes/<cell>/`` and scored again against its ground truth.
     A stored mesh whose sha256 no longer matches its score row is an error (the file changed).
-    Registration cells are rescored stage by stage under registration protocols only; their
-    descent and spread rows are kept as they are.
+    An avatar cell whose scores file is missing or damaged is rebuilt from the dataset's frames
+    and the stored meshes, which then must all be present. Registration cells are rescored
+    stage by stage under registration protocols only; their descent and spread rows, which
+    exist only in the scores file, are kept as they are (so that file must be intact).
+
+    Raises `RescoreError` naming each cell that could not be rescored and the missing files,
+    after writing the others; `StoreError` if the store holds no finished cell.
     """
     from avatarbench.benchmarks.runner import prediction_name
     from avatarbench.datasets.synthetic import FrameRef, SyntheticCape
@@ -26,61 +75,85 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
 
     results_dir = Path(results_dir)
     store = ResultsStore(results_dir)
-    runs, scores, timings = store.read("runs"), store.read("scores"), store.read("timings")
-    if runs.empty:
-        raise StoreError(f"{results_dir}: no runs to rescore")
-    if "stage" not in scores.columns:  # stored before registration existed
-        scores = scores.assign(stage="", iteration=-1)
-    if "view" not in scores.columns:  # stored before image queries existed
-        scores = scores.assign(view=-1)
-    written = 0
-    for _, run in runs[runs["status"] == "ok"].iterrows():
+    cells = [c for c in store.checks() if c.run is not None and (c.run["status"] == "ok").all()]
+    if not cells:
+        raise StoreError(f"{results_dir}: no finished cells to rescore")
+    written, problems = 0, []
+    for state in cells:
+        run = state.run.iloc[0]
         registration = get_protocol(run["protocol"]).needs_body
         proto = get_protocol(protocol or run["protocol"])
         if proto.needs_body != registration:
             continue  # avatar cells and body registrations are scored by different protocols
+        cell_scores = _stored_scores(store, state.key)
+        if cell_scores is None and registration:
+            problems.append(f"cell {state.key} ({run['method']}): {state.problem or 'scores unreadable'}; a "
+                            "registration's descent traces are stored only there: re-run the cell")
+            continue
         dataset = SyntheticCape(run["dataset_path"])
         weights = dataset.skinning_weights
-        cell_scores = scores[scores["cell"] == run["cell"]]
-        scored = cell_scores["metric"].isin(get_protocol(run["protocol"]).keys)
-        frames = cell_scores[scored].drop_duplicates(["split", "stage", "view", "action", "frame"])
-        rows = cell_scores[~scored].drop(columns=["cell"]).to_dict("records") if registration else []
+        if cell_scores is None:
+            frames, rows = _frames_from_dataset(run, dataset), []
+        else:
+            for col, default in (("stage", ""), ("iteration", -1), ("view", -1)):  # stored before they existed
+                if col not in cell_scores.columns:
+                    cell_scores = cell_scores.assign(**{col: default})
+            scored = cell_scores["metric"].isin(get_protocol(run["protocol"]).keys)
+            frames = cell_scores[scored].drop_duplicates(["split", "stage", "view", "action", "frame"])
+            rows = cell_scores[~scored].drop(columns=["cell"]).to_dict("records") if registration else []
+        if frames.empty:
+            problems.append(f"cell {state.key} ({run['method']}): no frames to score")
+            continue
         context = {}
         if registration:
             from avatarbench.datasets.anny_body import AnnyBody
 
             context["joint_regressor"] = AnnyBody(dataset.manifest["body_model"]["topology"]).joint_regressor()
+        missing = []
         for _, f in frames.iterrows():
             prefix = f["stage"] if registration else f["split"]
             name = prediction_name(f["action"], int(f["frame"]), int(f["view"]))
-            path = results_dir / "meshes" / run["cell"] / f"{prefix}-{name}.npz"
-            pred = None
-            if isinstance(f["mesh_sha256"], str):
+            path = results_dir / "meshes" / state.key / f"{prefix}-{name}.npz"
+            pred, sha = None, f["mesh_sha256"] if isinstance(f["mesh_sha256"], str) else None
+            if sha is not None or cell_scores is None:
+                if not path.exists():  # rebuilding, a frame without a mesh may have failed or been lost
+                    missing.append(path)
+                    continue
                 data = path.read_bytes()
-                if hashlib.sha256(data).hexdigest() != f["mesh_sha256"]:
+                if sha is not None and hashlib.sha256(data).hexdigest() != sha:
                     raise StoreError(f"{path}: sha256 differs from the one stored with its scores")
+                sha = hashlib.sha256(data).hexdigest()
                 with np.load(path) as z:
                     pred = Mesh(z["vertices"], z["faces"])
             frame = dataset.load(FrameRef(run["subject"], run["cloth_type"], f["action"], int(f["frame"])))
             if registration:
                 context["gt_body"] = frame.body
             row = evaluate(pred, frame.clothed, proto, gt_part_weights=weights, seed=int(run["seed"]), **context)
-            base = f[["method", "subject", "cloth_type", "budget", "seed", "split", "stage", "iteration", "view",
-                      "action", "frame"]].to_dict()
+            base = f[_FRAME_KEYS].to_dict()
             for m in proto.metrics:
                 rows.append({**base, "metric": m.key, "value": float(row[m.key]), "unit": m.unit,
                              "higher_is_better": m.higher_is_better, "frame_status": row["status"],
-                             "iou_method": row.get("iou_method"), "mesh_sha256": f["mesh_sha256"]})
-        new_run = run.drop(labels=["cell"]).to_dict()
-        key = run["cell"]
+                             "iou_method": row.get("iou_method"), "mesh_sha256": sha})
+        if missing:
+            problems.append(f"cell {state.key} ({run['method']} {run['subject']}/{run['cloth_type']}): "
+                            f"{len(missing)} stored prediction(s) missing, e.g. {missing[0]}")
+            continue
+        new_run = run.drop(labels=["cell", "n_score_rows", "n_timing_rows"], errors="ignore").to_dict()
+        key = state.key
         if proto.name != run["protocol"]:
-            key = hashlib.sha256(f"{run['cell']}|{proto.name}".encode()).hexdigest()[:20]
+            key = hashlib.sha256(f"{state.key}|{proto.name}".encode()).hexdigest()[:20]
             new_run["protocol"] = proto.name
             mesh_dir = results_dir / "meshes" / key
             if not mesh_dir.exists():  # the new cell shares the stored meshes
-                mesh_dir.symlink_to((results_dir / "meshes" / run["cell"]).resolve(), target_is_directory=True)
-        new_run["rescored_from"] = run["cell"]
-        cell_timings = timings[timings["cell"] == run["cell"]].drop(columns=["cell"])
+                mesh_dir.symlink_to((results_dir / "meshes" / state.key).resolve(), target_is_directory=True)
+        new_run["rescored_from"] = state.key
+        new_run["protocol_revision"] = proto.revision
+        try:
+            cell_timings = store.read_cell("timings", state.key).drop(columns=["cell"])
+        except StoreError:
+            cell_timings = pd.DataFrame(columns=["stage", "wall_s", "cpu_s", "peak_memory_mb"])  # lost with the file
         store.write_cell(key, new_run, pd.DataFrame(rows), cell_timings)
         written += 1
+    if problems:
+        raise RescoreError(f"rescored {written} cells; {len(problems)} could not be: " + "; ".join(problems), written)
     return written

@@ -19,7 +19,7 @@ import resource
 import sys
 import time
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -46,19 +46,38 @@ class Cell:
 
     @property
     def key(self) -> str:
-        payload = json.dumps({**self.__dict__, "params": list(self.params)}, sort_keys=True, default=str)
+        fields = {**self.__dict__, "params": list(self.params)}
+        # a protocol whose numbers changed (a fix against its reference code) is a new cell;
+        # revision 1 hashes as before, so results stored under it stay valid
+        revision = _protocol_revision(self.protocol)
+        if revision != 1:
+            fields["protocol_revision"] = revision
+        payload = json.dumps(fields, sort_keys=True, default=str)
         return hashlib.sha256(payload.encode()).hexdigest()[:20]
 
     def label(self) -> str:
         return f"{self.method} {self.subject}/{self.cloth_type} budget={self.budget} seed={self.seed}"
 
 
+def _protocol_revision(name: str) -> int:
+    from avatarbench.metrics.protocols import PROTOCOLS
+
+    return getattr(PROTOCOLS.get(name), "revision", 1)
+
+
 @dataclass
 class RunSummary:
+    """What `run_suite` did: cell counts; ``failures`` (method, cell label, key, the last line
+    of the error) of the cells that failed; ``repaired`` (cell label, what was damaged) of
+    stored cells found damaged and run again."""
+
     total: int
     skipped: int
     ran: int
     failed: int
+    failures: list = field(default_factory=list)
+    repaired: list = field(default_factory=list)
+    iou_fallbacks: dict = field(default_factory=dict)  # method -> [frames whose exact IoU fell back, frames]
 
 
 def _method_params(method_cls, preset: str, params: dict) -> dict:
@@ -289,8 +308,12 @@ def _score_registration(method, cell: Cell, query, frame, protocol, regressor, r
 
 
 def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, eval_splits: tuple[str, ...],
-             device: str = "cpu", suite_source: str = "") -> str:
-    """Run one cell and store it; returns its status. Safe to call in a worker process."""
+             device: str = "cpu", suite_source: str = "", suite_text: str = "") -> str:
+    """Run one cell and store it; returns its status. Safe to call in a worker process.
+
+    The runs row keeps the suite's source (a path or ``avatarbench:<name>``), its YAML text and
+    that text's sha256, so tables render from the store alone and a suite file changed since
+    the run can be reported."""
     import torch
 
     from avatarbench.datasets.anny_body import AnnyBody
@@ -374,7 +397,10 @@ def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, e
         "method_config": dict(cell.params),
         "subject": cell.subject, "cloth_type": cell.cloth_type, "budget": str(cell.budget), "seed": cell.seed,
         "dataset": "synthetic-cape", "dataset_version": cell.dataset_version, "protocol": cell.protocol,
-        "suite": suite_name, "suite_source": suite_source, "dataset_path": dataset_path,
+        "protocol_revision": _protocol_revision(cell.protocol),
+        "suite": suite_name, "suite_source": suite_source, "suite_text": suite_text,
+        "suite_sha256": hashlib.sha256(suite_text.encode()).hexdigest() if suite_text else None,
+        "eval_splits": list(eval_splits), "dataset_path": dataset_path,
         "status": status, "error": error, "started": started.isoformat(), "device": device,
         "n_fit_frames": n_fit_frames,
         "duration_s": time.perf_counter() - t0, **provenance(),
@@ -404,16 +430,39 @@ def run_suite(suite: Suite, *, results_dir: str | Path, data_dir: str | Path | N
                                        overrides=ds.get("overrides"), progress=progress))
     cells = expand_cells(suite, dataset, methods)
     store = ResultsStore(results_dir)
-    todo = [c for c in cells if overwrite or not store.finished(c.key)]
-    summary = RunSummary(total=len(cells), skipped=len(cells) - len(todo), ran=0, failed=0)
+    todo = []
+    summary = RunSummary(total=len(cells), skipped=0, ran=0, failed=0)
+    for c in cells:
+        state = store.check(c.key)
+        if state is not None and state.status == "damaged":
+            summary.repaired.append((c.label(), state.problem))
+            print(f"re-running damaged cell {c.label()}: {state.problem}", file=sys.stderr)
+        if overwrite or state is None or state.status != "ok":
+            todo.append(c)
+    summary.skipped = len(cells) - len(todo)
     bar = tqdm(total=len(todo), desc=f"suite {suite.name}", unit="cell", disable=not progress, file=sys.stderr)
-    args = (str(dataset.path), str(results_dir), suite.name, suite.eval_splits, device, suite.source)
+    args = (str(dataset.path), str(results_dir), suite.name, suite.eval_splits, device, suite.source, suite.text)
+
+    def done(cell: Cell, status: str) -> None:
+        summary.ran += 1
+        if status == "ok":
+            scores = store.read_cell("scores", cell.key)
+            if "iou_method" in scores.columns and len(scores):
+                frames = scores.drop_duplicates(["split", "stage", "view", "action", "frame"])
+                counts = summary.iou_fallbacks.setdefault(cell.method, [0, 0])
+                counts[0] += int((frames["iou_method"] == "sampled-fallback").sum())
+                counts[1] += len(frames)
+        else:
+            summary.failed += 1
+            state = store.check(cell.key)
+            error = state.run["error"].iloc[0] if state is not None and state.run is not None else None
+            summary.failures.append((cell.method, cell.label(), cell.key, _last_error_line(error)))
+        bar.update(1)
+
     if jobs <= 1:
         for cell in todo:
             bar.set_postfix_str(cell.label())
-            summary.failed += run_cell(cell, *args) != "ok"
-            summary.ran += 1
-            bar.update(1)
+            done(cell, run_cell(cell, *args))
     else:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -428,17 +477,20 @@ def run_suite(suite: Suite, *, results_dir: str | Path, data_dir: str | Path | N
                 first_of[cell.method] = cell
         for cell in first_of.values():
             bar.set_postfix_str(cell.label())
-            summary.failed += run_cell(cell, *args) != "ok"
-            summary.ran += 1
-            bar.update(1)
+            done(cell, run_cell(cell, *args))
         todo = [c for c in todo if c not in first_of.values()]
 
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
             futures = {pool.submit(run_cell, cell, *args): cell for cell in todo}
             for fut in as_completed(futures):
                 bar.set_postfix_str(futures[fut].label())
-                summary.failed += fut.result() != "ok"
-                summary.ran += 1
-                bar.update(1)
+                done(futures[fut], fut.result())
     bar.close()
     return summary
+
+
+def _last_error_line(error) -> str:
+    """The exception line of a stored error (message, then traceback): its first line."""
+    if not isinstance(error, str) or not error.strip():
+        return "(no error recorded)"
+    return error.strip().splitlines()[0]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import yaml
 
-__all__ = ["Suite", "TableSpec", "load_suite", "list_suites", "SuiteError"]
+__all__ = ["Suite", "TableSpec", "load_suite", "load_suite_text", "list_suites", "stored_suite", "SuiteError"]
 
 _KNOWN_KEYS = {"name", "description", "dataset", "protocol", "methods", "budgets", "seeds", "eval_splits", "tables",
                "registration"}
@@ -16,6 +16,12 @@ _KNOWN_KEYS = {"name", "description", "dataset", "protocol", "methods", "budgets
 # test subject they register (fitting every frame of a long sequence adds little)
 _REGISTRATION_DEFAULTS = {"protocol": "lvd-registration-v1", "frame_stride": 1}
 PLOTS = ("budget", "convergence", "bars")
+_METHOD_KEYS = ("name", "preset", "params")
+# what a table's rows, columns and where may name: the fields of score rows (and of timing rows)
+_TABLE_FIELDS = ("method", "subject", "cloth_type", "budget", "seed", "split", "stage", "iteration", "view", "action",
+                 "frame", "device", "subject_cloth")
+_TABLE_KEYS = ("name", "title", "rows", "columns", "metrics", "where", "source", "plot", "average", "reported",
+               "column_order")
 
 
 class SuiteError(ValueError):
@@ -66,6 +72,24 @@ class Suite:
     tables: tuple[TableSpec, ...]
     source: str
     registration: dict = field(default_factory=lambda: dict(_REGISTRATION_DEFAULTS))
+    text: str = ""  # the YAML as read, stored with every run
+
+    @property
+    def sha256(self) -> str:
+        import hashlib
+
+        return hashlib.sha256(self.text.encode()).hexdigest()
+
+    def order(self, field_name: str) -> list[str]:
+        """The suite's own order of a table field's values (methods, budgets, splits), for
+        rows and columns; empty for other fields."""
+        if field_name == "method":
+            return [m["name"] for m in self.methods]
+        if field_name == "budget":
+            return [str(b) for b in self.budgets]
+        if field_name == "split":
+            return list(self.eval_splits)
+        return []
 
 
 def list_suites() -> list[str]:
@@ -81,12 +105,53 @@ def load_suite(name_or_path: str | Path) -> Suite:
     if path.suffix in (".yaml", ".yml") or path.exists():
         if not path.is_file():
             raise SuiteError(f"{path}: no such suite file")
-        text, source = path.read_text(), str(path)
+        text, source = path.read_text(), str(path.resolve())  # absolute: tables run from anywhere
     else:
         res = resources.files("avatarbench.benchmarks.suites") / f"{name_or_path}.yaml"
         if not res.is_file():
             raise SuiteError(f"unknown suite {name_or_path!r}; shipped: {', '.join(list_suites())}")
         text, source = res.read_text(), f"avatarbench:{name_or_path}"
+    return load_suite_text(text, source)
+
+
+def stored_suite(name_or_path: str, runs) -> tuple[Suite, str | None]:
+    """The suite a table is asked for, given the runs of a results store (a DataFrame).
+
+    The suite as it loads now (a shipped name or a file), or else the text stored with runs
+    whose suite name or source file matches (a suite given by a relative path, elsewhere).
+    Returns it and a note when the stored runs used another version of its text."""
+    matches = runs.iloc[0:0] if runs is None or runs.empty else runs
+    try:
+        suite = load_suite(name_or_path)
+    except SuiteError:
+        if "suite_text" in matches.columns:
+            name = Path(name_or_path).name
+            same_name = matches["suite"].astype(str) == name_or_path
+            same_file = matches["suite_source"].astype(str).map(lambda s: Path(s).name == name)
+            has_text = matches["suite_text"].fillna("").astype(str) != ""
+            hit = matches[(same_name | same_file) & has_text]
+            if len(hit):
+                row = hit.iloc[-1]
+                return load_suite_text(row["suite_text"], f"{row['suite_source']} (as stored with its runs)"), None
+        raise
+    note = None
+    if "suite_sha256" in matches.columns:
+        mine = matches[matches["suite"] == suite.name]["suite_sha256"].dropna()
+        other = sorted(set(mine) - {suite.sha256})
+        if other:
+            note = (f"suite {suite.name!r} ({suite.source}) changed since {len(mine[mine != suite.sha256])} of its "
+                    f"stored runs (their text has sha256 {other[0][:12]}, the file now {suite.sha256[:12]})")
+    return suite, note
+
+
+def _check_keys(source: str, what: str, entry: dict, known: tuple[str, ...]) -> None:
+    unknown = sorted(set(entry) - set(known))
+    if unknown:
+        raise SuiteError(f"{source}: {what}: unknown key(s) {unknown}; known: {', '.join(known)}")
+
+
+def load_suite_text(text: str, source: str) -> Suite:
+    """A suite from its YAML ``text``; ``source`` names it in errors and in stored runs."""
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -117,9 +182,19 @@ def load_suite(name_or_path: str | Path) -> Suite:
         m = {"name": m} if isinstance(m, str) else m
         if not isinstance(m, dict) or "name" not in m:
             raise SuiteError(f"{source}: each method needs a name, got {m!r}")
+        _check_keys(source, f"method {m['name']!r}", m, _METHOD_KEYS)
+        if not isinstance(m.get("params", {}), dict):
+            raise SuiteError(f"{source}: method {m['name']!r}: params is a mapping, got {m['params']!r}")
         methods.append({"preset": "smoke", "params": {}, **m})
     tables = []
     for t in data.get("tables", []):
+        if not isinstance(t, dict):
+            raise SuiteError(f"{source}: each table is a mapping, got {t!r}")
+        label = f"table {t.get('name', len(tables) + 1)!r}"
+        _check_keys(source, label, t, _TABLE_KEYS)
+        for required in ("name", "metrics"):
+            if required not in t:
+                raise SuiteError(f"{source}: {label}: missing required key {required!r}")
         try:
             tables.append(TableSpec(name=t["name"], title=t.get("title", t["name"]), rows=t.get("rows", "method"),
                                     columns=t.get("columns", "split"), metrics=tuple(t["metrics"]),
@@ -128,7 +203,13 @@ def load_suite(name_or_path: str | Path) -> Suite:
                                     average=bool(t.get("average", False)), reported=t.get("reported"),
                                     column_order=tuple(str(c) for c in t.get("column_order") or ())))
         except (KeyError, TypeError) as exc:
-            raise SuiteError(f"{source}: bad table {t!r} ({exc})") from exc
+            raise SuiteError(f"{source}: {label}: {exc}") from exc
+        for role, names in (("rows", [tables[-1].rows]), ("columns", [tables[-1].columns]),
+                            ("where", list(tables[-1].where))):
+            bad = [n for n in names if n not in _TABLE_FIELDS]
+            if bad:
+                raise SuiteError(f"{source}: {label}: {role} names unknown field(s) {bad}; "
+                                 f"fields: {', '.join(_TABLE_FIELDS)}")
         if tables[-1].source not in ("scores", "timings") or tables[-1].plot not in (None, *PLOTS):
             raise SuiteError(f"{source}: table {t['name']!r}: source is 'scores' or 'timings', "
                              f"plot is one of {', '.join(PLOTS)} or absent")
@@ -143,4 +224,4 @@ def load_suite(name_or_path: str | Path) -> Suite:
                  protocol=data.get("protocol"), methods=tuple(methods), budgets=budgets,
                  seeds=tuple(int(s) for s in data.get("seeds", [0])),
                  eval_splits=tuple(data.get("eval_splits", ["interpolation", "extrapolation"])),
-                 tables=tuple(tables), source=source, registration=registration)
+                 tables=tuple(tables), source=source, registration=registration, text=text)

@@ -168,6 +168,17 @@ class AnnyBody(BodyModel):
 _MODELS: dict[str, object] = {}
 
 
+def _quiet_warp() -> None:
+    """Keep NVIDIA Warp (Anny's skinning kernels) from printing its start-up banner and module
+    loads on stdout, which belongs to the toolkit's tables; its warnings still show."""
+    try:
+        import warp
+    except ImportError:
+        return
+    if warp.config.log_level <= warp.LOG_INFO:
+        warp.config.log_level = warp.LOG_WARNING
+
+
 def _load_anny(topology: str):
     """Construct (once per process) Anny for a topology, with its cache under the toolkit's
     cache unless ANNY_CACHE_DIR is set; says so on the console when it builds the cache."""
@@ -179,6 +190,7 @@ def _load_anny(topology: str):
         print(f"avatarbench: building Anny's cache for {topology!r} under {cache} "
               "(once; about a minute; set ANNY_CACHE_DIR to move it)", file=sys.stderr)
     cache.mkdir(parents=True, exist_ok=True)
+    _quiet_warp()
     import anny
     import anny.paths
 

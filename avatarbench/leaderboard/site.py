@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import html
 import io
+import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -131,14 +133,19 @@ def _uncertainty_thumbnail(method, run, rows, results_dir: Path, img_dir: Path, 
 
 def build_site(results_dir: str | Path, out_dir: str | Path) -> Path:
     """Write ``out_dir/index.html`` (and ``out_dir/img/``) for every suite in the store."""
-    from avatarbench.benchmarks.suite import SuiteError, load_suite
+    from avatarbench.benchmarks.suite import SuiteError, stored_suite
     from avatarbench.leaderboard.store import ResultsStore
-    from avatarbench.leaderboard.tables import aggregate, bar_plot, render_table, suite_plots, table_rows
+    from avatarbench.leaderboard.tables import (aggregate, bar_plot, current_revision_runs, render_table,
+                                                suite_plots, table_rows)
     from avatarbench.methods.registry import MethodNotFound, get_method
 
     results_dir, out_dir = Path(results_dir), Path(out_dir)
     store = ResultsStore(results_dir)
     runs, scores, timings = store.read("runs"), store.read("scores"), store.read("timings")
+    runs, stale = current_revision_runs(runs)
+    for protocol, n in stale.items():
+        print(f"note: {n} stored cells were scored under an earlier revision of {protocol} and are left out",
+              file=sys.stderr)
     img_dir = out_dir / "img"
     parts = [f"<h1>avatarbench leaderboard</h1><p class='note'>Results in {html.escape(str(results_dir))}.</p>"]
     if runs.empty:
@@ -146,9 +153,11 @@ def build_site(results_dir: str | Path, out_dir: str | Path) -> Path:
     for suite_name, suite_runs in (runs.groupby("suite", sort=False) if not runs.empty else []):
         source = suite_runs["suite_source"].iloc[0] if "suite_source" in suite_runs else suite_name
         try:
-            suite = load_suite(source)
+            suite, note = stored_suite(source, suite_runs)
         except SuiteError:
-            suite = load_suite(suite_name)
+            suite, note = stored_suite(suite_name, suite_runs)
+        if note:
+            print(f"note: {note}; the page follows the file as it is now", file=sys.stderr)
         suite_scores = scores[scores["cell"].isin(suite_runs["cell"])]
         suite_timings = timings[timings["cell"].isin(suite_runs["cell"])] if not timings.empty else timings
         ranked = set()
@@ -160,9 +169,10 @@ def build_site(results_dir: str | Path, out_dir: str | Path) -> Path:
                 ranked.add(m)
         parts.append(f"<h2>Suite {html.escape(suite.name)}</h2><p>{html.escape(suite.description)}</p>")
         for k, spec in enumerate(suite.tables):
+            spec = replace(spec, column_order=spec.column_order or tuple(suite.order(spec.columns)))
             rows = table_rows(spec, suite_scores, suite_runs, suite_timings)
             agg = aggregate(rows, spec)
-            parts.append(render_table(agg, spec, fmt="html", ranked=ranked))
+            parts.append(render_table(agg, spec, fmt="html", ranked=ranked, row_order=suite.order(spec.rows)))
             if spec.reported:  # the paper's own numbers on its data, beside ours
                 from avatarbench.leaderboard.reported import render_reported
 

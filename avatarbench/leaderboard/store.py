@@ -2,9 +2,15 @@
 
 Each finished cell writes its own files, each atomically (temporary file, then rename):
 ``scores/<key>.parquet`` (one row per frame x metric), ``timings/<key>.parquet`` (one row per
-stage) and last ``runs/<key>.parquet`` (identity, config, provenance, status), which marks the
-cell as finished. Parallel writers therefore never share a file, a killed run leaves no partial
-cell, and reading concatenates the parts. Every file carries the store's schema version.
+stage) and last ``runs/<key>.parquet`` (identity, config, provenance, status, and how many
+score and timing rows it wrote), which marks the cell as finished. Parallel writers therefore
+never share a file, a killed run leaves no partial cell, and reading concatenates the parts.
+Every file carries the store's schema version.
+
+A cell counts as stored only when all three files are present, readable and agree with the
+row counts its runs row records (`ResultsStore.check`). Reading skips a damaged cell with a
+one-line warning naming the file and the remedy; `avatarbench run` re-runs it and `avatarbench
+check` lists it.
 """
 from __future__ import annotations
 
@@ -14,21 +20,50 @@ import os
 import platform
 import socket
 import subprocess
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import pandas as pd
 
 from avatarbench.geometry import atomic_write_bytes
 
-__all__ = ["ResultsStore", "StoreError", "SCHEMA_VERSION", "provenance"]
+__all__ = ["ResultsStore", "StoreError", "CellCheck", "SCHEMA_VERSION", "provenance", "DAMAGED_REMEDY"]
 
 SCHEMA_VERSION = "1"
 TABLES = ("runs", "scores", "timings")
 _META_KEY = b"avatarbench_schema"
 
 
+DAMAGED_REMEDY = "`avatarbench run` re-runs the cell; `avatarbench check` lists every damaged cell"
+_COUNT_COLUMNS = {"scores": "n_score_rows", "timings": "n_timing_rows"}
+
+
 class StoreError(ValueError):
     """A results file that cannot be read; the message names it."""
+
+
+@dataclass(frozen=True)
+class CellCheck:
+    """One stored cell: ``key``; its runs row (None if that file is unreadable); ``problem``,
+    a sentence naming the damaged file, or None when the cell is complete."""
+
+    key: str
+    run: pd.DataFrame | None
+    problem: str | None
+
+    @property
+    def status(self) -> str:
+        """``ok`` or ``failed`` (the cell's own status), or ``damaged``."""
+        if self.problem is not None or self.run is None:
+            return "damaged"
+        return "ok" if bool((self.run["status"] == "ok").all()) else "failed"
+
+
+def _warn_stderr(message: str) -> None:
+    import sys
+
+    print(f"warning: {message}", file=sys.stderr)
 
 
 def _cpu_model() -> str:
@@ -72,8 +107,10 @@ def provenance() -> dict:
 class ResultsStore:
     """Read and write the runs, scores and timings of cells under ``root``."""
 
-    def __init__(self, root: str | os.PathLike):
+    def __init__(self, root: str | os.PathLike, *, warn: Callable[[str], None] = _warn_stderr):
         self.root = Path(root)
+        self._warn = warn
+        self._warned: set[str] = set()
 
     def _path(self, table: str, key: str) -> Path:
         return self.root / table / f"{key}.parquet"
@@ -90,18 +127,54 @@ class ResultsStore:
         atomic_write_bytes(self._path(table, key), buf.getvalue())
 
     def write_cell(self, key: str, run: dict, scores: pd.DataFrame, timings: pd.DataFrame) -> None:
-        """Store one cell: scores and timings first, the run row last (it marks completion)."""
+        """Store one cell: scores and timings first, the run row last (it marks completion and
+        records how many rows the other two hold)."""
         self._write("scores", key, scores.assign(cell=key))
         self._write("timings", key, timings.assign(cell=key))
         row = {k: (json.dumps(v, sort_keys=True) if isinstance(v, (dict, list)) else v) for k, v in run.items()}
+        row.update(n_score_rows=len(scores), n_timing_rows=len(timings))
         self._write("runs", key, pd.DataFrame([{**row, "cell": key}]))
 
-    def finished(self, key: str) -> bool:
-        """Whether the cell ran to the end with status ok."""
+    def check(self, key: str) -> CellCheck | None:
+        """The state of one cell, or None if it has no runs row (never finished)."""
         path = self._path("runs", key)
         if not path.exists():
-            return False
-        return bool((self._read_file(path)["status"] == "ok").all())
+            return None
+        try:
+            run = self._read_file(path)
+        except StoreError as exc:
+            return CellCheck(key, None, str(exc))
+        return CellCheck(key, run, self._problem(key, run))
+
+    def _problem(self, key: str, run: pd.DataFrame) -> str | None:
+        import pyarrow.parquet as pq
+
+        for table, count_col in _COUNT_COLUMNS.items():
+            path = self._path(table, key)
+            if not path.exists():
+                return f"{path}: missing (its runs row is stored)"
+            try:
+                n = pq.read_metadata(path).num_rows
+            except Exception as exc:
+                return f"{path}: not a readable Parquet file ({type(exc).__name__}: {exc})"
+            # stores written before the counts existed have no count column: readability only
+            expected = run[count_col].iloc[0] if count_col in run.columns else None
+            if expected is not None and not pd.isna(expected) and int(expected) != n:
+                return f"{path}: {n} rows, its runs row recorded {int(expected)}"
+        return None
+
+    def checks(self) -> list[CellCheck]:
+        """Every cell with a runs file, in key order."""
+        return [self.check(p.stem) for p in sorted((self.root / "runs").glob("*.parquet"))]
+
+    def damaged(self) -> list[CellCheck]:
+        """The cells whose files are missing, unreadable or inconsistent."""
+        return [c for c in self.checks() if c.status == "damaged"]
+
+    def finished(self, key: str) -> bool:
+        """Whether the cell ran to the end with status ok and all its files are intact."""
+        state = self.check(key)
+        return state is not None and state.status == "ok"
 
     def _read_file(self, path: Path) -> pd.DataFrame:
         import pyarrow.parquet as pq
@@ -119,11 +192,36 @@ class ResultsStore:
                              f"{SCHEMA_VERSION}; re-run or rescore with a matching version")
         return t.to_pandas()
 
-    def read(self, table: str) -> pd.DataFrame:
-        """All rows of ``runs``, ``scores`` or ``timings`` (empty frame if none)."""
+    def read_cell(self, table: str, key: str) -> pd.DataFrame:
+        """One cell's rows of ``table`` (a `StoreError` names a file that cannot be read)."""
         if table not in TABLES:
             raise StoreError(f"unknown results table {table!r}; tables: {', '.join(TABLES)}")
-        files = sorted((self.root / table).glob("*.parquet"))
-        if not files:
+        return self._read_file(self._path(table, key))
+
+    def _skip(self, problem: str) -> None:
+        if problem not in self._warned:
+            self._warned.add(problem)
+            self._warn(f"skipping a damaged cell: {problem}; {DAMAGED_REMEDY}")
+
+    def read(self, table: str) -> pd.DataFrame:
+        """All rows of ``runs``, ``scores`` or ``timings`` of the complete cells (empty frame
+        if none). A damaged cell is left out with one warning (the store's ``warn``); files of
+        a cell that never finished (no runs row) are ignored."""
+        if table not in TABLES:
+            raise StoreError(f"unknown results table {table!r}; tables: {', '.join(TABLES)}")
+        parts = []
+        for state in self.checks():
+            if state.problem is not None:
+                self._skip(state.problem)
+                continue
+            if table == "runs":
+                parts.append(state.run)
+                continue
+            try:
+                parts.append(self._read_file(self._path(table, state.key)))
+            except StoreError as exc:  # the footer read but the data did not
+                self._skip(str(exc))
+        parts = [p for p in parts if len(p)]
+        if not parts:
             return pd.DataFrame()
-        return pd.concat([self._read_file(f) for f in files], ignore_index=True)
+        return pd.concat(parts, ignore_index=True)

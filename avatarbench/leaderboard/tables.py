@@ -7,10 +7,24 @@ import pandas as pd
 
 from avatarbench.benchmarks.suite import TableSpec
 
-__all__ = ["aggregate", "render_table", "bootstrap_interval", "stage_times", "table_rows", "budget_plot",
-           "convergence_plot", "bar_plot", "suite_plots", "FORMATS"]
+__all__ = ["aggregate", "current_revision_runs", "render_table", "bootstrap_interval", "stage_times", "table_rows",
+           "budget_plot", "convergence_plot", "bar_plot", "suite_plots", "FORMATS", "FAILED_MARK", "FAILED_NOTE"]
 
 FORMATS = ("md", "tex", "html", "csv")
+
+
+def current_revision_runs(runs: pd.DataFrame) -> tuple[pd.DataFrame, dict[str, int]]:
+    """The runs scored under their protocol's current revision, and per protocol how many were
+    scored under an earlier one (left out: their numbers are not comparable; `avatarbench
+    run` runs them again). Runs stored before revisions were recorded count as revision 1."""
+    from avatarbench.metrics.protocols import PROTOCOLS
+
+    if runs.empty or "protocol" not in runs.columns:
+        return runs, {}
+    stored = runs["protocol_revision"] if "protocol_revision" in runs.columns else pd.Series(1, index=runs.index)
+    current = runs["protocol"].map(lambda p: getattr(PROTOCOLS.get(p), "revision", 1))
+    stale = stored.fillna(1).astype(int) != current
+    return runs[~stale], runs[stale].groupby("protocol").size().to_dict()
 
 
 def bootstrap_interval(values: np.ndarray, *, n_resamples: int = 2000, seed: int = 0,
@@ -29,45 +43,64 @@ def aggregate(scores: pd.DataFrame, spec: TableSpec) -> pd.DataFrame:
     """One row per (row value, column value, metric): mean, interval, n subjects, direction.
 
     Frames are averaged within each subject first (all its cloth types and frames), then
-    subjects are averaged, so every subject weighs the same.
+    subjects are averaged, so every subject weighs the same. ``failed`` is the share of
+    failed frames (scored with the protocol's penalties), averaged the same way.
     """
     if scores.empty:
-        return pd.DataFrame(columns=["row", "column", "metric", "mean", "lo", "hi", "n", "higher_is_better", "unit"])
+        return pd.DataFrame(columns=["row", "column", "metric", "mean", "lo", "hi", "n", "higher_is_better", "unit",
+                                     "failed"])
     df = scores[scores["metric"].isin(spec.metrics)]
     for key, value in spec.where.items():
         df = df[df[key].astype(str) == value]
-    per_subject = (df.groupby([spec.rows, spec.columns, "metric", "subject"], sort=False)
-                   .agg(value=("value", "mean"), higher_is_better=("higher_is_better", "first"), unit=("unit", "first"))
+    failed = df["frame_status"].eq("failed") if "frame_status" in df.columns else pd.Series(False, index=df.index)
+    per_subject = (df.assign(failed=failed.astype(float))
+                   .groupby([spec.rows, spec.columns, "metric", "subject"], sort=False)
+                   .agg(value=("value", "mean"), higher_is_better=("higher_is_better", "first"), unit=("unit", "first"),
+                        failed=("failed", "mean"))
                    .reset_index())
     if spec.average and len(per_subject):  # a subject's mean over the columns, as one more column
         avg = (per_subject.groupby([spec.rows, "metric", "subject"], sort=False)
-               .agg(value=("value", "mean"), higher_is_better=("higher_is_better", "first"), unit=("unit", "first"))
+               .agg(value=("value", "mean"), higher_is_better=("higher_is_better", "first"), unit=("unit", "first"),
+                    failed=("failed", "mean"))
                .reset_index().assign(**{spec.columns: "avg"}))
         per_subject = pd.concat([per_subject.astype({spec.columns: str}), avg], ignore_index=True)
     out = []
     for (row, col, metric), g in per_subject.groupby([spec.rows, spec.columns, "metric"], sort=False):
         lo, hi = bootstrap_interval(g["value"].to_numpy())
         out.append({"row": row, "column": col, "metric": metric, "mean": g["value"].mean(), "lo": lo, "hi": hi,
-                    "n": len(g), "higher_is_better": bool(g["higher_is_better"].iloc[0]), "unit": g["unit"].iloc[0]})
+                    "n": len(g), "higher_is_better": bool(g["higher_is_better"].iloc[0]), "unit": g["unit"].iloc[0],
+                    "failed": float(g["failed"].mean())})
     return pd.DataFrame(out)
+
+
+FAILED_MARK = "*"
+FAILED_NOTE = (f"{FAILED_MARK} some frames failed and are scored with the protocol's penalties; "
+               "'failed': every frame failed")
+
+
+def _ordered(values: list, order) -> list:
+    """``values`` with those ``order`` names first, in its order; the rest as they come."""
+    order = [str(o) for o in (order or [])]
+    first = sorted((v for v in values if str(v) in order), key=lambda v: order.index(str(v)))
+    return first + [v for v in values if str(v) not in order]
 
 
 def _wide(agg: pd.DataFrame, spec: TableSpec, ranked: set[str], digits: int,
           row_order: list | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Formatted cells and a same-shaped mask of the best ranked cells."""
-    present = list(dict.fromkeys(agg["row"]))
-    rows = [r for r in (row_order or []) if r in present] + [r for r in present if r not in (row_order or [])]
-    seen = list(dict.fromkeys(agg["column"]))
-    first = [c for c in seen if str(c) in spec.column_order]
-    first.sort(key=lambda c: spec.column_order.index(str(c)))
-    cols = [(m, c) for m in spec.metrics for c in first + [c for c in seen if c not in first]]
+    rows = _ordered(list(dict.fromkeys(agg["row"])), row_order)
+    columns = _ordered(list(dict.fromkeys(agg["column"])), spec.column_order)
+    cols = [(m, c) for m in spec.metrics for c in columns]
     text = pd.DataFrame("", index=rows, columns=pd.MultiIndex.from_tuples(cols))
     best = pd.DataFrame(False, index=rows, columns=text.columns)
+    failed = agg["failed"] if "failed" in agg.columns else pd.Series(0.0, index=agg.index)
     for (metric, col), g in agg.groupby(["metric", "column"], sort=False):
-        for _, r in g.iterrows():
+        for i, r in g.iterrows():
             interval = f" [{r['lo']:.{digits}f}, {r['hi']:.{digits}f}]" if r["n"] > 1 else ""
-            text.loc[r["row"], (metric, col)] = f"{r['mean']:.{digits}f}{interval}"
-        candidates = g[g["row"].isin(ranked)]
+            mark = FAILED_MARK if failed[i] > 0 else ""
+            value = f"{r['mean']:.{digits}f}{mark}{interval}"
+            text.loc[r["row"], (metric, col)] = "failed" if failed[i] >= 1 else value
+        candidates = g[g["row"].isin(ranked) & (failed[g.index] < 1)]
         if len(candidates):
             idx = candidates["mean"].idxmax() if candidates["higher_is_better"].iloc[0] else candidates["mean"].idxmin()
             best.loc[candidates.loc[idx, "row"], (metric, col)] = True
@@ -100,16 +133,20 @@ def render_table(agg: pd.DataFrame, spec: TableSpec, *, fmt: str = "md", ranked:
         shown[col] = [bold.format(v) if b else v for v, b in zip(text[col], best[col])]
     shown.columns = headers
     shown = shown.rename_axis(spec.rows).reset_index()
+    any_failed = "failed" in agg.columns and bool((agg["failed"] > 0).any())
     if fmt == "md":
         lines = ["| " + " | ".join(shown.columns) + " |", "|" + "---|" * len(shown.columns)]
         lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in shown.itertuples(index=False)]
-        return f"**{spec.title}**\n\n" + "\n".join(lines) + "\n"
+        note = f"\n{FAILED_NOTE}\n" if any_failed else ""
+        return f"**{spec.title}**\n\n" + "\n".join(lines) + "\n" + note
     if fmt == "tex":
-        return shown.to_latex(index=False, escape=False, caption=spec.title, label=f"tab:{spec.name}")
+        tex = shown.to_latex(index=False, escape=False, caption=spec.title, label=f"tab:{spec.name}")
+        return tex + (f"% {FAILED_NOTE}\n" if any_failed else "")
     import html
 
     table = shown.to_html(index=False, escape=False, border=0, classes="results")
-    return table.replace(">", f"><caption>{html.escape(spec.title)}</caption>", 1)
+    table = table.replace(">", f"><caption>{html.escape(spec.title)}</caption>", 1)
+    return table + (f"<p class='note'>{html.escape(FAILED_NOTE)}</p>" if any_failed else "")
 
 
 def stage_times(runs: pd.DataFrame, timings: pd.DataFrame) -> pd.DataFrame:

@@ -28,8 +28,8 @@ def normal_consistency(
     `DirectionalValues.mean` gives ``0.5 * (mean_pred + mean_gt)``, in [0, 1]. The absolute
     value makes it insensitive to orientation.
 
-    ``variant="metaavatar"`` (MetaAvatar): unit area-weighted vertex normals; for each GT vertex
-    ``g_j``, ``c_j = 1 - ||n_pred(nn(g_j)) - n_gt(g_j)||_2`` with ``nn`` the nearest predicted
+    ``variant="metaavatar"`` (MetaAvatar): unit angle-weighted vertex normals (trimesh's); for
+    each GT vertex ``g_j``, ``c_j = 1 - ||n_pred(nn(g_j)) - n_gt(g_j)||_2`` with ``nn`` the nearest predicted
     vertex. Only ``b_to_a`` (one value per GT vertex) is returned; its mean is the paper's
     normal consistency, in [-1, 1] (1 for identical normals; flipped normals give -1).
     """
@@ -38,8 +38,8 @@ def normal_consistency(
     if variant == "occnet":
         return match_surface_samples(pred, gt, n_samples=n_samples, seed=seed).normal_consistency()
     if variant == "metaavatar":
-        p_n = pred.vertex_normals()
-        g_n = gt.vertex_normals()
+        p_n = pred.vertex_normals(weighting="angle")
+        g_n = gt.vertex_normals(weighting="angle")
         _, g_to_p = nearest_neighbor(gt.vertices, pred.vertices)
         return DirectionalValues(None, 1.0 - np.linalg.norm(p_n[g_to_p] - g_n, axis=1))
     raise ValueError(f"variant must be 'occnet' or 'metaavatar', got {variant!r}")

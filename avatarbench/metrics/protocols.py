@@ -4,7 +4,9 @@ A protocol fixes everything a number depends on besides the two meshes: which me
 units, sampling counts and seeds, part masks, and the penalty values an empty or failed
 prediction receives. Every result row records the protocol's name, so numbers from different
 protocols are never compared by accident. A changed definition gets a new version, never an
-edit of an old one.
+edit of an old one; a correction that makes a protocol more faithful to its reference
+implementation keeps the name and raises `Protocol.revision`, so stored numbers of an older
+revision are told apart (and rescored) rather than mixed with new ones.
 """
 from __future__ import annotations
 
@@ -14,9 +16,8 @@ from typing import Callable
 import numpy as np
 
 from avatarbench.geometry import Mesh, MeshError
-from avatarbench.metrics.distances import chamfer, match_surface_samples, v2s, v2v
+from avatarbench.metrics.distances import SurfaceIndex, match_surface_samples, nearest_neighbor, v2s, v2v
 from avatarbench.metrics.masks import METAAVATAR_PARTS, part_mask
-from avatarbench.metrics.normals import normal_consistency
 from avatarbench.metrics.volume import iou
 
 __all__ = [
@@ -48,7 +49,15 @@ class MetricInfo:
 
 @dataclass(frozen=True)
 class Protocol:
-    """A named, versioned evaluation: ``compute(pred, gt, ctx)`` returns the metric values."""
+    """A named, versioned evaluation: ``compute(pred, gt, ctx)`` returns the metric values.
+
+    ``revision`` (an int >= 1) counts corrections of this protocol's definition made under the
+    same name, each bringing it closer to the reference implementation it reproduces; numbers
+    of different revisions are not comparable, so stored results carry both name and revision.
+    Revision 2 of ``metaavatar-cape-v1`` takes angle-weighted vertex normals for normal
+    consistency (revision 1: area-weighted); revision 2 of ``occnet-v1`` draws its IoU points in
+    the ground truth's 1.1 cube (revision 1: the union box of both meshes padded by 10%).
+    """
 
     name: str
     description: str
@@ -58,6 +67,11 @@ class Protocol:
     uses_part_mask: bool = False
     needs_body: bool = False  # registration: scored against the GT body (`evaluate(gt_body=...)`)
     needs_joint_regressor: bool = False  # joints regressed from body vertices (`evaluate(joint_regressor=...)`)
+    revision: int = 1
+
+    def __post_init__(self) -> None:
+        if isinstance(self.revision, bool) or not isinstance(self.revision, int) or self.revision < 1:
+            raise ValueError(f"protocol {self.name}: revision must be an int >= 1, got {self.revision!r}")
 
     @property
     def keys(self) -> list[str]:
@@ -82,15 +96,9 @@ class _Context:
     joint_regressor: np.ndarray | None = None  # (24, V_body), applied to prediction and target
 
 
-def _masked(gt: Mesh, mask: np.ndarray | None) -> Mesh:
-    """GT restricted to masked vertices, as a vertex set (faces are not needed there)."""
-    if mask is None:
-        return gt
-    return Mesh(gt.vertices[mask], np.zeros((0, 3), dtype=np.int64), name=f"{gt.name} (masked)")
-
-
 def _occnet_v1(pred: Mesh, gt: Mesh, ctx: _Context) -> dict:
-    vol = iou(pred, gt, method="sampled", n_points=100_000, padding=0.1, seed=ctx.seed)
+    # Occupancy Networks' IoU points: uniform in the GT's cube of side 1.1 x its longest side.
+    vol = iou(pred, gt, method="sampled", n_points=100_000, domain="gt-cube", padding=0.1, seed=ctx.seed)
     # One set of samples serves Chamfer and normal consistency, as in Occupancy Networks.
     match = match_surface_samples(pred, gt, n_samples=100_000, seed=ctx.seed)
     return {
@@ -98,24 +106,50 @@ def _occnet_v1(pred: Mesh, gt: Mesh, ctx: _Context) -> dict:
         "chamfer_l1_cm": match.chamfer(order=1).mean() * M_TO_CM,
         "normal_consistency": match.normal_consistency().mean(),
         "iou_method": vol.method,
+        "iou_reason": vol.reason,
+    }
+
+
+def _metaavatar_cape(pred: Mesh, gt: Mesh, ctx: _Context, *, bidirectional: bool) -> dict:
+    """MetaAvatar's evaluation script (``eval_chamfer_distance_and_normal_consistency.py``),
+    one-directional as its run script calls it, or with its ``--bi-directional`` flag."""
+    gt_mask = np.ones(gt.n_vertices, dtype=bool) if ctx.gt_mask is None else ctx.gt_mask
+    gt_points = gt.vertices[gt_mask]
+    g2p, g2p_index = nearest_neighbor(gt_points, pred.vertices)  # GT vertex -> nearest predicted vertex
+    g2p_surface = SurfaceIndex(pred).distance(gt_points)
+    chamfer_m, p2s_m = float(g2p.mean()), float(g2p_surface.mean())
+    if bidirectional:
+        # The predicted vertices scored are those whose nearest GT vertex is in the part mask.
+        p2g, p2g_index = nearest_neighbor(pred.vertices, gt.vertices)
+        pred_mask = gt_mask[p2g_index]
+        if not pred_mask.any():
+            raise MeshError(f"{pred.name or 'prediction'}: no predicted vertex is nearest to a GT vertex "
+                            "of the part mask; the prediction -> GT direction is undefined")
+        p2g_surface = SurfaceIndex(gt).distance(pred.vertices[pred_mask])
+        chamfer_m = 0.5 * (chamfer_m + float(p2g[pred_mask].mean()))
+        p2s_m = 0.5 * (p2s_m + float(p2g_surface.mean()))
+    # Normal consistency is one-directional in both modes, with trimesh's (angle-weighted)
+    # vertex normals of the whole meshes, as MetaAvatar computes it.
+    n_pred = pred.vertex_normals(weighting="angle")
+    n_gt = gt.vertex_normals(weighting="angle")[gt_mask]
+    nc = 1.0 - np.linalg.norm(n_pred[g2p_index] - n_gt, axis=1)
+    vol = iou(pred, gt, method="exact", seed=ctx.seed, on_failure="fallback")
+    return {
+        "chamfer_cm": chamfer_m * M_TO_CM,
+        "p2s_cm": p2s_m * M_TO_CM,
+        "normal_consistency": float(nc.mean()),
+        "iou": vol.iou,
+        "iou_method": vol.method,
+        "iou_reason": vol.reason,
     }
 
 
 def _metaavatar_cape_v1(pred: Mesh, gt: Mesh, ctx: _Context) -> dict:
-    gt_points = _masked(gt, ctx.gt_mask)
-    ch = chamfer(gt_points, pred, order=1, directions="a_to_b", on="vertices")
-    p2s = v2s(gt_points, pred)
-    nc = normal_consistency(pred, gt, variant="metaavatar").b_to_a
-    if ctx.gt_mask is not None:
-        nc = nc[ctx.gt_mask]
-    vol = iou(pred, gt, method="exact", seed=ctx.seed, on_failure="fallback")
-    return {
-        "chamfer_cm": ch.mean() * M_TO_CM,
-        "p2s_cm": float(p2s.mean()) * M_TO_CM,
-        "normal_consistency": float(nc.mean()),
-        "iou": vol.iou,
-        "iou_method": vol.method,
-    }
+    return _metaavatar_cape(pred, gt, ctx, bidirectional=False)
+
+
+def _metaavatar_cape_bidirectional_v1(pred: Mesh, gt: Mesh, ctx: _Context) -> dict:
+    return _metaavatar_cape(pred, gt, ctx, bidirectional=True)
 
 
 def _lvd_v1(pred: Mesh, gt: Mesh, ctx: _Context) -> dict:
@@ -157,6 +191,19 @@ _LVD_SCAN_METRICS = tuple(
     for kind in ("v2v", "v2s")
 )
 _IOU = MetricInfo("iou", "", True, 0.0, "volumetric intersection over union")
+_METAAVATAR_MASK = (
+    "{0,1,2,3,4,5,6,9,13,14,16,17,18,19} (hands, wrists, feet, ankles, neck and head excluded; "
+    "needs the GT's part weights)"
+)
+_METAAVATAR_NC_AND_IOU = (
+    "normal consistency = 1 - mean ||n_pred(nn) - n_gt|| over the masked GT vertices, nn their "
+    "nearest predicted vertex, with unit vertex normals weighted by corner angle (trimesh's "
+    "vertex_normals, which MetaAvatar's evaluation uses); exact IoU (manifold3d, "
+    "additivity-checked, 1M-point sampled fallback)."
+)
+_METAAVATAR_NC_METRIC = MetricInfo(
+    "normal_consistency", "", True, -1.0, "1 - mean difference of angle-weighted vertex normals"
+)
 
 PROTOCOLS: dict[str, Protocol] = {
     p.name: p
@@ -164,10 +211,16 @@ PROTOCOLS: dict[str, Protocol] = {
         Protocol(
             name="occnet-v1",
             description=(
-                "Occupancy Networks evaluation: IoU from 100k uniform points in the union box "
-                "padded by 10% (fast winding number >= 0.5); Chamfer-L1 = 0.5*(accuracy + "
-                "completeness) between 100k surface samples of each mesh, in cm; normal "
-                "consistency = mean |n . n_nn| over both directions. Sampling seed 0."
+                "Occupancy Networks evaluation: IoU from 100k points uniform in the ground "
+                "truth's cube (side 1.1 x its longest bounding-box side, centred on its box: "
+                "Occupancy Networks' 1.1 cube in the frame where that side is 1; independent of "
+                "the prediction, whose parts outside it are ignored), inside by fast winding "
+                "number >= 0.5; Chamfer-L1 = 0.5*(accuracy + completeness) between 100k surface "
+                "samples of each mesh, in cm; normal consistency = mean |n . n_nn| over both "
+                "directions. Sampling seed 0. An empty prediction scores IoU 0 and normal "
+                "consistency -1 as in Occupancy Networks, and Chamfer-L1 the GT's bounding-box "
+                "diagonal, where Occupancy Networks leaves it undefined and its means skip it. "
+                "Revision 2 (revision 1 sampled IoU in the union box padded by 10%)."
             ),
             metrics=(
                 _IOU,
@@ -175,24 +228,46 @@ PROTOCOLS: dict[str, Protocol] = {
                 MetricInfo("normal_consistency", "", True, -1.0, "mean |cos| of nearest-sample normals"),
             ),
             compute=_occnet_v1,
+            revision=2,
         ),
         Protocol(
             name="metaavatar-cape-v1",
             description=(
-                "MetaAvatar CAPE evaluation on GT vertices of parts {0,1,2,3,4,5,6,9,13,14,16,17,"
-                "18,19} (hands, wrists, feet, ankles, neck and head excluded; needs the GT's part "
-                "weights): Chamfer = mean distance GT vertex -> nearest predicted vertex, cm; "
-                "P2S = mean distance GT vertex -> predicted surface, cm; normal consistency = "
-                "1 - mean ||n_pred(nn) - n_gt|| with unit vertex normals; exact IoU "
-                "(manifold3d, additivity-checked, 1M-point sampled fallback)."
+                "MetaAvatar CAPE evaluation, one-directional (its evaluation script's default, "
+                "which its run_evaluation.sh uses; the mode our tables report), on GT vertices of parts "
+                + _METAAVATAR_MASK + ": Chamfer = mean distance GT vertex -> nearest predicted "
+                "vertex, cm; P2S = mean distance GT vertex -> predicted surface, cm; "
+                + _METAAVATAR_NC_AND_IOU + " Revision 2 (revision 1 weighted vertex normals by area)."
             ),
             metrics=(
                 MetricInfo("chamfer_cm", "cm", False, "gt_diagonal", "GT vertices -> predicted vertices"),
                 MetricInfo("p2s_cm", "cm", False, "gt_diagonal", "GT vertices -> predicted surface"),
-                MetricInfo("normal_consistency", "", True, -1.0, "1 - mean normal difference"),
+                _METAAVATAR_NC_METRIC,
                 _IOU,
             ),
             compute=_metaavatar_cape_v1,
+            uses_part_mask=True,
+            revision=2,
+        ),
+        Protocol(
+            name="metaavatar-cape-bidirectional-v1",
+            description=(
+                "MetaAvatar CAPE evaluation with its evaluation script's --bi-directional flag (an "
+                "option; the tables report the one-directional metaavatar-cape-v1): GT vertices of parts "
+                + _METAAVATAR_MASK + ", and predicted vertices whose nearest GT vertex is one of them. "
+                "Chamfer = 0.5*(mean distance masked GT vertex -> nearest predicted vertex + mean distance masked predicted "
+                "vertex -> nearest GT vertex), cm; P2S = 0.5*(mean distance masked GT vertex -> "
+                "predicted surface + mean distance masked predicted vertex -> GT surface), cm; "
+                "normal consistency and IoU as in metaavatar-cape-v1 (one-directional there too): "
+                + _METAAVATAR_NC_AND_IOU
+            ),
+            metrics=(
+                MetricInfo("chamfer_cm", "cm", False, "gt_diagonal", "mean of both vertex directions"),
+                MetricInfo("p2s_cm", "cm", False, "gt_diagonal", "mean of both vertex-to-surface directions"),
+                _METAAVATAR_NC_METRIC,
+                _IOU,
+            ),
+            compute=_metaavatar_cape_bidirectional_v1,
             uses_part_mask=True,
         ),
         Protocol(
@@ -300,8 +375,11 @@ def evaluate(
         if joint_regressor.shape != (24, gt_body.n_vertices):
             raise ValueError(f"joint_regressor has shape {joint_regressor.shape}, expected (24, {gt_body.n_vertices})")
     failure = None
-    if pred is None or pred.n_vertices == 0 or pred.n_faces == 0:
+    if pred is None or pred.n_vertices == 0:
         failure = ("empty", "prediction is empty")
+    elif pred.n_faces == 0:  # a method that returned points: nothing to score as a surface
+        failure = ("failed", f"prediction is a point cloud ({pred.n_vertices} vertices, no faces); "
+                             "the metrics need a triangle mesh")
     else:
         try:
             pred.validate()

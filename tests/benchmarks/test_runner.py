@@ -122,6 +122,11 @@ def test_third_party_method_via_entry_point_and_a_failing_method(plugin_path, sm
                        text=True, timeout=600)
     assert r.returncode == 1  # some cell failed
     assert "2 failed" in r.stderr
+    listing = r.stderr[r.stderr.index("failed cells (2"):].splitlines()[1:]
+    assert len(listing) == 2 and all(line.strip().startswith("broken ") and "[cell " in line
+                                     and line.endswith("RuntimeError: this method is broken on purpose")
+                                     for line in listing), listing
+    assert "Warp" not in r.stdout and "initialized" not in r.stdout  # stdout holds only the tables
     runs = ResultsStore(tmp_path / "res").read("runs")
     status = runs.groupby("method").status.agg(set)
     assert status["broken"] == {"failed"} and status["body-lbs"] == {"ok"} and status["shifted-body"] == {"ok"}
@@ -166,6 +171,19 @@ def test_bad_suites_and_methods_give_clear_errors(tmp_path):
 
     with pytest.raises(SuiteError, match="'body-lbs' needs the suite's protocol"):
         expand_cells(no_protocol, _Data())
+    base = "name: x\nprotocol: occnet-v1\ndataset: {name: synthetic-cape}\n"
+    bad.write_text(base + "methods: [{name: body-lbs, prest: smoke}]\n")
+    with pytest.raises(SuiteError, match=r"method 'body-lbs': unknown key\(s\) \['prest'\]; known: name, preset, params"):
+        load_suite(bad)
+    bad.write_text(base + "methods: [body-lbs]\ntables: [{name: t, metircs: [iou]}]\n")
+    with pytest.raises(SuiteError, match=r"table 't': unknown key\(s\) \['metircs'\]; known: name, title"):
+        load_suite(bad)
+    bad.write_text(base + "methods: [body-lbs]\ntables: [{name: t, title: T}]\n")
+    with pytest.raises(SuiteError, match="table 't': missing required key 'metrics'"):
+        load_suite(bad)
+    bad.write_text(base + "methods: [body-lbs]\ntables: [{name: t, rows: methd, metrics: [iou]}]\n")
+    with pytest.raises(SuiteError, match=r"table 't': rows names unknown field\(s\) \['methd'\]; fields: method"):
+        load_suite(bad)
     with pytest.raises(MethodNotFound, match="unknown method 'metaavatar-v9'"):
         get_method("metaavatar-v9")
     r = subprocess.run([sys.executable, "-m", "avatarbench.cli", "run", str(tmp_path / "missing.yaml")],
@@ -220,6 +238,95 @@ def test_rescore_recomputes_from_stored_meshes(smoke_run, tmp_path):
     victim.write_bytes(victim.read_bytes()[:-10])
     with pytest.raises(StoreError, match="sha256 differs"):
         rescore(res)
+
+
+def _cli(*argv) -> tuple[int, str, str]:
+    """Run the avatarbench command in this process: exit code, stdout, stderr."""
+    import contextlib
+    import io
+
+    from avatarbench.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(a) for a in argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+def _copy_results(smoke_run, tmp_path):
+    import shutil
+
+    _, root, _ = smoke_run
+    shutil.copytree(root / "results", tmp_path / "res")
+    return tmp_path / "res"
+
+
+def test_a_damaged_cell_is_listed_skipped_by_tables_and_run_again(smoke_run, tmp_path, capsys):
+    suite, root, _ = smoke_run
+    res = _copy_results(smoke_run, tmp_path)
+    assert _cli("check", "--results", res)[0] == 0
+    victim = sorted((res / "scores").glob("*.parquet"))[0]
+    victim.write_bytes(victim.read_bytes()[:200])
+    code, out, err = _cli("check", "--results", res)
+    assert code == 1 and out.count("damaged:") == 1 and victim.name in out and "5 ok" in err
+    code, out, err = _cli("table", root / "tiny.yaml", "--results", res)
+    assert code == 0 and "| gt-oracle |" in out and "| body-lbs |" in out  # the rest still print
+    assert err.count("skipping a damaged cell") == 1 and victim.name in err and "avatarbench run" in err
+    summary = run_suite(suite, results_dir=res, data_dir=root / "data", progress=False)
+    assert summary.ran == 1 and summary.skipped == 5 and len(summary.repaired) == 1
+    assert victim.name in summary.repaired[0][1] and "re-running damaged cell" in capsys.readouterr().err
+    assert _cli("check", "--results", res)[0] == 0
+    before = ResultsStore(root / "results").read("scores").sort_values(["cell", "split", "action", "frame", "metric"])
+    after = ResultsStore(res).read("scores").sort_values(["cell", "split", "action", "frame", "metric"])
+    assert (before["value"].to_numpy() == after["value"].to_numpy()).all()
+
+
+def test_rescore_rebuilds_lost_scores_and_names_missing_meshes(smoke_run, tmp_path):
+    from avatarbench.benchmarks.rescore import RescoreError, rescore
+
+    _, root, _ = smoke_run
+    res = _copy_results(smoke_run, tmp_path)
+    key = ["cell", "split", "action", "frame", "metric"]
+    before = ResultsStore(res).read("scores").sort_values(key).reset_index(drop=True)
+    lost = sorted((res / "scores").glob("*.parquet"))[0]
+    lost.unlink()
+    assert rescore(res) == 6  # the lost file is rebuilt from the dataset's frames and the meshes
+    after = ResultsStore(res).read("scores").sort_values(key).reset_index(drop=True)
+    pd.testing.assert_frame_equal(before[key + ["value", "mesh_sha256"]], after[key + ["value", "mesh_sha256"]])
+    gone = sorted((res / "meshes" / lost.stem).glob("*.npz"))[0]
+    gone.unlink()
+    with pytest.raises(RescoreError, match=f"rescored 5 cells; 1 could not be: cell {lost.stem}.*1 stored "
+                                           f"prediction\\(s\\) missing, e.g. .*{gone.name}"):
+        rescore(res)
+    code, _, err = _cli("rescore", "--results", res)
+    assert code == 1 and gone.name in err and "rescored 6" not in err
+
+
+def test_tables_from_a_relative_suite_path_work_anywhere_and_report_an_edited_suite(smoke_run, tmp_path,
+                                                                                    monkeypatch):
+    _, root, _ = smoke_run
+    work = tmp_path / "work"
+    work.mkdir()
+    write_suite(work, BASELINES)
+    monkeypatch.chdir(work)
+    code, _, _ = _cli("run", "tiny.yaml", "--results", tmp_path / "res", "--data-dir", root / "data", "--quiet")
+    assert code == 0
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    code, out, err = _cli("table", "tiny.yaml", "--results", tmp_path / "res")
+    assert code == 0 and "| nearest-frame |" in out, err
+    site = tmp_path / "site"
+    assert _cli("leaderboard", "--results", tmp_path / "res", "--out", site)[0] == 0
+    assert "nearest-frame" in (site / "index.html").read_text()
+    # the file edited since the run: a note; the table columns follow the suite's budget order
+    (work / "tiny.yaml").write_text((work / "tiny.yaml").read_text().replace("budgets: [1, one]", "budgets: [one, 1]")
+                                    .replace("columns: split", "columns: budget").replace(', where: {budget: "1"}', ""))
+    monkeypatch.chdir(work)
+    code, out, err = _cli("table", "tiny.yaml", "--results", tmp_path / "res")
+    assert code == 0 and "changed since 6 of its stored runs" in err
+    header = next(line for line in out.splitlines() if line.startswith("| method"))
+    assert header.index("chamfer_cm ↓ one") < header.index("chamfer_cm ↓ 1 ")
 
 
 def test_reported_numbers_are_labelled_and_complete():
@@ -413,3 +520,41 @@ def test_image_cells_score_every_view_with_an_average_column(tmp_path):
     page = build_site(tmp_path / "res", tmp_path / "site").read_text()
     assert "lvd-image input: normal map" in page and (tmp_path / "site/img/thumb-lvd-image-input.png").stat().st_size
     assert re.search(r"lvd-image body: test \w+ #\d+, view (0|90|180|270) deg", page)
+
+
+def test_the_readme_example_package_installs_passes_its_test_and_keeps_exact_iou(smoke_run, tmp_path):
+    """`examples/grown-body` as a newcomer uses it: pip-installed (here into a folder), its own
+    contract test run by pytest, and the method run by the harness through its entry point."""
+    import importlib.util
+    import re
+    import shutil
+    from pathlib import Path
+
+    _, root, _ = smoke_run
+    repo = Path(__file__).resolve().parents[2]
+    example = repo / "examples" / "grown-body"
+    readme = (repo / "README.md").read_text()
+    shown = re.search(r"its method, `grown_body/method.py`:\n\n```python\n(.*?)```", readme, re.S).group(1)
+    assert shown == (example / "grown_body" / "method.py").read_text()  # the README shows the file as it is
+    copy = tmp_path / "grown-body"
+    shutil.copytree(example, copy)
+    site = tmp_path / "site"
+    isolation = [] if importlib.util.find_spec("setuptools") is None else ["--no-build-isolation"]
+    pip = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", *isolation, "--target",
+                          str(site), str(copy)], capture_output=True, text=True, timeout=600)
+    assert pip.returncode == 0, pip.stderr
+    assert (site / "grown_body" / "method.py").is_file()
+    env = {**_env(site), "PYTHONPATH": f"{site}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    test = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests"], cwd=copy,
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert test.returncode == 0 and "1 passed" in test.stdout, test.stdout + test.stderr
+    suite_path = write_suite(tmp_path, ["grown-body", "body-lbs"])
+    r = subprocess.run([sys.executable, "-m", "avatarbench.cli", "run", str(suite_path), "--results",
+                        str(tmp_path / "res"), "--data-dir", str(root / "data"), "--quiet"], env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and "fell back to sampling" not in r.stderr, r.stderr
+    scores = ResultsStore(tmp_path / "res").read("scores")
+    grown = scores[scores.method == "grown-body"]
+    assert len(grown) and set(grown.iou_method.dropna()) == {"exact"}
+    m = _means(tmp_path / "res")
+    assert 0.0 < m.loc["grown-body", "iou"] < 1.0 and m.loc["grown-body", "chamfer_cm"] > 0.0

@@ -34,20 +34,101 @@ def test_store_round_trip_and_completion_marker(tmp_path):
         store.read("predictions")
 
 
-def test_foreign_and_other_version_files_give_clear_errors(tmp_path):
-    store = ResultsStore(tmp_path)
-    (tmp_path / "runs").mkdir()
+def _store_with_cell(tmp_path, key="good", n_scores=3):
+    messages = []
+    store = ResultsStore(tmp_path, warn=messages.append)
+    scores = pd.DataFrame({"metric": ["iou"] * n_scores, "value": np.arange(n_scores, dtype=float)})
+    store.write_cell(key, {"status": "ok"}, scores, pd.DataFrame({"stage": ["fit"], "wall_s": [1.0]}))
+    return store, messages
+
+
+def test_foreign_and_other_version_files_are_skipped_with_a_warning_naming_them(tmp_path):
+    store, messages = _store_with_cell(tmp_path)
     pq.write_table(pa.table({"x": [1]}), tmp_path / "runs" / "foreign.parquet")
-    with pytest.raises(StoreError, match="foreign.parquet: not an avatarbench results file"):
-        store.read("runs")
+    assert store.read("runs").cell.tolist() == ["good"]
+    assert any("foreign.parquet: not an avatarbench results file" in m and "avatarbench run" in m for m in messages)
     t = pa.table({"x": [1]}).replace_schema_metadata({b"avatarbench_schema": b"0"})
     (tmp_path / "runs" / "foreign.parquet").unlink()
     pq.write_table(t, tmp_path / "runs" / "old.parquet")
-    with pytest.raises(StoreError, match="old.parquet: results schema version 0"):
-        store.read("runs")
+    assert store.read("scores").cell.unique().tolist() == ["good"]
+    assert any("old.parquet: results schema version 0" in m for m in messages)
     (tmp_path / "runs" / "old.parquet").write_bytes(b"garbage")
-    with pytest.raises(StoreError, match="not a readable Parquet file"):
-        store.read("runs")
+    assert {c.key: c.status for c in store.checks()} == {"good": "ok", "old": "damaged"}
+    assert "not a readable Parquet file" in store.check("old").problem
+
+
+@pytest.mark.parametrize("damage, problem", [
+    ("truncate", "not a readable Parquet file"),
+    ("delete", "missing (its runs row is stored)"),
+    ("short", "2 rows, its runs row recorded 3"),
+])
+def test_a_cell_with_a_damaged_scores_file_is_not_stored(tmp_path, damage, problem):
+    store, messages = _store_with_cell(tmp_path)
+    _store_with_cell(tmp_path, key="other")
+    path = tmp_path / "scores" / "good.parquet"
+    if damage == "truncate":
+        path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])
+    elif damage == "delete":
+        path.unlink()
+    else:  # a consistent Parquet file that holds fewer rows than the cell wrote
+        store._write("scores", "good", pd.DataFrame({"metric": ["iou"] * 2, "value": [0.0, 1.0], "cell": "good"}))
+    assert not store.finished("good") and store.finished("other")
+    state = store.check("good")
+    assert state.status == "damaged" and problem in state.problem and "good.parquet" in state.problem
+    assert [c.key for c in store.damaged()] == ["good"]
+    # tables still get the intact cell, with one warning naming the file and the remedy
+    assert store.read("scores").cell.unique().tolist() == ["other"]
+    assert store.read("runs").cell.tolist() == ["other"]
+    assert len(messages) == 1 and "good.parquet" in messages[0] and "avatarbench run" in messages[0]
+
+
+def test_a_cell_that_never_wrote_its_runs_row_is_ignored(tmp_path):
+    store, messages = _store_with_cell(tmp_path)
+    store._write("scores", "killed", pd.DataFrame({"metric": ["iou"], "value": [9.0], "cell": "killed"}))
+    assert store.check("killed") is None and not store.finished("killed")
+    assert store.read("scores").cell.unique().tolist() == ["good"] and not messages
+
+
+def test_results_files_get_the_users_umask(tmp_path):
+    import os
+
+    from avatarbench.geometry import atomic_write_bytes
+
+    old = os.umask(0o027)
+    try:
+        atomic_write_bytes(tmp_path / "a.bin", b"x")
+        os.umask(0o002)
+        atomic_write_bytes(tmp_path / "b.bin", b"y")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.bin").stat().st_mode & 0o777 == 0o640
+    assert (tmp_path / "b.bin").stat().st_mode & 0o777 == 0o664
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_tables_follow_the_given_orders_and_flag_failed_frames():
+    spec = TableSpec(name="t", title="T", rows="method", columns="budget", metrics=("chamfer_cm",),
+                     column_order=("10", "2", "one"))
+    rows = []
+    for method in ("b", "a", "dead"):
+        for budget in ("one", "2", "10"):
+            for frame, status in enumerate(("ok", "failed")):
+                failed = method == "dead" or (method == "a" and budget == "2" and status == "failed")
+                rows.append({"method": method, "budget": budget, "subject": "s0", "metric": "chamfer_cm",
+                             "value": 5.0 if failed else 1.0, "unit": "cm", "higher_is_better": False,
+                             "frame": frame, "frame_status": "failed" if failed else "ok"})
+    agg = aggregate(pd.DataFrame(rows), spec)
+    md = render_table(agg, spec, fmt="md", ranked={"a", "b", "dead"}, row_order=["a", "b"])
+    lines = md.splitlines()
+    header = next(line for line in lines if line.startswith("| method"))
+    assert header.index(" 10") < header.index(" 2") < header.index(" one")
+    body = [line.split(" |")[0] for line in lines if line.startswith("| ") and not line.startswith("| method")]
+    assert body == ["| a", "| b", "| dead"]
+    dead = next(line for line in lines if line.startswith("| dead"))
+    assert dead.count("failed") == 3 and "5.000" not in dead  # every frame failed: flagged, not penalties
+    a_row = next(line for line in lines if line.startswith("| a"))
+    assert "3.000*" in a_row  # half its frames failed at budget 2: marked
+    assert "some frames failed" in md
 
 
 def test_bootstrap_interval_contains_the_mean_and_shrinks_with_n():
@@ -145,3 +226,16 @@ def test_a_table_may_show_reported_numbers_and_unknown_ones_are_named(tmp_path):
     (tmp_path / "bad.yaml").write_text(text % "lvd-table9")
     with pytest.raises(SuiteError, match="unknown reported table 'lvd-table9'"):
         load_suite(tmp_path / "bad.yaml")
+
+
+def test_cells_scored_under_an_earlier_protocol_revision_are_left_out():
+    from avatarbench.leaderboard.tables import current_revision_runs
+    from avatarbench.metrics.protocols import get_protocol
+
+    now = get_protocol("metaavatar-cape-v1").revision
+    assert now >= 2  # angle-weighted normals
+    runs = pd.DataFrame({"cell": ["old", "legacy", "new", "lvd"],
+                         "protocol": ["metaavatar-cape-v1", "metaavatar-cape-v1", "metaavatar-cape-v1", "lvd-v1"],
+                         "protocol_revision": [1, None, now, 1]})
+    kept, stale = current_revision_runs(runs)
+    assert kept.cell.tolist() == ["new", "lvd"] and stale == {"metaavatar-cape-v1": 2}

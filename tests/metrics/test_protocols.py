@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from avatarbench.geometry import Mesh, MeshError, icosphere
+from avatarbench.geometry import Mesh, MeshError, box, icosphere
 from avatarbench.metrics.masks import METAAVATAR_PARTS
 from avatarbench.metrics.protocols import PROTOCOLS, evaluate, get_protocol
 
@@ -95,7 +95,7 @@ def test_broken_ground_truth_raises_and_unknown_protocol_is_named():
     s = icosphere(0.3, 1)
     with pytest.raises(MeshError, match="NaN"):
         evaluate(s, s.with_vertices(np.full((s.n_vertices, 3), np.nan), name="gt"), "lvd-v1")
-    with pytest.raises(KeyError, match="unknown protocol 'cape'; known: lvd-image-v1, lvd-registration-v1, lvd-v1, metaavatar-cape-v1, occnet-v1"):
+    with pytest.raises(KeyError, match="unknown protocol 'cape'; known: lvd-image-v1, lvd-registration-v1, lvd-v1, metaavatar-cape-bidirectional-v1, metaavatar-cape-v1, occnet-v1"):
         evaluate(s, s, "cape")
 
 
@@ -161,3 +161,123 @@ def test_part_joint_regressor_reproduces_rest_joints_and_follows_rigid_parts():
     # a rigid motion of every part (here one for the whole body) moves the joints with it
     q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     assert np.allclose(r @ (verts @ q.T + 1.0), joints @ q.T + 1.0)
+
+
+# -- fidelity to the reference implementations (issue #16, items 11-14) ------------------------
+def _convex_volume(mesh: Mesh) -> float:
+    """Volume of a closed outward mesh as a sum of tetrahedra from the origin."""
+    t = mesh.vertices[mesh.faces]
+    return float(np.linalg.det(t).sum() / 6.0)
+
+
+def _distance_inside_convex(points: np.ndarray, mesh: Mesh) -> np.ndarray:
+    """Exact distance from points inside a convex closed mesh to its surface: the nearest of
+    its face planes (the largest ball about the point inside every half-space touches one)."""
+    t = mesh.vertices[mesh.faces]
+    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    offset = np.einsum("ij,ij->i", n, t[:, 0])
+    gap = offset[None, :] - points @ n.T
+    assert (gap > 0).all()  # every point is inside
+    return gap.min(axis=1)
+
+
+def test_protocol_revisions_mark_the_changed_definitions():
+    revisions = {name: p.revision for name, p in PROTOCOLS.items()}
+    assert revisions == {"occnet-v1": 2, "metaavatar-cape-v1": 2, "metaavatar-cape-bidirectional-v1": 1,
+                         "lvd-v1": 1, "lvd-registration-v1": 1, "lvd-image-v1": 1}
+    from dataclasses import replace
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="revision must be an int >= 1"):
+            replace(PROTOCOLS["lvd-v1"], revision=bad)
+
+
+def test_metaavatar_directions_on_concentric_spheres():
+    # GT: a sphere of radius r1; prediction: one of radius r2 > r1 with a coarser tessellation
+    # whose vertex directions are a subset of the GT's (icospheres nest when subdivided).
+    r1, r2 = 0.30, 0.32
+    gt, pred = icosphere(r1, 3), icosphere(r2, 2)
+    u, v = gt.vertices / r1, pred.vertices / r2
+    cos = u @ v.T
+    assert np.allclose(cos.max(axis=0), 1.0)  # each predicted vertex has a GT twin direction
+    # GT vertex -> nearest predicted vertex: |r1 u - r2 v| = sqrt(r1^2 + r2^2 - 2 r1 r2 u.v)
+    g2p_vertex = np.sqrt(r1**2 + r2**2 - 2 * r1 * r2 * cos.max(axis=1)).mean()
+    g2p_surface = _distance_inside_convex(gt.vertices, pred).mean()
+    # predicted vertex -> GT: its twin is r2 - r1 away, and no GT point is nearer (all lie in
+    # the ball of radius r1); the same for the GT surface
+    p2g = r2 - r1
+    one = evaluate(pred, gt, "metaavatar-cape-v1")
+    both = evaluate(pred, gt, "metaavatar-cape-bidirectional-v1")
+    assert one["chamfer_cm"] == pytest.approx(100 * g2p_vertex, rel=1e-9)
+    assert one["p2s_cm"] == pytest.approx(100 * g2p_surface, rel=1e-9)
+    assert both["chamfer_cm"] == pytest.approx(100 * 0.5 * (g2p_vertex + p2g), rel=1e-9)
+    assert both["p2s_cm"] == pytest.approx(100 * 0.5 * (g2p_surface + p2g), rel=1e-9)
+    assert one["chamfer_cm"] > both["chamfer_cm"] + 0.1 and both["p2s_cm"] > one["p2s_cm"] + 0.1
+    # normal consistency and IoU are one-directional in both modes
+    assert both["normal_consistency"] == one["normal_consistency"] and both["iou"] == one["iou"]
+    assert both["protocol"] == "metaavatar-cape-bidirectional-v1" and both["status"] == "ok"
+
+
+def test_metaavatar_bidirectional_scores_predicted_vertices_nearest_the_mask():
+    gt = icosphere(0.3, 3)
+    labels = np.zeros(gt.n_vertices, dtype=int)
+    head = gt.vertices[:, 1] > 0.2
+    labels[head] = 15  # excluded by MetaAvatar's mask
+    v = gt.vertices.copy()
+    v[head] *= 1.2  # wrong on the head only: 6 cm out, still nearest their own GT vertex
+    pred = gt.with_vertices(v)
+    masked = evaluate(pred, gt, "metaavatar-cape-bidirectional-v1", gt_part_weights=labels)
+    assert masked["part_mask"] == "metaavatar-14"
+    assert masked["chamfer_cm"] == 0.0 and masked["p2s_cm"] == 0.0
+    unmasked = evaluate(pred, gt, "metaavatar-cape-bidirectional-v1")
+    # prediction -> GT: each moved vertex is 6 cm from its twin, nearer than any other GT vertex
+    # (the nearest other one is an edge, about 0.16 rad, away: sqrt(0.36^2 + 0.3^2 - 2 0.36 0.3
+    # cos 0.16) > 7.5 cm); GT -> prediction by brute force (an unmoved neighbour may be nearer)
+    g2p = np.linalg.norm(gt.vertices[:, None] - pred.vertices[None], axis=-1).min(axis=1).mean()
+    assert unmasked["chamfer_cm"] == pytest.approx(100 * 0.5 * (g2p + 0.06 * head.mean()), rel=1e-9)
+
+
+def test_metaavatar_bidirectional_without_predicted_vertices_near_the_mask_fails():
+    gt = icosphere(0.3, 3)
+    labels = np.where(gt.vertices[:, 1] > 0.0, 0, 15)  # only the upper half is scored
+    pred = icosphere(0.05, 2).with_vertices(icosphere(0.05, 2).vertices + [0, -0.3, 0])  # near the lower half
+    row = evaluate(pred, gt, "metaavatar-cape-bidirectional-v1", gt_part_weights=labels)
+    assert row["status"] == "failed" and "no predicted vertex is nearest" in row["error"]
+    assert evaluate(pred, gt, "metaavatar-cape-v1", gt_part_weights=labels)["status"] == "ok"
+
+
+def test_metaavatar_normal_consistency_uses_angle_weighted_normals(random_mesh):
+    from tests.metrics.test_normals import _angle_weighted_normals_by_loop
+
+    # stretched 10:1, the faces become slivers, where angle and area weighting disagree; the
+    # prediction tessellates the same ellipsoid differently, as a method's output would
+    stretch = np.array([0.6, 0.06, 0.3])
+    gt = random_mesh.with_vertices(random_mesh.vertices * stretch, name="gt")
+    sphere = icosphere(1.0, 2)
+    jitter = np.random.default_rng(8).uniform(0.9, 1.1, (sphere.n_vertices, 1))
+    pred = sphere.with_vertices(sphere.vertices * jitter * stretch, name="pred")
+    nearest = np.argmin(((gt.vertices[:, None] - pred.vertices[None]) ** 2).sum(-1), axis=1)
+
+    def nc(n_pred, n_gt):
+        return 1.0 - np.linalg.norm(n_pred[nearest] - n_gt, axis=1).mean()
+
+    by_angle = nc(_angle_weighted_normals_by_loop(pred.vertices, pred.faces),
+                  _angle_weighted_normals_by_loop(gt.vertices, gt.faces))
+    by_area = nc(pred.vertex_normals(weighting="area"), gt.vertex_normals(weighting="area"))
+    assert abs(by_angle - by_area) > 0.01  # the weighting matters on this pair
+    for name in ("metaavatar-cape-v1", "metaavatar-cape-bidirectional-v1"):
+        assert evaluate(pred, gt, name)["normal_consistency"] == pytest.approx(by_angle, abs=1e-12)
+
+
+def test_occnet_iou_samples_the_ground_truths_cube():
+    # A prediction enclosing the whole cube: inside the cube every point is in the union, so
+    # the cube-restricted IoU is vol(GT) / side^3, not the true IoU vol(GT) / vol(pred).
+    gt, pred = icosphere(0.3, 4), box((0.7, 0.7, 0.7))
+    side = 1.1 * np.ptp(gt.vertices, axis=0).max()
+    assert side < 0.7  # the cube lies inside the prediction
+    expected = _convex_volume(gt) / side**3
+    row = evaluate(pred, gt, "occnet-v1")
+    sigma = np.sqrt(expected * (1 - expected) / 100_000)
+    assert row["iou"] == pytest.approx(expected, abs=4 * sigma)
+    assert row["iou_method"] == "sampled"
+    assert expected > 1.15 * _convex_volume(gt) / _convex_volume(pred)  # the true IoU

@@ -146,3 +146,70 @@ def test_self_intersection_detectors_agree_on_a_folded_sphere():
     assert crossing[cap].sum() > 20
     assert crossing.mean() < 0.5  # most of the sphere is untouched
     assert self_overlap_share(folded) > 1e-3
+
+
+# -- IoU sampling domains: Occupancy Networks' ground-truth cube and the union box -------------
+def _binomial_tolerance(expected_iou: float, n_points: int, union_share: float) -> float:
+    """4 standard deviations of a sampled IoU: ``sqrt(iou (1 - iou) / n_union)``, with
+    ``n_union = n_points * union_share`` points in the union."""
+    return 4 * np.sqrt(expected_iou * (1 - expected_iou) / (n_points * union_share))
+
+
+def test_gt_cube_iou_of_offset_unit_spheres_is_restricted_to_the_cube():
+    # GT: unit sphere at the origin; prediction: unit sphere at x = 1. The GT's cube (side
+    # 1.1 x its longest side, centred on its box) holds all of the GT and the lens, but cuts
+    # the prediction at the plane x = c_x + h, a = c_x + h - 1 past the prediction's centre.
+    gt, pred = _two_spheres(1.0, 1.0, 5)
+    lo, hi = gt.vertices.min(axis=0), gt.vertices.max(axis=0)
+    c, h = 0.5 * (lo + hi), 0.55 * np.max(hi - lo)
+    assert np.all(np.abs(c) + 1.0 <= h) and 0.0 < c[0] + h - 1.0 < 1.0  # as just described
+    a = c[0] + h - 1.0
+    lens = lens_volume(1.0, 1.0)
+    pred_in_cube = 2 * np.pi / 3 + np.pi * (a - a**3 / 3)  # half ball + slab 0 <= x - 1 <= a
+    union_in_cube = sphere_volume(1.0) + pred_in_cube - lens
+    expected = lens / union_in_cube
+    n = 200_000
+    deficit = 1 - mesh_volume(gt) / sphere_volume(1.0)  # tessellated spheres lie inside the true ones
+    tol = _binomial_tolerance(expected, n, union_in_cube / (2 * h) ** 3) + 3 * deficit
+    res = iou(pred, gt, method="sampled", domain="gt-cube", n_points=n, seed=0)
+    assert res.method == "sampled" and res.n_points == n
+    assert res.iou == pytest.approx(expected, abs=tol)
+    # not the IoU of the whole spheres, which the union box estimates
+    assert abs(expected - _tessellated_lens_iou(1.0, 1.0)) > 5 * tol
+
+
+def test_union_box_iou_of_offset_unit_spheres_matches_the_lens_formula():
+    gt, pred = _two_spheres(1.0, 1.0, 5)
+    expected = _tessellated_lens_iou(1.0, 1.0)
+    n = 200_000
+    # the union box [-1, 2] x [-1, 1]^2 grown by 10%
+    union_share = (2 * sphere_volume(1.0) - lens_volume(1.0, 1.0)) / (3.3 * 2.2 * 2.2)
+    deficit = 1 - mesh_volume(gt) / sphere_volume(1.0)
+    res = iou(pred, gt, method="sampled", domain="union-box", n_points=n, seed=0)
+    assert res.iou == pytest.approx(expected, abs=_binomial_tolerance(expected, n, union_share) + 3 * deficit)
+    assert res.iou == iou(pred, gt, method="sampled", n_points=n, seed=0).iou  # the default domain
+
+
+def test_gt_cube_ignores_predicted_parts_outside_it():
+    # A far-away extra body grows the union box (fewer points near the spheres, so a different
+    # estimate) but leaves the GT's cube, and every sample in it, unchanged.
+    gt, pred = _two_spheres(1.0, 1.0, 3)
+    far = icosphere(0.5, 2)
+    with_far_part = Mesh(np.vstack([pred.vertices, far.vertices + [10.0, 0, 0]]),
+                         np.vstack([pred.faces, far.faces + pred.n_vertices]), name="with far part")
+    def run(p, domain):
+        return iou(p, gt, method="sampled", domain=domain, n_points=20_000, seed=3).iou
+
+    assert run(with_far_part, "gt-cube") == run(pred, "gt-cube")
+    assert run(with_far_part, "union-box") != run(pred, "union-box")
+
+
+def test_iou_domain_arguments_are_checked():
+    a, b = _two_spheres(1.0, 1.0, 2)
+    with pytest.raises(ValueError, match="domain must be 'union-box' or 'gt-cube', got 'cube'"):
+        iou(a, b, method="sampled", domain="cube")
+    with pytest.raises(ValueError, match="exact IoU is over all of space"):
+        iou(a, b, method="exact", domain="gt-cube")
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="padding must be a finite number >= 0"):
+            iou(a, b, method="sampled", padding=bad)

@@ -1,0 +1,1 @@
+"""An example third-party avatarbench method package."""
