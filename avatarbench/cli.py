@@ -283,8 +283,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     for method, (fallbacks, frames) in summary.iou_fallbacks.items():
         if fallbacks:
             print(f"note: {method}: exact IoU fell back to sampling {FALLBACK_POINTS:,} points on {fallbacks} of "
-                  f"{frames} frames, because those predictions cross themselves (mesh booleans need a surface that "
-                  "does not); this is what makes such a run slow", file=sys.stderr)
+                  f"{frames} frames, where the mesh booleans did not add up (a prediction, or the ground truth, "
+                  "crosses itself or is open); such frames are what make a run slow", file=sys.stderr)
     if summary.failures:
         print(f"failed cells ({len(summary.failures)}; the full tracebacks are in {args.results}/runs/<cell>.parquet, "
               "column error):", file=sys.stderr)

@@ -90,17 +90,35 @@ def _git_state() -> tuple[str | None, bool | None]:
         return None, None
 
 
-def provenance() -> dict:
-    """Where and with what a result was produced (lm-evaluation-harness style)."""
-    import torch
+# the distributions whose versions can change a score: numerics, meshes and booleans, ray
+# casting, marching cubes, the body model, the cloth simulator
+SCORE_DEPENDENCIES = ("numpy", "scipy", "torch", "kornia", "libigl", "manifold3d", "embreex", "trimesh", "pyvista",
+                      "vtk", "anny", "mujoco")
 
+
+def _versions(names: tuple[str, ...]) -> dict[str, str | None]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in names:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def provenance() -> dict:
+    """Where and with what a result was produced (lm-evaluation-harness style): the package
+    and git state, the machine, and ``versions`` (a JSON object) of `SCORE_DEPENDENCIES`."""
     from avatarbench import __version__
 
     commit, dirty = _git_state()
+    versions = _versions(SCORE_DEPENDENCIES)
     return {
         "package_version": __version__, "git_commit": commit, "git_dirty": dirty,
-        "python": platform.python_version(), "torch": torch.__version__, "cpu": _cpu_model(),
-        "n_cpus": os.cpu_count(), "hostname": socket.gethostname(),
+        "python": platform.python_version(), "torch": versions["torch"], "versions": versions,
+        "cpu": _cpu_model(), "n_cpus": os.cpu_count(), "hostname": socket.gethostname(),
     }
 
 

@@ -75,6 +75,14 @@ class SubjectData:
     faces: np.ndarray
     frames: tuple[Frame, ...]
 
+    def posed_body(self, query: "Query") -> Mesh:
+        """The subject's unclothed body in the query's pose and translation (on CPU, float64
+        vertices in metres, the shared topology)."""
+        import torch
+
+        posed = self.body.pose(self.shape, torch.as_tensor(query.pose)[None], torch.as_tensor(query.transl)[None])
+        return Mesh(posed.vertices[0].detach().cpu().numpy(), self.faces)
+
 
 @dataclass(frozen=True, eq=False)
 class TrainData:

@@ -10,10 +10,8 @@ class BodyLBS(Method):
                       paper="reference baseline: the subject's minimally-clothed body posed by skinning")
 
     def fit(self, subject: SubjectData) -> None:
-        self._body, self._shape, self._faces = subject.body, subject.shape, subject.faces
+        self._subject = subject
 
     def predict(self, query: Query) -> Mesh:
-        import torch
-
-        posed = self._body.pose(self._shape, torch.as_tensor(query.pose)[None], torch.as_tensor(query.transl)[None])
-        return Mesh(posed.vertices[0].detach().numpy(), self._faces, name="body-lbs")
+        posed = self._subject.posed_body(query)
+        return Mesh(posed.vertices, posed.faces, name="body-lbs")

@@ -67,6 +67,34 @@ class MeanOffset(BodyLBS):
         return mesh.with_vertices(mesh.vertices + self.offset * mesh.vertex_normals())
 
 
+class Recorder(BodyLBS):
+    """Logs every frame the harness hands to prepare and fit (subject, cloth type, action, index)."""
+
+    spec = MethodSpec(name="recorder", title="Body; records the frames it is given")
+
+    def _log(self, stage, subjects):
+        import json
+        import os
+
+        with open(os.environ["ABPLUGIN_FRAME_LOG"], "a") as fh:
+            for s in subjects:
+                for f in s.frames:
+                    fh.write(json.dumps([stage, f.subject, f.cloth_type, f.action, f.index]) + "\\n")
+
+    def prepare(self, train):
+        self._log("prepare", train.subjects)
+
+    def prepared_state(self):
+        return {}
+
+    def load_prepared_state(self, state):
+        pass
+
+    def fit(self, subject):
+        self._log("fit", [subject])
+        super().fit(subject)
+
+
 class Broken(Method):
     spec = MethodSpec(name="broken", title="Always fails")
 
@@ -91,6 +119,7 @@ def plugin_path(tmp_path_factory):
         shifted-body = abplugin:ShiftedBody
         broken = abplugin:Broken
         mean-offset = abplugin:MeanOffset
+        recorder = abplugin:Recorder
     """))
     sys.path.insert(0, str(root))
     yield root

@@ -50,6 +50,12 @@ def test_smoke_run_scores_the_reference_baselines(smoke_run):
     assert set(runs.status) == {"ok"} and runs.cell.is_unique
     for col in ("package_version", "python", "torch", "cpu", "hostname", "dataset_version", "protocol", "started"):
         assert runs[col].notna().all(), col
+    import json
+    from importlib.metadata import version
+
+    versions = json.loads(runs.versions.iloc[0])  # everything that can change a score
+    for name in ("numpy", "scipy", "torch", "libigl", "manifold3d", "embreex", "trimesh", "anny", "mujoco"):
+        assert versions[name] == version(name), name
     timings = ResultsStore(root / "results").read("timings")
     assert set(timings.stage) == {"fit", "predict"} and (timings.wall_s >= 0).all()
     scores = ResultsStore(root / "results").read("scores")
@@ -66,16 +72,34 @@ def test_rerun_skips_finished_cells_and_overwrite_reruns(smoke_run):
     assert ResultsStore(root / "results").read("runs").cell.is_unique
 
 
-def test_the_harness_never_hands_test_frames_to_fit(smoke_run):
+def test_the_harness_never_hands_test_frames_to_fit(plugin_path, smoke_run, tmp_path):
+    """A method that logs every frame `prepare` and `fit` receive: none is a frame the harness
+    queries (interpolation or extrapolation of a test subject), and `prepare` sees only
+    training subjects."""
+    import json
+
     from avatarbench.datasets.synthetic import SyntheticCape, synthesize
 
-    suite, root, _ = smoke_run
+    _, root, _ = smoke_run
+    log = tmp_path / "frames.jsonl"
+    suite_path = write_suite(tmp_path, ["recorder"])
+    r = subprocess.run([sys.executable, "-m", "avatarbench.cli", "run", str(suite_path), "--results",
+                        str(tmp_path / "res"), "--data-dir", str(root / "data"), "--quiet"],
+                       env={**_env(plugin_path), "ABPLUGIN_FRAME_LOG": str(log)}, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    seen = [json.loads(line) for line in log.read_text().splitlines()]
+    suite = load_suite(suite_path)
     ds = suite.dataset
-    data = SyntheticCape(synthesize(ds["preset"], seed=ds["seed"], data_dir=root / "data", overrides=ds["overrides"], progress=False))
-    subject = data.splits["test_subjects"][0]
-    fit = set(data.split_frames(subject, "finetune"))
-    for split in suite.eval_splits:
-        assert not fit & set(data.split_frames(subject, split))
+    data = SyntheticCape(synthesize(ds["preset"], seed=ds["seed"], data_dir=root / "data", overrides=ds["overrides"],
+                                    progress=False))
+    queried = {(r.subject, r.cloth_type, r.action, r.index) for subject in data.splits["test_subjects"]
+               for split in suite.eval_splits for r in data.split_frames(subject, split)}
+    fit = {tuple(f[1:]) for f in seen if f[0] == "fit"}
+    prepare = {tuple(f[1:]) for f in seen if f[0] == "prepare"}
+    assert fit and prepare and queried
+    assert not fit & queried and not prepare & queried
+    assert {f[0] for f in prepare} <= set(data.splits["train_subjects"])
 
 
 def test_jobs_2_gives_the_same_scores_as_jobs_1(smoke_run, tmp_path):

@@ -1,9 +1,6 @@
 """The posed body scaled up about its centre: a one-file avatarbench method. Scaling keeps the
 surface free of self-crossings (an offset along the normals would push the thighs through each
 other), so exact IoU applies to every frame."""
-import torch
-
-from avatarbench.geometry import Mesh
 from avatarbench.methods.base import Method, MethodSpec
 
 
@@ -15,8 +12,6 @@ class GrownBody(Method):
         self.subject = subject
 
     def predict(self, query):  # Query: pose, translation, bone transforms, joints
-        posed = self.subject.body.pose(self.subject.shape, torch.as_tensor(query.pose)[None],
-                                       torch.as_tensor(query.transl)[None])
-        vertices = posed.vertices[0].numpy()
-        centre = vertices.mean(axis=0)
-        return Mesh(centre + self.params["scale"] * (vertices - centre), self.subject.faces)
+        body = self.subject.posed_body(query)  # the unclothed body in the query's pose, a Mesh
+        centre = body.vertices.mean(axis=0)
+        return body.with_vertices(centre + self.params["scale"] * (body.vertices - centre))
