@@ -15,6 +15,8 @@ from avatarbench.leaderboard.store import ResultsStore
 from avatarbench.methods.registry import MethodNotFound, get_method, method_table
 from tests.benchmarks.conftest import write_suite
 
+pytestmark = pytest.mark.slow  # runs real pipelines end to end; `pytest -m "not slow"` skips it
+
 BASELINES = ["gt-oracle", "body-lbs", "nearest-frame"]
 
 

@@ -14,6 +14,8 @@ from avatarbench.datasets.skeleton import SMPL_PARENTS, part_index
 from avatarbench.datasets.synthetic import PRESETS
 from avatarbench.geometry import Mesh
 
+pytestmark = pytest.mark.slow  # runs real pipelines end to end; `pytest -m "not slow"` skips it
+
 
 @pytest.fixture(scope="module")
 def light():

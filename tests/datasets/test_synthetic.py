@@ -16,6 +16,8 @@ from avatarbench.datasets.synthetic import SyntheticCape, synthesize
 from avatarbench.geometry import Mesh, icosphere
 from avatarbench.metrics.distances import point_to_surface
 
+pytestmark = pytest.mark.slow  # runs real pipelines end to end; `pytest -m "not slow"` skips it
+
 # smoke's subjects and cloth types with short motions, simulated: about half a minute
 TINY = {"frames_per_action": 6, "interpolation_every": 3, "interpolation_offset": 1,
         "actions": ("walk", "run", "jumping_jacks"), "finetune_actions": ("walk", "jumping_jacks")}

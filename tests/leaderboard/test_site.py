@@ -12,6 +12,8 @@ from avatarbench.benchmarks.suite import load_suite
 from avatarbench.leaderboard.site import build_site
 from tests.benchmarks.conftest import write_suite
 
+pytestmark = pytest.mark.slow  # runs real pipelines end to end; `pytest -m "not slow"` skips it
+
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 # CI installs chromium (.ci/run); elsewhere the browser test is skipped, never silently in CI.
 needs_browser = pytest.mark.skipif(CHROMIUM is None and not os.environ.get("CI"),

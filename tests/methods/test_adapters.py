@@ -12,6 +12,8 @@ from avatarbench.methods.metaavatar import MetaAvatar
 from avatarbench.methods.nn.skinning import BodyWeightsPrior, SkinningModel, train_skinning
 from avatarbench.testing import TINY_DATASET, check_method
 
+pytestmark = pytest.mark.slow  # runs real pipelines end to end; `pytest -m "not slow"` skips it
+
 # enough steps for a surface near the body, few enough for CI
 TINY_TRAINING = {"skinning_steps": 20, "static_iterations": 10, "meta_epochs": 2, "finetune_epochs": 2,
                  "n_surface": 400, "n_off": 400, "resolution": 49}

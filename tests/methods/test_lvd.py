@@ -10,6 +10,8 @@ from avatarbench.methods.nn.vertex_descent import DisplacementField, displacemen
 from avatarbench.methods.nn.voxel_encoder import IFNetEncoder, neighbour_offsets, sample_grid
 from avatarbench.testing import check_method
 
+pytestmark = pytest.mark.slow  # runs real pipelines end to end; `pytest -m "not slow"` skips it
+
 # a registration method small enough for CI: 16^3 grid, 15 short epochs
 TINY_LVD = {"grid_resolution": 16, "encoder_channels": [4, 8, 8], "width": 64, "epochs": 10, "decay_epochs": 5,
             "points_per_scan": 64, "fit_vertices_steps": 30, "fit_scan_steps": 5, "fit_scan_points": 500,

@@ -11,6 +11,8 @@ from avatarbench.methods.nn.resnet import ResNetEncoder
 from avatarbench.methods.param_regressor import ParamRegressor, rotation_6d_to_matrix
 from avatarbench.testing import check_method
 
+pytestmark = pytest.mark.slow  # runs real pipelines end to end; `pytest -m "not slow"` skips it
+
 TINY_LVD_IMAGE = {"epochs": 4, "decay_epochs": 2, "spread_inits": 2, "uncertainty_samples": 2,
                   "fit_vertices_steps": 20, "max_iterations": 6}
 TINY_REGRESSOR = {"epochs": 2, "decay_epochs": 1}
