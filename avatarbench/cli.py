@@ -315,7 +315,7 @@ def _print_suite_tables(suite, results: str, fmt: str, plot_dir: str | None = No
     from avatarbench.geometry import atomic_write_bytes
     from avatarbench.leaderboard.store import ResultsStore
     from avatarbench.leaderboard.tables import (aggregate, current_revision_runs, render_table, suite_plots,
-                                                table_rows)
+                                                table_rows, warn_stale_revisions)
     from avatarbench.methods.registry import get_method
 
     store = ResultsStore(results)
@@ -323,9 +323,7 @@ def _print_suite_tables(suite, results: str, fmt: str, plot_dir: str | None = No
     scores, runs, timings = store.read("scores"), store.read("runs"), store.read("timings")
     if not runs.empty:
         runs, stale = current_revision_runs(runs[runs["method"].isin(names)])
-        for protocol, n in stale.items():
-            print(f"note: {n} stored cells were scored under an earlier revision of {protocol} and are left out; "
-                  "`avatarbench run` runs them again", file=sys.stderr)
+        warn_stale_revisions(stale)
     if not scores.empty:
         scores = scores[scores["cell"].isin(runs["cell"])] if not runs.empty else scores.iloc[0:0]
     ranked = {m["name"] for m in suite.methods if get_method(m["name"]).spec.ranked}

@@ -136,16 +136,14 @@ def build_site(results_dir: str | Path, out_dir: str | Path) -> Path:
     from avatarbench.benchmarks.suite import SuiteError, stored_suite
     from avatarbench.leaderboard.store import ResultsStore
     from avatarbench.leaderboard.tables import (aggregate, bar_plot, current_revision_runs, render_table,
-                                                suite_plots, table_rows)
+                                                suite_plots, table_rows, warn_stale_revisions)
     from avatarbench.methods.registry import MethodNotFound, get_method
 
     results_dir, out_dir = Path(results_dir), Path(out_dir)
     store = ResultsStore(results_dir)
     runs, scores, timings = store.read("runs"), store.read("scores"), store.read("timings")
     runs, stale = current_revision_runs(runs)
-    for protocol, n in stale.items():
-        print(f"note: {n} stored cells were scored under an earlier revision of {protocol} and are left out",
-              file=sys.stderr)
+    warn_stale_revisions(stale)
     img_dir = out_dir / "img"
     parts = [f"<h1>avatarbench leaderboard</h1><p class='note'>Results in {html.escape(str(results_dir))}.</p>"]
     if runs.empty:

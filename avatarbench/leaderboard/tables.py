@@ -7,7 +7,7 @@ import pandas as pd
 
 from avatarbench.benchmarks.suite import TableSpec
 
-__all__ = ["aggregate", "current_revision_runs", "render_table", "bootstrap_interval", "stage_times", "table_rows",
+__all__ = ["aggregate", "current_revision_runs", "warn_stale_revisions", "render_table", "bootstrap_interval", "stage_times", "table_rows",
            "budget_plot", "convergence_plot", "bar_plot", "suite_plots", "FORMATS", "FAILED_MARK", "FAILED_NOTE"]
 
 FORMATS = ("md", "tex", "html", "csv")
@@ -25,6 +25,15 @@ def current_revision_runs(runs: pd.DataFrame) -> tuple[pd.DataFrame, dict[str, i
     current = runs["protocol"].map(lambda p: getattr(PROTOCOLS.get(p), "revision", 1))
     stale = stored.fillna(1).astype(int) != current
     return runs[~stale], runs[stale].groupby("protocol").size().to_dict()
+
+
+def warn_stale_revisions(stale: dict[str, int]) -> None:
+    """Say on stderr which stored cells `current_revision_runs` left out, and the remedy."""
+    import sys
+
+    for protocol, n in stale.items():
+        print(f"note: {n} stored cells were scored under an earlier revision of {protocol} and are left out; "
+              "`avatarbench run` runs them again", file=sys.stderr)
 
 
 def bootstrap_interval(values: np.ndarray, *, n_resamples: int = 2000, seed: int = 0,

@@ -228,8 +228,8 @@ def test_a_table_may_show_reported_numbers_and_unknown_ones_are_named(tmp_path):
         load_suite(tmp_path / "bad.yaml")
 
 
-def test_cells_scored_under_an_earlier_protocol_revision_are_left_out():
-    from avatarbench.leaderboard.tables import current_revision_runs
+def test_cells_scored_under_an_earlier_protocol_revision_are_left_out(capsys):
+    from avatarbench.leaderboard.tables import current_revision_runs, warn_stale_revisions
     from avatarbench.metrics.protocols import get_protocol
 
     now = get_protocol("metaavatar-cape-v1").revision
@@ -239,3 +239,6 @@ def test_cells_scored_under_an_earlier_protocol_revision_are_left_out():
                          "protocol_revision": [1, None, now, 1]})
     kept, stale = current_revision_runs(runs)
     assert kept.cell.tolist() == ["new", "lvd"] and stale == {"metaavatar-cape-v1": 2}
+    warn_stale_revisions(stale)
+    err = capsys.readouterr().err
+    assert "2 stored cells" in err and "metaavatar-cape-v1" in err and "avatarbench run" in err
