@@ -224,6 +224,8 @@ def _parse_overrides(items: list[str] | None) -> dict:
 
 
 def print_dataset_info(dataset) -> None:
+    from avatarbench.datasets.dataset import BUDGETS
+
     m = dataset.manifest
     n_frames = sum(1 for _ in dataset.frame_refs())
     print(f"{m['dataset']} {m['preset']['name']} (version {m['version']}, seed {m['seed']})")
@@ -239,7 +241,7 @@ def print_dataset_info(dataset) -> None:
     sp = m["splits"]
     print(f"  fine-tuning actions: {', '.join(sp['finetune_actions'])}; test actions: {', '.join(sp['test_actions'])}")
     print(f"  interpolation: frames t % {sp['interpolation']['every']} == {sp['interpolation']['offset']}; "
-          f"budgets: {', '.join(str(b) for b in sp['budgets'])}")
+          f"budgets: {', '.join(BUDGETS)}")
     print(f"  content sha256: {m['content_sha256']}")
 
 
@@ -294,61 +296,57 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
+    from avatarbench.leaderboard.report import store_notes
     from avatarbench.leaderboard.store import DAMAGED_REMEDY, ResultsStore
 
     root = Path(args.results)
     if not root.is_dir():
         raise CommandError(f"{root}: no such results directory")
-    checks = ResultsStore(root).checks()
+    store = ResultsStore(root, warn=lambda message: None)  # damaged cells are listed below
+    checks = store.checks()
     damaged = [c for c in checks if c.status == "damaged"]
     failed = [c for c in checks if c.status == "failed"]
     for c in damaged:
         print(f"damaged: cell {c.key}: {c.problem}")
     print(f"{root}: {len(checks)} cells, {len(checks) - len(damaged) - len(failed)} ok, {len(failed)} failed, "
           f"{len(damaged)} damaged" + (f"; {DAMAGED_REMEDY}" if damaged else ""), file=sys.stderr)
+    for note in store_notes(store.read("runs")):  # what tables leave out, or rank without the registry
+        _note(note)
     return EXIT_PROBLEM_FOUND if damaged else EXIT_OK
 
 
-def _print_suite_tables(suite, results: str, fmt: str, plot_dir: str | None = None) -> None:
-    from dataclasses import replace
-
+def _print_report(results, report, fmt: str, plot_dir: str | None = None) -> None:
+    """Print a suite's tables (each with the paper's numbers beside it, where it names them),
+    on stderr the store's warnings and the report's notes; write its plots into ``plot_dir``."""
     from avatarbench.geometry import atomic_write_bytes
-    from avatarbench.leaderboard.store import ResultsStore
-    from avatarbench.leaderboard.tables import (aggregate, current_revision_runs, render_table, suite_plots,
-                                                table_rows, warn_stale_revisions)
-    from avatarbench.methods.registry import get_method
 
-    store = ResultsStore(results)
-    names = [m["name"] for m in suite.methods]
-    scores, runs, timings = store.read("scores"), store.read("runs"), store.read("timings")
-    if not runs.empty:
-        runs, stale = current_revision_runs(runs[runs["method"].isin(names)])
-        warn_stale_revisions(stale)
-    if not scores.empty:
-        scores = scores[scores["cell"].isin(runs["cell"])] if not runs.empty else scores.iloc[0:0]
-    ranked = {m["name"] for m in suite.methods if get_method(m["name"]).spec.ranked}
-    for spec in suite.tables:
-        title = spec.title
-        if spec.source == "timings" and "device" in runs.columns and len(runs):
-            devices = sorted(set(runs["device"].dropna().astype(str)))
-            cpu = runs["cpu"].dropna().iloc[0] if "cpu" in runs.columns and runs["cpu"].notna().any() else ""
-            title = f"{spec.title} (device: {', '.join(devices)}{'; ' + cpu if cpu else ''})"
-        spec = replace(spec, title=title, column_order=spec.column_order or tuple(suite.order(spec.columns)))
-        print(render_table(aggregate(table_rows(spec, scores, runs, timings), spec), spec,
-                           fmt=fmt, ranked=ranked, row_order=suite.order(spec.rows)))
-        if spec.reported:
-            from avatarbench.leaderboard.reported import render_reported
-
-            print(render_reported(spec.reported, fmt))
+    for warning in results.warnings:
+        print(f"warning: {warning}", file=sys.stderr)
+    for note in report.notes:
+        _note(note)
+    for table in report.tables:
+        print(table.render(fmt))
+        reported = table.render_reported(fmt)
+        if reported is not None:
+            print(reported)
         if plot_dir:
-            for name, png in suite_plots(spec, scores, runs):
-                path = Path(plot_dir) / f"{suite.name}-{name}.png"
+            for name, png in table.plots():
+                path = Path(plot_dir) / f"{report.suite.name}-{name}.png"
                 atomic_write_bytes(path, png)
                 print(f"plot: {path}")
 
 
+def _print_suite_tables(suite, results: str, fmt: str, plot_dir: str | None = None) -> None:
+    """Print ``suite``'s tables from the store under ``results`` (`_print_report`)."""
+    from avatarbench.leaderboard.report import read_results, suite_report
+
+    stored = read_results(results)
+    _print_report(stored, suite_report(stored, suite), fmt, plot_dir)
+
+
 def cmd_table(args: argparse.Namespace) -> int:
-    from avatarbench.benchmarks.suite import SuiteError
+    from avatarbench.benchmarks.suite import SuiteError, stored_suite
+    from avatarbench.leaderboard.report import read_results, suite_report
     from avatarbench.leaderboard.store import StoreError
 
     if args.reported:
@@ -363,14 +361,10 @@ def cmd_table(args: argparse.Namespace) -> int:
         return 0
     if not args.suite:
         raise CommandError("give a suite (or --reported for the papers' own numbers)")
-    from avatarbench.benchmarks.suite import stored_suite
-    from avatarbench.leaderboard.store import ResultsStore
-
     try:
-        suite, note = stored_suite(args.suite, ResultsStore(args.results, warn=lambda m: None).read("runs"))
-        if note:
-            print(f"note: {note}; the tables follow the file as it is now", file=sys.stderr)
-        _print_suite_tables(suite, args.results, args.format, args.plots)
+        results = read_results(args.results)
+        suite, note = stored_suite(args.suite, results.runs)
+        _print_report(results, suite_report(results, suite, suite_note=note), args.format, args.plots)
     except (SuiteError, StoreError, ValueError) as exc:
         raise CommandError(str(exc)) from None
     return 0
@@ -396,8 +390,10 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
     from avatarbench.leaderboard.site import build_site
     from avatarbench.leaderboard.store import StoreError
 
+    from avatarbench.benchmarks.suite import stored_suite
+
     try:
-        print(build_site(args.results, args.out))
+        print(build_site(args.results, args.out, resolve_suite=stored_suite))
     except (StoreError, SuiteError) as exc:
         raise CommandError(str(exc)) from None
     return 0
@@ -408,8 +404,10 @@ def cmd_methods(args: argparse.Namespace) -> int:
 
     for name, target in sorted(method_table().items()):
         spec = get_method(name).spec
-        print(f"{name:16s} {spec.status:9s} presets: {', '.join(spec.presets):14s} {spec.title}"
+        print(f"{name:16s} {spec.task:12s} {spec.status:9s} presets: {', '.join(spec.presets):14s} {spec.title}"
               + ("" if spec.ranked else " (not ranked)"))
+        if spec.description:
+            print(f"{'':16s} {spec.description}")
     return 0
 
 

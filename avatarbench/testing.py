@@ -34,42 +34,45 @@ def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | No
     ``overrides`` replace preset parameters (e.g. fewer training steps, to keep a test short).
     """
     import io
+    from itertools import islice
 
     import torch
 
-    from avatarbench.benchmarks.runner import training_data
-    from avatarbench.methods.observations import observe
-
-    from avatarbench.datasets.anny_body import AnnyBody
+    from avatarbench.benchmarks.runner import Cell, training_data
+    from avatarbench.benchmarks.tasks import CellContext, task_for
     from avatarbench.datasets.synthetic import SyntheticCape, synthesize
     from avatarbench.geometry import MeshError
-    from avatarbench.methods.base import Method, Query, SubjectData
+    from avatarbench.methods.base import Method
+    from avatarbench.methods.observations import observe
 
     assert isinstance(method_cls, type) and issubclass(method_cls, Method), \
         f"{method_cls!r} is not a subclass of avatarbench.methods.base.Method"
     spec = getattr(method_cls, "spec", None)
     assert spec is not None and spec.name, f"{method_cls.__name__} has no MethodSpec"
     assert preset in spec.presets, f"{spec.name}: no preset {preset!r} (presets: {', '.join(spec.presets)})"
+    task = task_for(spec)
+    registration = task.name != "avatar"
     with tempfile.TemporaryDirectory(prefix="avatarbench-check-") as tmp:
         data = SyntheticCape(synthesize("smoke", seed=0, data_dir=data_dir or tmp, overrides=TINY_DATASET,
                                         progress=False))
-        subject = data.splits["test_subjects"][0]
-        info = data.subject(subject)
-        cloth = info["cloth_types"][0]
-        body = AnnyBody(data.manifest["body_model"]["topology"])
-        fit_refs = [r for r in data.split_frames(subject, "finetune") if r.cloth_type == cloth]
-        test_refs = [r for s in ("interpolation", "extrapolation") for r in data.split_frames(subject, s)
-                     if r.cloth_type == cloth][:max_frames]
-        assert not set(fit_refs) & set(test_refs), "internal error: fitting and test frames overlap"
-        subject_data = SubjectData(subject, cloth, body, torch.tensor([info["shape"]], dtype=torch.float64),
-                                   data.skinning_weights, data.faces,
-                                   tuple(observe(data.load(r), spec, seed, test=False) for r in fit_refs))
+        subject = data.test_subjects[0]
         params = {**spec.presets[preset], **(overrides or {})}
+        cell = Cell(spec.name, preset, tuple(sorted(params.items())), subject, data.cloth_types(subject)[0],
+                    "all" if task.fits_subjects else "none", seed, data.version, "")
+        ctx = CellContext(cell, data, method_cls, None, Path(tmp) / "meshes", ("interpolation", "extrapolation"))
+
+        def observe_frame(ref, test):
+            return observe(data.load(ref), spec, seed, test=test)
+
+        probes = list(islice(task.probes(ctx, observe_frame), max_frames))
+        fit_refs = set(data.split_frames(subject, "finetune")) if task.fits_subjects else set()
+        shown = {(p.frame.subject, p.frame.cloth_type, p.frame.action, p.frame.index) for p in probes}
+        assert not {(r.subject, r.cloth_type, r.action, r.index) for r in fit_refs} & shown, \
+            "internal error: fitting and test frames overlap"
         checkpoint = None
         if method_cls.needs_prepare():
             trainer = method_cls(seed=seed, **params)
-            trainer.prepare(training_data(data, body, data.skinning_weights, method_cls, seed,
-                                          cache_dir=Path(tmp) / "cache"))
+            trainer.prepare(training_data(data, method_cls, seed, cache_dir=Path(tmp) / "cache"))
             buf = io.BytesIO()
             torch.save(trainer.prepared_state(), buf)  # the harness's checkpoint round trip
             checkpoint = buf.getvalue()
@@ -78,16 +81,16 @@ def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | No
             m = method_cls(seed=seed, **params)
             if checkpoint is not None:
                 m.load_prepared_state(torch.load(io.BytesIO(checkpoint), weights_only=False))
-            m.fit(subject_data)
+            if task.fits_subjects:
+                task.fit(m, ctx, observe_frame)
             return m
 
-        registration = spec.task == "registration"
+        n_vertices = data.body_model.n_vertices
         first, second = fitted(), fitted()
-        for ref in test_refs:
-            frame = observe(data.load(ref), spec, seed, test=True)
-            query = (Query.registration_queries(frame, body, spec)[0][1] if registration
-                     else Query.from_frame(frame, oracle=not spec.ranked))
-            meshes = _predicted_meshes(spec, first.predict(query), registration, body.n_vertices)
+        for probe in probes:
+            frame, query = probe.frame, probe.query
+            assert isinstance(query, task.query_type), "internal error: the task made the wrong query type"
+            meshes = _predicted_meshes(spec, first.predict(query), registration, n_vertices)
             for stage, pred in meshes.items():
                 try:
                     pred.validate()
@@ -97,12 +100,12 @@ def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | No
                     offset = float(np.linalg.norm(pred.vertices.mean(0) - frame.body.vertices.mean(0)))
                 else:
                     offset = float(np.linalg.norm(pred.bounds().mean(axis=0) - frame.clothed.bounds().mean(axis=0)))
-                assert offset < 0.2, (f"{spec.name}: {stage} prediction for {ref.action}/{ref.index} is centred "
+                assert offset < 0.2, (f"{spec.name}: {stage} prediction for {frame.action}/{frame.index} is centred "
                                       f"{offset:.2f} m from the query's body; is the pose or translation applied?")
-            again = _predicted_meshes(spec, first.predict(query), registration, body.n_vertices)
+            again = _predicted_meshes(spec, first.predict(query), registration, n_vertices)
             assert all(np.array_equal(again[k].vertices, m.vertices) for k, m in meshes.items()), \
                 f"{spec.name}.predict is not pure: the same query gave a different mesh the second time"
-            other = _predicted_meshes(spec, second.predict(query), registration, body.n_vertices)
+            other = _predicted_meshes(spec, second.predict(query), registration, n_vertices)
             assert all(np.array_equal(other[k].vertices, m.vertices) for k, m in meshes.items()), \
                 f"{spec.name} is not deterministic: two instances with seed {seed} disagree"
 

@@ -54,6 +54,17 @@ def _frames_from_dataset(run, dataset) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def _stored_dataset(run):
+    """The dataset a stored run was scored on: its locator, or (runs stored before locators)
+    the synthetic-cape folder it names."""
+    from avatarbench.datasets.registry import reopen_dataset
+
+    locator = run.get("dataset_locator")
+    if isinstance(locator, str) and locator:
+        return reopen_dataset(json.loads(locator))
+    return reopen_dataset({"name": "synthetic-cape", "path": run["dataset_path"]})
+
+
 def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
     """Rescore every finished cell; returns how many cells were written.
 
@@ -67,11 +78,11 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
     Raises `RescoreError` naming each cell that could not be rescored and the missing files,
     after writing the others; `StoreError` if the store holds no finished cell.
     """
-    from avatarbench.benchmarks.runner import prediction_name
-    from avatarbench.datasets.synthetic import FrameRef, SyntheticCape
+    from avatarbench.benchmarks.tasks import protocol_rows
+    from avatarbench.datasets.dataset import FrameRef
     from avatarbench.geometry import Mesh
-    from avatarbench.leaderboard.store import ResultsStore, StoreError
-    from avatarbench.metrics.protocols import evaluate, get_protocol
+    from avatarbench.leaderboard.store import ResultsStore, StoreError, prediction_name
+    from avatarbench.metrics.protocols import get_protocol
 
     results_dir = Path(results_dir)
     store = ResultsStore(results_dir)
@@ -90,8 +101,7 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
             problems.append(f"cell {state.key} ({run['method']}): {state.problem or 'scores unreadable'}; a "
                             "registration's descent traces are stored only there: re-run the cell")
             continue
-        dataset = SyntheticCape(run["dataset_path"])
-        weights = dataset.skinning_weights
+        dataset = _stored_dataset(run)
         if cell_scores is None:
             frames, rows = _frames_from_dataset(run, dataset), []
         else:
@@ -104,11 +114,8 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
         if frames.empty:
             problems.append(f"cell {state.key} ({run['method']}): no frames to score")
             continue
-        context = {}
-        if registration:
-            from avatarbench.datasets.anny_body import AnnyBody
-
-            context["joint_regressor"] = AnnyBody(dataset.manifest["body_model"]["topology"]).joint_regressor()
+        context = {"joint_regressor": dataset.body_model.joint_regressor()} if registration else \
+            {"gt_part_weights": dataset.skinning_weights}
         missing = []
         for _, f in frames.iterrows():
             prefix = f["stage"] if registration else f["split"]
@@ -126,14 +133,8 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
                 with np.load(path) as z:
                     pred = Mesh(z["vertices"], z["faces"])
             frame = dataset.load(FrameRef(run["subject"], run["cloth_type"], f["action"], int(f["frame"])))
-            if registration:
-                context["gt_body"] = frame.body
-            row = evaluate(pred, frame.clothed, proto, gt_part_weights=weights, seed=int(run["seed"]), **context)
-            base = f[_FRAME_KEYS].to_dict()
-            for m in proto.metrics:
-                rows.append({**base, "metric": m.key, "value": float(row[m.key]), "unit": m.unit,
-                             "higher_is_better": m.higher_is_better, "frame_status": row["status"],
-                             "iou_method": row.get("iou_method"), "mesh_sha256": sha})
+            rows += protocol_rows(f[_FRAME_KEYS].to_dict(), proto, pred, frame, seed=int(run["seed"]), sha=sha,
+                                  **context)
         if missing:
             problems.append(f"cell {state.key} ({run['method']} {run['subject']}/{run['cloth_type']}): "
                             f"{len(missing)} stored prediction(s) missing, e.g. {missing[0]}")

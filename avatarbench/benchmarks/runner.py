@@ -1,15 +1,13 @@
 """Expand a suite into cells, run them, store the results; resume where a run stopped.
 
 A cell is one method (with its preset) x one held-out subject x cloth type x data budget x seed.
-An avatar method's cell fits the method on the subject's fine-tuning frames for that budget,
-predicts every frame of the suite's evaluation splits, and scores each prediction under the
-suite's protocol. A registration method's cell (budget ``all``, split ``test``) registers the
-body to the scan of every ``frame_stride``-th frame of the subject and scores each stage of the
-result (forward / body / body+d) under the suite's registration protocol, with the descent's
-error after each iteration (split ``descent``) for the convergence analysis. Its key
-is a hash of the method config, the dataset version, the protocol and the cell's coordinates:
-a cell already stored as ok is skipped (``overwrite`` re-runs it); a cell that raises is
-stored as failed with its traceback and the run goes on.
+What a cell fits, queries and scores is its method's task (`avatarbench.benchmarks.tasks`:
+avatar, scan registration or image registration); the runner opens the dataset, trains
+across subjects once per method config (`prepare`, checkpointed), times ``fit`` and every
+``predict``, and stores the cell's rows. A cell's key is a hash of the method config, the
+dataset version, the protocol and the cell's coordinates: a cell already stored as ok is
+skipped (``overwrite`` re-runs it); a cell that raises is stored as failed with its traceback
+and the run goes on.
 """
 from __future__ import annotations
 
@@ -34,15 +32,21 @@ __all__ = ["Cell", "expand_cells", "run_suite", "RunSummary"]
 
 @dataclass(frozen=True)
 class Cell:
+    """One unit of work: a method at a preset (``params``: its resolved parameters, sorted
+    items) on one held-out subject in one cloth type, at a data budget
+    (`avatarbench.datasets.dataset.BUDGETS`, or ``none`` for tasks that fit no per-subject
+    frames) and seed, under a protocol."""
+
     method: str
     preset: str
     params: tuple
     subject: str
     cloth_type: str
-    budget: int | str
+    budget: str
     seed: int
     dataset_version: str
     protocol: str
+    frame_stride: int = 1  # every how-many-th frame a registration cell queries
 
     @property
     def key(self) -> str:
@@ -52,11 +56,14 @@ class Cell:
         revision = _protocol_revision(self.protocol)
         if revision != 1:
             fields["protocol_revision"] = revision
+        if self.frame_stride == 1:
+            del fields["frame_stride"]
         payload = json.dumps(fields, sort_keys=True, default=str)
         return hashlib.sha256(payload.encode()).hexdigest()[:20]
 
     def label(self) -> str:
-        return f"{self.method} {self.subject}/{self.cloth_type} budget={self.budget} seed={self.seed}"
+        stride = f" every {self.frame_stride}th frame" if self.frame_stride != 1 else ""
+        return f"{self.method} {self.subject}/{self.cloth_type} budget={self.budget}{stride} seed={self.seed}"
 
 
 def _protocol_revision(name: str) -> int:
@@ -80,51 +87,35 @@ class RunSummary:
     iou_fallbacks: dict = field(default_factory=dict)  # method -> [frames whose exact IoU fell back, frames]
 
 
-def _method_params(method_cls, preset: str, params: dict) -> dict:
-    presets = method_cls.spec.presets
-    if preset not in presets:
-        raise ValueError(f"method {method_cls.spec.name!r} has no preset {preset!r}; presets: {', '.join(presets)}")
-    return {**presets[preset], **params}
-
-
 def expand_cells(suite: Suite, dataset, method_filter: list[str] | None = None) -> list[Cell]:
-    """Every cell of ``suite`` on ``dataset`` (a `SyntheticCape`), in a fixed order."""
+    """Every cell of ``suite`` on ``dataset`` (a `avatarbench.datasets.dataset.Dataset`), in a
+    fixed order."""
+    from avatarbench.benchmarks.suite import SuiteError
+    from avatarbench.benchmarks.tasks import task_for
+    from avatarbench.methods.params import resolve_params
     from avatarbench.methods.registry import get_method
 
-    from avatarbench.benchmarks.suite import SuiteError
-
+    if method_filter:
+        unknown = sorted(set(method_filter) - {m["name"] for m in suite.methods})
+        if unknown:
+            raise ValueError(f"method(s) {unknown} are not in suite {suite.name!r}")
     cells = []
     for m in suite.methods:
         if method_filter and m["name"] not in method_filter:
             continue
         cls = get_method(m["name"])
-        params = _method_params(cls, m["preset"], m["params"])
-        registration = cls.spec.task == "registration"
-        protocol = suite.registration["protocol"] if registration else suite.protocol
+        params = resolve_params(cls, m["preset"], m["params"])  # explicit keys only: they enter the key
+        task = task_for(cls.spec)
+        protocol = task.protocol_name(suite)
         if protocol is None:
             raise SuiteError(f"suite {suite.name!r}: method {m['name']!r} needs the suite's protocol")
-        for subject in dataset.splits["test_subjects"]:
-            for cloth in dataset.subject(subject)["cloth_types"]:
-                for budget in ((_registration_budget(suite),) if registration else suite.budgets):
+        for subject in dataset.test_subjects:
+            for cloth in dataset.cloth_types(subject):
+                for budget in task.budgets(suite):
                     for seed in suite.seeds:
                         cells.append(Cell(m["name"], m["preset"], tuple(sorted(params.items())), subject, cloth,
-                                          budget, seed, dataset.manifest["version"], protocol))
-    if method_filter:
-        unknown = sorted(set(method_filter) - {m["name"] for m in suite.methods})
-        if unknown:
-            raise ValueError(f"method(s) {unknown} are not in suite {suite.name!r}")
+                                          budget, seed, dataset.version, protocol, task.frame_stride(suite)))
     return cells
-
-
-def _registration_budget(suite: Suite) -> str:
-    """A registration cell's budget names the frames it registers: ``all``, or ``every-<k>``
-    for every k-th frame (part of the cell key, so a changed stride is a new cell)."""
-    k = suite.registration["frame_stride"]
-    return "all" if k == 1 else f"every-{k}"
-
-
-def _frame_stride(budget: str) -> int:
-    return 1 if budget == "all" else int(str(budget).split("-", 1)[1])
 
 
 def _peak_memory_mb() -> float:
@@ -147,40 +138,23 @@ class _Stage:
         return False
 
 
-def _save_prediction(mesh, path: Path, **extras: np.ndarray) -> str:
-    """Store a predicted mesh (NPZ, atomically; ``extras`` are per-vertex arrays such as a
-    registration's uncertainty) and return the file's sha256, so metrics can be recomputed
-    without re-running the method."""
-    import io
-
-    from avatarbench.geometry import atomic_write_bytes
-
-    buf = io.BytesIO()
-    np.savez_compressed(buf, vertices=mesh.vertices, faces=mesh.faces, **extras)  # float64: rescoring is exact
-    atomic_write_bytes(path, buf.getvalue())
-    return hashlib.sha256(buf.getvalue()).hexdigest()
-
-
-def training_data(dataset, body, weights, method_cls, seed: int, cache_dir: Path | None = None):
+def training_data(dataset, method_cls, seed: int, cache_dir: Path | None = None):
     """`TrainData` of a dataset's training subjects (every frame of each subject/cloth type),
     with the observations the method asks for."""
-    import torch
-
     from avatarbench.methods.base import SubjectData, TrainData
     from avatarbench.methods.observations import observe
 
     subjects = []
-    for sid in dataset.splits["train_subjects"]:
-        info = dataset.subject(sid)
-        for cloth in info["cloth_types"]:
+    for sid in dataset.train_subjects:
+        body, shape = dataset.subject_body(sid)
+        for cloth in dataset.cloth_types(sid):
             refs = [r for r in dataset.split_frames(sid, "train") if r.cloth_type == cloth]
             frames = tuple(observe(dataset.load(r), method_cls.spec, seed, test=False) for r in refs)
-            subjects.append(SubjectData(sid, cloth, body, torch.tensor([info["shape"]], dtype=torch.float64), weights,
-                                        dataset.faces, frames))
+            subjects.append(SubjectData(sid, cloth, body, shape, dataset.skinning_weights, dataset.faces, frames))
     return TrainData(tuple(subjects), dataset_version=dataset.version, cache_dir=cache_dir)
 
 
-def _prepare(method, cell: Cell, dataset, body, weights, results_dir: Path, timings: list) -> None:
+def _prepare(method, cell: Cell, dataset, results_dir: Path, timings: list) -> None:
     """Cross-subject training on the training subjects, once per method config and dataset
     version: the checkpoint is written atomically and later cells load it."""
     import io
@@ -189,9 +163,8 @@ def _prepare(method, cell: Cell, dataset, body, weights, results_dir: Path, timi
 
     from avatarbench.geometry import atomic_write_bytes
 
-    params = list(cell.params)
-    if method.prepare_keys is not None:  # only what training depends on: inference settings reuse it
-        params = [(k, v) for k, v in params if k in method.prepare_keys]
+    # only what training depends on: changing an inference key reuses the checkpoint
+    params = [(k, v) for k, v in cell.params if k in method.prepare_keys]
     key = hashlib.sha256(json.dumps({"params": params, "method": cell.method, "seed": cell.seed,
                                      "version": method.spec.version, "dataset": cell.dataset_version},
                                     sort_keys=True, default=str).encode()).hexdigest()[:20]
@@ -200,8 +173,7 @@ def _prepare(method, cell: Cell, dataset, body, weights, results_dir: Path, timi
         with _Stage("load-checkpoint", timings):
             method.load_prepared_state(torch.load(path, weights_only=False))
         return
-    train = training_data(dataset, body, weights, type(method), cell.seed,
-                          cache_dir=results_dir / "checkpoints" / "shared")
+    train = training_data(dataset, type(method), cell.seed, cache_dir=results_dir / "checkpoints" / "shared")
     with _Stage("prepare", timings):
         method.prepare(train)
     buf = io.BytesIO()
@@ -209,120 +181,22 @@ def _prepare(method, cell: Cell, dataset, body, weights, results_dir: Path, timi
     atomic_write_bytes(path, buf.getvalue())
 
 
-SCORE_COLUMNS = ["method", "subject", "cloth_type", "budget", "seed", "split", "stage", "iteration", "view", "action",
-                 "frame",
-                 "metric", "value", "unit", "higher_is_better", "frame_status", "iou_method", "mesh_sha256"]
-
-
-def prediction_name(action: str, index: int, view: int = -1) -> str:
-    """The stem of a stored prediction's file (after its split or stage): action, frame and,
-    for image queries, the view's yaw."""
-    return f"{action}-{index:04d}" + (f"-yaw{view:03d}" if view >= 0 else "")
-
-
-_TRACE_LENGTH = 10  # the least a descent trace is reported over (LVD: converged within 10)
-
-
-def _registration_rows(cell: Cell, method, cls, dataset, body, weights, protocol, mesh_dir: Path,
-                       predict_stage: dict) -> list[dict]:
-    """Register the frames of the cell's subject its budget names (`_registration_budget`) and
-    score each stage, the descent trace (error per iteration and body region) and the spread of
-    the result."""
-    from functools import partial
-
-    from avatarbench.methods.base import Query
-    from avatarbench.methods.observations import observe
-    from avatarbench.metrics.masks import BODY_REGIONS, part_mask
-
-    regressor = body.joint_regressor()
-    regions = {name: part_mask(weights, parts) for name, parts in BODY_REGIONS.items()}
-    refs = [r for r in dataset.split_frames(cell.subject, "all")
-            if r.cloth_type == cell.cloth_type][::_frame_stride(cell.budget)]
-    rows = []
-
-    def add(view, split, stage, iteration, ref, metric, value, unit, status="ok", sha=None, higher=False):
-        rows.append({"method": cell.method, "subject": cell.subject, "cloth_type": cell.cloth_type,
-                     "budget": str(cell.budget), "seed": cell.seed, "split": split, "stage": stage,
-                     "iteration": iteration, "view": view, "action": ref.action, "frame": ref.index,
-                     "metric": metric, "value": float(value), "unit": unit, "higher_is_better": higher,
-                     "frame_status": status, "iou_method": None, "mesh_sha256": sha})
-
-    for ref in refs:
-        frame = observe(dataset.load(ref), cls.spec, cell.seed, test=True)
-        # image methods: one query per view (LVD Table 1's yaws); scan methods: one per frame
-        for view, query in Query.registration_queries(frame, body, cls.spec):
-            _score_registration(method, cell, query, frame, protocol, regressor, regions, mesh_dir,
-                                prediction_name(ref.action, ref.index, view), predict_stage, partial(add, view))
-    return rows
-
-
-def _score_registration(method, cell: Cell, query, frame, protocol, regressor, regions, mesh_dir: Path, name: str,
-                        predict_stage: dict, add) -> None:
-    """Predict one registration query and ``add`` the rows of its stages, descent and spread
-    (``frame`` names the rows and is the ground truth)."""
-    from avatarbench.methods.base import Registration
-    from avatarbench.metrics.protocols import evaluate
-
-    w, c = time.perf_counter(), time.process_time()
-    try:
-        result = method.predict(query)
-        if not isinstance(result, Registration):
-            raise TypeError(f"{cell.method}.predict returned {type(result).__name__}, not a Registration")
-        frame_error = None
-    except Exception as exc:  # every stage of a failed frame gets the protocol's penalties
-        result, frame_error = None, f"{type(exc).__name__}: {exc}"
-    predict_stage["wall_s"] += time.perf_counter() - w
-    predict_stage["cpu_s"] += time.process_time() - c
-    stages = result.stages if result is not None else dict.fromkeys(method.registration_stages)
-    for stage, mesh in stages.items():
-        row = evaluate(mesh, frame.clothed, protocol, gt_body=frame.body, joint_regressor=regressor, seed=cell.seed)
-        status = "failed" if frame_error else row["status"]
-        sha = None
-        if mesh is not None and mesh.n_vertices:
-            extras = {}
-            if stage == "forward" and result.uncertainty is not None:
-                extras["uncertainty"] = np.asarray(result.uncertainty, dtype=np.float64)
-            sha = _save_prediction(mesh, mesh_dir / f"{stage}-{name}.npz", **extras)
-        for m in protocol.metrics:
-            add("test", stage, -1, frame, m.key, row[m.key], m.unit, status, sha)
-    if result is None:
-        return
-    if result.uncertainty is not None:
-        add("test", "forward", -1, frame, "uncertainty_mm", float(np.mean(result.uncertainty)) * 1000, "mm")
-    if result.init_spread_m is not None:
-        add("test", "forward", -1, frame, "init_spread_mm", result.init_spread_m * 1000, "mm")
-    trace = result.trace
-    if trace is not None:
-        add("test", "forward", -1, frame, "iterations", trace.iterations, "")
-        add("test", "forward", -1, frame, "converged", float(trace.converged), "", higher=True)
-        # a converged descent stays where it stopped: pad to the method's iteration cap so
-        # every frame contributes to every iteration's mean
-        pad = max(0, max(_TRACE_LENGTH, trace.max_iterations) + 1 - len(trace.vertices))
-        steps = list(zip(trace.vertices, trace.seconds)) + [(trace.vertices[-1], trace.seconds[-1])] * pad
-        for k, (verts, seconds) in enumerate(steps):
-            err = np.linalg.norm(verts - frame.body.vertices, axis=1) * 100
-            add("descent", "forward", k, frame, "descent_vertex_error_cm", err.mean(), "cm")
-            for region, mask in regions.items():
-                add("descent", "forward", k, frame, f"descent_vertex_error_cm_{region}", err[mask].mean(), "cm")
-            add("descent", "forward", k, frame, "descent_seconds", seconds, "s")
-
-
-def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, eval_splits: tuple[str, ...],
+def run_cell(cell: Cell, dataset_locator: dict, results_dir: str, suite_name: str, eval_splits: tuple[str, ...],
              device: str = "cpu", suite_source: str = "", suite_text: str = "") -> str:
     """Run one cell and store it; returns its status. Safe to call in a worker process.
 
+    ``dataset_locator`` opens the dataset (`avatarbench.datasets.registry.reopen_dataset`).
     The runs row keeps the suite's source (a path or ``avatarbench:<name>``), its YAML text and
     that text's sha256, so tables render from the store alone and a suite file changed since
     the run can be reported."""
     import torch
 
-    from avatarbench.datasets.anny_body import AnnyBody
-    from avatarbench.datasets.synthetic import SyntheticCape
+    from avatarbench.benchmarks.tasks import SCORE_COLUMNS, CellContext, task_for, timed_predict
+    from avatarbench.datasets.registry import reopen_dataset
     from avatarbench.leaderboard.store import ResultsStore, provenance
-    from avatarbench.methods.base import Query, SubjectData
     from avatarbench.methods.observations import observe
     from avatarbench.methods.registry import get_method
-    from avatarbench.metrics.protocols import evaluate, get_protocol
+    from avatarbench.metrics.protocols import get_protocol
 
     flush_denormals()  # a worker process: before its first torch operation
     store = ResultsStore(results_dir)
@@ -330,77 +204,45 @@ def run_cell(cell: Cell, dataset_path: str, results_dir: str, suite_name: str, e
     t0 = time.perf_counter()
     timings: list[dict] = []
     rows: list[dict] = []
-    status, error, method_version, n_fit_frames = "ok", None, None, None
+    status, error, method_version, n_fit_frames, ranked = "ok", None, None, None, None
     torch.manual_seed(cell.seed)
     np.random.seed(cell.seed)
     try:
-        dataset = SyntheticCape(dataset_path)
+        dataset = reopen_dataset(dataset_locator)
         cls = get_method(cell.method)
-        method_version = cls.spec.version
+        method_version, ranked = cls.spec.version, cls.spec.ranked
         method = cls(seed=cell.seed, device=device, **dict(cell.params))
-        info = dataset.subject(cell.subject)
-        body = AnnyBody(dataset.manifest["body_model"]["topology"])
-        shape = torch.tensor([info["shape"]], dtype=torch.float64)
-        weights = dataset.skinning_weights
+        task = task_for(cls.spec)
 
-        def subject_data(refs):
-            return SubjectData(cell.subject, cell.cloth_type, body, shape, weights, dataset.faces,
-                               tuple(observe(dataset.load(r), cls.spec, cell.seed, test=False) for r in refs))
+        def observe_frame(ref, test: bool):
+            return observe(dataset.load(ref), cls.spec, cell.seed, test=test)
 
         if cls.needs_prepare():
-            _prepare(method, cell, dataset, body, weights, Path(results_dir), timings)
-        protocol = get_protocol(cell.protocol)
-        mesh_dir = Path(results_dir) / "meshes" / cell.key
-        predict_stage = {"stage": "predict", "wall_s": 0.0, "cpu_s": 0.0, "peak_memory_mb": 0.0}
-        if cls.spec.task == "registration":
-            rows = _registration_rows(cell, method, cls, dataset, body, weights, protocol, mesh_dir, predict_stage)
-        else:
-            fit_refs = [r for r in dataset.split_frames(cell.subject, "finetune", cell.budget)
-                        if r.cloth_type == cell.cloth_type]
-            n_fit_frames = len(fit_refs)
+            _prepare(method, cell, dataset, Path(results_dir), timings)
+        ctx = CellContext(cell, dataset, cls, get_protocol(cell.protocol), Path(results_dir) / "meshes" / cell.key,
+                          tuple(eval_splits))
+        if task.fits_subjects:
             with _Stage("fit", timings):
-                method.fit(subject_data(fit_refs))
-            for split in eval_splits:
-                for ref in dataset.split_frames(cell.subject, split):
-                    if ref.cloth_type != cell.cloth_type:
-                        continue
-                    frame = observe(dataset.load(ref), cls.spec, cell.seed, test=True)
-                    query = Query.from_frame(frame, oracle=not cls.spec.ranked)
-                    w, c = time.perf_counter(), time.process_time()
-                    try:
-                        pred = method.predict(query)
-                    except Exception as exc:  # a failed frame gets the protocol's penalties
-                        pred, frame_error = None, f"{type(exc).__name__}: {exc}"
-                    else:
-                        frame_error = None
-                    predict_stage["wall_s"] += time.perf_counter() - w
-                    predict_stage["cpu_s"] += time.process_time() - c
-                    row = evaluate(pred, frame.clothed, protocol, gt_part_weights=weights, seed=cell.seed)
-                    if frame_error:
-                        row["status"], row["error"] = "failed", frame_error
-                    sha = None
-                    if pred is not None and pred.n_vertices:
-                        sha = _save_prediction(pred, mesh_dir / f"{split}-{prediction_name(ref.action, ref.index)}.npz")
-                    for m in protocol.metrics:
-                        rows.append({"method": cell.method, "subject": cell.subject, "cloth_type": cell.cloth_type,
-                                     "budget": str(cell.budget), "seed": cell.seed, "split": split, "stage": "",
-                                     "iteration": -1, "view": -1, "action": ref.action, "frame": ref.index, "metric": m.key,
-                                     "value": float(row[m.key]), "unit": m.unit,
-                                     "higher_is_better": m.higher_is_better, "frame_status": row["status"],
-                                     "iou_method": row.get("iou_method"), "mesh_sha256": sha})
-        predict_stage["peak_memory_mb"] = _peak_memory_mb()
-        timings.append(predict_stage)
+                n_fit_frames = task.fit(method, ctx, observe_frame)
+        clock = {"stage": "predict", "wall_s": 0.0, "cpu_s": 0.0, "peak_memory_mb": 0.0}
+        for probe in task.probes(ctx, observe_frame):
+            prediction, frame_error = timed_predict(method, probe.query, clock)
+            rows += task.score(ctx, method, probe, prediction, frame_error)
+        clock["peak_memory_mb"] = _peak_memory_mb()
+        timings.append(clock)
     except Exception as exc:
         status, error = "failed", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"
     run = {
-        "method": cell.method, "method_version": method_version, "preset": cell.preset,
+        "method": cell.method, "method_version": method_version, "ranked": ranked, "preset": cell.preset,
         "method_config": dict(cell.params),
         "subject": cell.subject, "cloth_type": cell.cloth_type, "budget": str(cell.budget), "seed": cell.seed,
-        "dataset": "synthetic-cape", "dataset_version": cell.dataset_version, "protocol": cell.protocol,
+        "frame_stride": cell.frame_stride,
+        "dataset": dataset_locator.get("name"), "dataset_version": cell.dataset_version, "protocol": cell.protocol,
+        "dataset_locator": json.dumps(dataset_locator, sort_keys=True),
         "protocol_revision": _protocol_revision(cell.protocol),
         "suite": suite_name, "suite_source": suite_source, "suite_text": suite_text,
         "suite_sha256": hashlib.sha256(suite_text.encode()).hexdigest() if suite_text else None,
-        "eval_splits": list(eval_splits), "dataset_path": dataset_path,
+        "eval_splits": list(eval_splits), "dataset_path": dataset_locator.get("path", dataset_locator.get("root")),
         "status": status, "error": error, "started": started.isoformat(), "device": device,
         "n_fit_frames": n_fit_frames,
         "duration_s": time.perf_counter() - t0, **provenance(),
@@ -419,15 +261,11 @@ def run_suite(suite: Suite, *, results_dir: str | Path, data_dir: str | Path | N
     """
     from tqdm import tqdm
 
-    from avatarbench.datasets.synthetic import SyntheticCape, synthesize
+    from avatarbench.datasets.registry import open_dataset
     from avatarbench.leaderboard.store import ResultsStore
 
     flush_denormals()  # before data generation starts torch's threads
-    ds = suite.dataset
-    if ds.get("name") != "synthetic-cape":
-        raise ValueError(f"suite {suite.name!r}: dataset {ds.get('name')!r} is not supported yet (synthetic-cape is)")
-    dataset = SyntheticCape(synthesize(ds.get("preset", "smoke"), seed=int(ds.get("seed", 0)), data_dir=data_dir,
-                                       overrides=ds.get("overrides"), progress=progress))
+    dataset = open_dataset(suite.dataset, data_dir=data_dir, base_dir=suite.base_dir, progress=progress)
     cells = expand_cells(suite, dataset, methods)
     store = ResultsStore(results_dir)
     todo = []
@@ -441,7 +279,7 @@ def run_suite(suite: Suite, *, results_dir: str | Path, data_dir: str | Path | N
             todo.append(c)
     summary.skipped = len(cells) - len(todo)
     bar = tqdm(total=len(todo), desc=f"suite {suite.name}", unit="cell", disable=not progress, file=sys.stderr)
-    args = (str(dataset.path), str(results_dir), suite.name, suite.eval_splits, device, suite.source, suite.text)
+    args = (dataset.locator(), str(results_dir), suite.name, suite.eval_splits, device, suite.source, suite.text)
 
     def done(cell: Cell, status: str) -> None:
         summary.ran += 1

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import yaml
 
+from avatarbench.leaderboard.table_spec import TableSpec, TableSpecError
+
 __all__ = ["Suite", "TableSpec", "load_suite", "load_suite_text", "list_suites", "stored_suite", "SuiteError"]
 
 _KNOWN_KEYS = {"name", "description", "dataset", "protocol", "methods", "budgets", "seeds", "eval_splits", "tables",
@@ -15,48 +17,11 @@ _KNOWN_KEYS = {"name", "description", "dataset", "protocol", "methods", "budgets
 # registration methods (LVD, chamfer-fit): their protocol and every how-many-th frame of each
 # test subject they register (fitting every frame of a long sequence adds little)
 _REGISTRATION_DEFAULTS = {"protocol": "lvd-registration-v1", "frame_stride": 1}
-PLOTS = ("budget", "convergence", "bars")
 _METHOD_KEYS = ("name", "preset", "params")
-# what a table's rows, columns and where may name: the fields of score rows (and of timing rows)
-_TABLE_FIELDS = ("method", "subject", "cloth_type", "budget", "seed", "split", "stage", "iteration", "view", "action",
-                 "frame", "device", "subject_cloth")
-_TABLE_KEYS = ("name", "title", "rows", "columns", "metrics", "where", "source", "plot", "average", "reported",
-               "column_order")
 
 
 class SuiteError(ValueError):
     """A suite file that cannot be used; the message names the file and the problem."""
-
-
-@dataclass(frozen=True)
-class TableSpec:
-    """A table: ``rows`` and ``columns`` are score fields (method, split, budget, ...);
-    one block of columns per metric; ``where`` filters rows first.
-
-    ``source: timings`` tabulates a harness stage's wall time instead of scores (metric
-    ``<stage>_s``, e.g. ``fit_s``; the column ``subject_cloth`` is "subject-cloth type"), as
-    MetaAvatar's per-subject fine-tuning-time table. ``plot: budget`` also draws each metric
-    against the number of fitting frames, one line per method; ``plot: convergence`` each
-    metric against the descent iteration and the seconds (LVD's convergence figure); ``plot:
-    bars`` each metric as bars per row (`avatarbench table --plots`). ``average: true`` adds
-    a column ``avg``: per subject the mean over the other columns (LVD Table 1's average over
-    viewing angles). ``reported``
-    names a table of `avatarbench.leaderboard.reported` printed beside this one (the paper's
-    own numbers on its own data, labelled as such). ``column_order`` lists column values to
-    show first, in that order (e.g. the registration stages); others follow as they appear.
-    """
-
-    name: str
-    title: str
-    rows: str
-    columns: str
-    metrics: tuple[str, ...]
-    where: dict = field(default_factory=dict)
-    source: str = "scores"
-    plot: str | None = None
-    average: bool = False
-    reported: str | None = None
-    column_order: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -73,6 +38,14 @@ class Suite:
     source: str
     registration: dict = field(default_factory=lambda: dict(_REGISTRATION_DEFAULTS))
     text: str = ""  # the YAML as read, stored with every run
+
+    @property
+    def base_dir(self) -> Path | None:
+        """The folder of the suite's file, against which relative dataset paths are taken
+        (None for a shipped suite)."""
+        if self.source.startswith("avatarbench:"):
+            return None
+        return Path(self.source).resolve().parent
 
     @property
     def sha256(self) -> str:
@@ -188,38 +161,19 @@ def load_suite_text(text: str, source: str) -> Suite:
         methods.append({"preset": "smoke", "params": {}, **m})
     tables = []
     for t in data.get("tables", []):
-        if not isinstance(t, dict):
-            raise SuiteError(f"{source}: each table is a mapping, got {t!r}")
-        label = f"table {t.get('name', len(tables) + 1)!r}"
-        _check_keys(source, label, t, _TABLE_KEYS)
-        for required in ("name", "metrics"):
-            if required not in t:
-                raise SuiteError(f"{source}: {label}: missing required key {required!r}")
         try:
-            tables.append(TableSpec(name=t["name"], title=t.get("title", t["name"]), rows=t.get("rows", "method"),
-                                    columns=t.get("columns", "split"), metrics=tuple(t["metrics"]),
-                                    where={k: str(v) for k, v in (t.get("where") or {}).items()},
-                                    source=t.get("source", "scores"), plot=t.get("plot"),
-                                    average=bool(t.get("average", False)), reported=t.get("reported"),
-                                    column_order=tuple(str(c) for c in t.get("column_order") or ())))
-        except (KeyError, TypeError) as exc:
-            raise SuiteError(f"{source}: {label}: {exc}") from exc
-        for role, names in (("rows", [tables[-1].rows]), ("columns", [tables[-1].columns]),
-                            ("where", list(tables[-1].where))):
-            bad = [n for n in names if n not in _TABLE_FIELDS]
-            if bad:
-                raise SuiteError(f"{source}: {label}: {role} names unknown field(s) {bad}; "
-                                 f"fields: {', '.join(_TABLE_FIELDS)}")
-        if tables[-1].source not in ("scores", "timings") or tables[-1].plot not in (None, *PLOTS):
-            raise SuiteError(f"{source}: table {t['name']!r}: source is 'scores' or 'timings', "
-                             f"plot is one of {', '.join(PLOTS)} or absent")
-        if tables[-1].reported is not None:
-            from avatarbench.leaderboard.reported import reported_tables
+            tables.append(TableSpec.from_mapping(t, position=len(tables) + 1))
+        except TableSpecError as exc:
+            raise SuiteError(f"{source}: {exc}") from exc
+    from avatarbench.datasets.dataset import check_budget
+    from avatarbench.datasets.errors import DatasetError
+    from avatarbench.datasets.registry import check_dataset_spec
 
-            if tables[-1].reported not in reported_tables():
-                raise SuiteError(f"{source}: table {t['name']!r}: unknown reported table {tables[-1].reported!r}; "
-                                 f"known: {', '.join(reported_tables())}")
-    budgets = tuple(b if b == "one" else int(b) for b in data.get("budgets", [1]))
+    try:
+        budgets = tuple(check_budget(b) for b in data.get("budgets", ["all"]))
+        check_dataset_spec(data["dataset"], source)
+    except DatasetError as exc:
+        raise SuiteError(f"{source}: {exc}" if not str(exc).startswith(source) else str(exc)) from exc
     return Suite(name=data["name"], description=data.get("description", ""), dataset=data["dataset"],
                  protocol=data.get("protocol"), methods=tuple(methods), budgets=budgets,
                  seeds=tuple(int(s) for s in data.get("seeds", [0])),

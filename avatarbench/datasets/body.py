@@ -193,6 +193,20 @@ class LinearBlendBody(BodyModel):
         self._posedirs = None if posedirs is None else torch.as_tensor(np.asarray(posedirs, dtype=np.float64))
         self._j_regressor = torch.as_tensor(np.asarray(j_regressor, dtype=np.float64))
 
+    def with_template(self, v_template: np.ndarray, name: str | None = None) -> "LinearBlendBody":
+        """The same model on another rest mesh (e.g. a subject's registered minimal shape, as
+        CAPE gives it): blend shapes, regressor and weights are shared."""
+        import copy
+
+        v = np.asarray(v_template, dtype=np.float64)
+        if v.shape != tuple(self._template.shape):
+            raise BodyModelError(f"{name or self.name}: template has shape {v.shape}, the model has "
+                                 f"{tuple(self._template.shape)}")
+        out = copy.copy(self)
+        out._template = torch.as_tensor(v)
+        out.name = name or self.name
+        return out
+
     def rest_vertices(self, shape: torch.Tensor) -> torch.Tensor:
         shape = torch.as_tensor(shape, dtype=torch.float64).reshape(-1, self.shape_size)
         return self._template + torch.einsum("vcs,bs->bvc", self._shapedirs, shape)

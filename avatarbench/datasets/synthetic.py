@@ -31,24 +31,24 @@ import shutil
 import sys
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
-from typing import Iterator
+from typing import ClassVar, Iterator
 
 import numpy as np
 import torch
 
 from avatarbench.datasets.anny_body import LIGHT_TOPOLOGY
+from avatarbench.datasets.dataset import Dataset, FrameRef, SplitProtocol
 from avatarbench.datasets.errors import DatasetError
 from avatarbench.datasets.frame import Frame, load_frame_npz
 from avatarbench.geometry import Mesh, atomic_write_bytes
 from avatarbench.metrics.volume import self_intersecting_vertices
 
-__all__ = ["SyntheticPreset", "PRESETS", "synthesize", "SyntheticCape", "FrameRef", "default_data_dir",
-           "GENERATOR_VERSION", "BUDGETS"]
+__all__ = ["SyntheticPreset", "PRESETS", "synthesize", "SyntheticCape", "default_data_dir", "GENERATOR_VERSION"]
 
 GENERATOR_VERSION = "6"
 DATASET_NAME = "synthetic-cape"
-BUDGETS = (1, 2, 5, 10, 20, "one")  # subsampling rates of the fine-tuning frames; "one": 1 per sequence
 
 
 @dataclass(frozen=True)
@@ -301,7 +301,6 @@ def synthesize(
                 "finetune_actions": list(preset.finetune_actions),
                 "test_actions": [a for a in preset.actions if a not in preset.finetune_actions],
                 "interpolation": {"every": preset.interpolation_every, "offset": preset.interpolation_offset},
-                "budgets": list(BUDGETS),
             },
             "garments": preset.garments, "frames": frames_stats, "sequences": sequences, "dropped_frames": dropped,
             "build_seconds": round(time.perf_counter() - started, 2),
@@ -319,9 +318,6 @@ def synthesize(
     return final
 
 
-_SPLIT_WORDS = {"train": "training", "val": "validation", "test": "test"}
-
-
 def _subject_split(index: int, preset: SyntheticPreset) -> str:
     if index < preset.n_train_subjects:
         return "train"
@@ -334,23 +330,15 @@ def _npy_bytes(a: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-@dataclass(frozen=True)
-class FrameRef:
-    """Where a frame lives in a dataset."""
-
-    subject: str
-    cloth_type: str
-    action: str
-    index: int
-
-
 @dataclass
-class SyntheticCape:
+class SyntheticCape(Dataset):
     """A generated dataset on disk: its manifest, splits and frames."""
 
+    name: ClassVar[str] = DATASET_NAME
     path: Path
     manifest: dict = field(init=False)
     faces: np.ndarray = field(init=False)
+    split_protocol: SplitProtocol = field(init=False)
 
     def __post_init__(self):
         self.path = Path(self.path)
@@ -367,13 +355,18 @@ class SyntheticCape:
             raise DatasetError(f"{mpath}: made by generator version {self.manifest.get('generator_version')}, "
                                f"this avatarbench reads version {GENERATOR_VERSION}; regenerate it")
         self.faces = np.load(self.path / self.manifest["faces"], allow_pickle=False)
+        sp = self.manifest["splits"]
+        self.split_protocol = SplitProtocol(
+            tuple(sp["train_subjects"]), tuple(sp["test_subjects"]), tuple(sp["finetune_actions"]),
+            tuple(sp["test_actions"]), sp["interpolation"]["every"], sp["interpolation"]["offset"],
+            val_subjects=tuple(sp.get("val_subjects", ())))
 
     @property
     def version(self) -> str:
         """The dataset version (hash of the generator version and parameters)."""
         return self.manifest["version"]
 
-    @property
+    @cached_property
     def skinning_weights(self) -> np.ndarray:
         return np.load(self.path / self.manifest["skinning_weights"], allow_pickle=False)
 
@@ -398,50 +391,21 @@ class SyntheticCape:
                         if st["kept"]:
                             yield FrameRef(sid, cloth, action, st["index"])
 
-    def split_frames(self, subject: str, split: str, budget: int | str = 1) -> list[FrameRef]:
-        """Frames of one subject for a split.
+    @cached_property
+    def body_model(self):
+        """Anny on the dataset's topology (`avatarbench.datasets.anny_body.AnnyBody`)."""
+        from avatarbench.datasets.anny_body import AnnyBody
 
-        ``"train"`` / ``"val"``: every frame of a training / validation subject; ``"all"``:
-        every frame of any subject (body fitting scores a test subject's every frame). For a
-        test subject: ``"finetune"``
-        (fine-tuning actions without the interpolation frames, subsampled by ``budget``: a rate
-        from `BUDGETS`, or ``"one"`` for the first frame of each sequence), ``"interpolation"``
-        (the held-out frames of the fine-tuning actions) and ``"extrapolation"`` (the unseen
-        test actions).
-        """
-        info, sp = self.subject(subject), self.splits
-        every, offset = sp["interpolation"]["every"], sp["interpolation"]["offset"]
-        refs = list(self.frame_refs(subject))
-        if split == "all":
-            return refs
-        if split in ("train", "val"):
-            if info["split"] != split:
-                raise DatasetError(f"{subject} is a {_SPLIT_WORDS[info['split']]} subject, not a "
-                                   f"{_SPLIT_WORDS[split]} one")
-            return refs
-        if info["split"] != "test":
-            raise DatasetError(f"{subject} is a {_SPLIT_WORDS[info['split']]} subject; only split {info['split']!r} "
-                               "applies")
-        if split == "extrapolation":
-            return [r for r in refs if r.action in sp["test_actions"]]
-        held = [r for r in refs if r.action in sp["finetune_actions"] and r.index % every == offset]
-        if split == "interpolation":
-            return held
-        if split != "finetune":
-            raise DatasetError(f"unknown split {split!r}; use train, finetune, interpolation or extrapolation")
-        pool = [r for r in refs if r.action in sp["finetune_actions"] and r.index % every != offset]
-        if budget == "one":
-            firsts = {}
-            for r in pool:
-                firsts.setdefault((r.cloth_type, r.action), r)
-            return list(firsts.values())
-        if budget not in BUDGETS:
-            raise DatasetError(f"unknown budget {budget!r}; use one of {BUDGETS}")
-        out = []
-        for key in dict.fromkeys((r.cloth_type, r.action) for r in pool):
-            seq = [r for r in pool if (r.cloth_type, r.action) == key]
-            out += seq[:: int(budget)]
-        return out
+        return AnnyBody(self.manifest["body_model"]["topology"])
+
+    def subject_body(self, subject: str):
+        return self.body_model, torch.tensor([self.subject(subject)["shape"]], dtype=torch.float64)
+
+    def cloth_types(self, subject: str) -> list[str]:
+        return list(self.subject(subject)["cloth_types"])
+
+    def locator(self) -> dict:
+        return {"name": self.name, "path": str(self.path)}
 
     def garment_labels(self, subject: str, cloth_type: str) -> tuple[np.ndarray, list[str]]:
         """(V,) int8 garment index per vertex (-1 bare) and the garments' names, for one

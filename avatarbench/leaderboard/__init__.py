@@ -1,1 +1,2 @@
-"""Results store, tables, plots and the static leaderboard."""
+"""Results store, table specs, the report every reader of results shares (tables, ranking,
+notes), plots and the static leaderboard."""

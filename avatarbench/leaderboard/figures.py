@@ -1,7 +1,16 @@
-"""Matplotlib figures for tables and the site, rendered off-screen to PNG bytes."""
+"""Matplotlib figures for tables and the site, rendered off-screen to PNG bytes: a table's
+plots (`table_plots`: metric against the fitting frames, convergence of a descent, bars) and
+the helpers that lay them out. Units come from the metrics' declarations
+(`avatarbench.metrics.declarations`)."""
 from __future__ import annotations
 
-__all__ = ["new_figure", "figure_png"]
+import numpy as np
+import pandas as pd
+
+from avatarbench.leaderboard.table_spec import TableSpec
+from avatarbench.metrics.declarations import metric_info
+
+__all__ = ["new_figure", "figure_png", "budget_plot", "convergence_plot", "bar_plot", "table_plots"]
 
 
 def new_figure(width: float, height: float, ncols: int = 1):
@@ -20,7 +29,6 @@ def figure_png(fig, ax, ylabel: str, title: str, title_size: int = 10) -> bytes:
     import io
 
     import matplotlib.pyplot as plt
-    import numpy as np
 
     axes = np.atleast_1d(ax)
     axes[0].set_ylabel(ylabel)
@@ -34,3 +42,100 @@ def figure_png(fig, ax, ylabel: str, title: str, title_size: int = 10) -> bytes:
     fig.savefig(buf, format="png")
     plt.close(fig)
     return buf.getvalue()
+
+
+def budget_plot(rows: pd.DataFrame, runs: pd.DataFrame, spec: TableSpec, metric: str) -> bytes:
+    """PNG: ``metric`` (mean over subjects) against the number of fitting frames, one line per
+    method, from a table's rows (with their ``cell``) and the runs (``n_fit_frames``); the
+    table's ``where`` filter applies (e.g. one evaluation split), but for the budget."""
+    df = rows[rows["metric"] == metric]
+    for key, value in spec.where.items():
+        if key != "budget":
+            df = df[df[key].astype(str) == value]
+    frames = runs[runs["status"] == "ok"][["cell", "n_fit_frames"]] if "n_fit_frames" in runs.columns else None
+    if frames is None or df.empty:
+        raise ValueError(f"{spec.name}: no scores of {metric!r} with fitting-frame counts to plot")
+    df = df.merge(frames, on="cell")
+    per_subject = df.groupby(["method", "n_fit_frames", "subject"])["value"].mean().reset_index()
+    mean = per_subject.groupby(["method", "n_fit_frames"])["value"].mean().reset_index()
+    fig, ax = new_figure(6, 3.6)
+    for method, g in mean.groupby("method", sort=False):
+        g = g.sort_values("n_fit_frames")
+        ax.plot(g["n_fit_frames"], g["value"], marker="o", label=method)
+    ax.set_xscale("log")
+    ticks = sorted(set(mean["n_fit_frames"].astype(int)))
+    ax.set_xticks(ticks, [str(t) for t in ticks])
+    ax.minorticks_off()
+    ax.set_xlabel("fitting frames per subject/cloth type")
+    unit = metric_info(metric).unit
+    return figure_png(fig, ax, f"{metric} [{unit}]" if unit else metric, spec.title, title_size=9)
+
+
+def convergence_plot(scores: pd.DataFrame, spec: TableSpec) -> bytes:
+    """PNG: each of the table's error metrics (mean over subjects) against the descent
+    iteration, one line per method and metric (LVD's convergence figure: all vertices and each
+    body region); a table's ``where`` filter applies. When the table has a metric in seconds
+    (``descent_seconds``), a second panel draws the same errors against the mean seconds at
+    each iteration (LVD's error-vs-time plot)."""
+    df = scores[scores["metric"].isin(spec.metrics)]
+    for key, value in spec.where.items():
+        df = df[df[key].astype(str) == value]
+    if df.empty or "iteration" not in df.columns:
+        raise ValueError(f"{spec.name}: no per-iteration scores to plot")
+    df = df.assign(unit=df["metric"].map(lambda m: metric_info(m).unit))
+    per_subject = df.groupby(["method", "metric", "unit", "iteration", "subject"], sort=False)["value"].mean()
+    mean = per_subject.groupby(["method", "metric", "unit", "iteration"], sort=False).mean().reset_index()
+    seconds = mean[mean["unit"] == "s"]
+    errors = mean[mean["unit"] != "s"]
+    if errors.empty:
+        raise ValueError(f"{spec.name}: no per-iteration errors to plot")
+    fig, axes = new_figure(10 if len(seconds) else 6, 3.6, ncols=2 if len(seconds) else 1)
+    axes = np.atleast_1d(axes)
+    for (method, metric), g in errors.groupby(["method", "metric"], sort=False):
+        g = g.sort_values("iteration")
+        region = metric.rsplit("_cm_", 1)[1] if "_cm_" in metric else "all vertices"
+        style = {"marker": "o", "markersize": 3, "linewidth": 2.0 if region == "all vertices" else 1.0}
+        axes[0].plot(g["iteration"], g["value"], label=f"{method}: {region}", **style)
+        t = seconds[seconds["method"] == method].set_index("iteration")["value"]
+        if len(seconds) and len(t):
+            axes[1].plot(t.reindex(g["iteration"]).to_numpy(), g["value"], label=f"{method}: {region}", **style)
+    axes[0].set_xlabel("iteration")
+    if len(seconds):
+        axes[1].set_xlabel("seconds since the input arrived (mean)")
+    unit = errors["unit"].iloc[0]
+    return figure_png(fig, axes, f"error [{unit}]" if unit else "error", spec.title, title_size=9)
+
+
+def bar_plot(agg: pd.DataFrame, metric: str, title: str) -> bytes:
+    """PNG: bars of ``metric`` per table row, one bar per column, with the 95% intervals, from
+    `aggregate`'s output."""
+    d = agg[agg["metric"] == metric]
+    if d.empty:
+        raise ValueError(f"no aggregated values of {metric!r} to plot")
+    rows, cols = list(dict.fromkeys(d["row"])), list(dict.fromkeys(d["column"]))
+    fig, ax = new_figure(7, 3.2)
+    width = 0.8 / max(len(cols), 1)
+    for k, col in enumerate(cols):
+        sub = d[d["column"] == col].set_index("row").reindex(rows)
+        x = np.arange(len(rows)) + k * width
+        err = np.vstack([sub["mean"] - sub["lo"], sub["hi"] - sub["mean"]])
+        ax.bar(x, sub["mean"], width, yerr=err, capsize=3, label=str(col))
+    ax.set_xticks(np.arange(len(rows)) + width * (len(cols) - 1) / 2, [str(r) for r in rows])
+    unit = metric_info(metric).unit
+    return figure_png(fig, ax, f"{metric}" + (f" [{unit}]" if unit else ""), title)
+
+
+def table_plots(spec: TableSpec, rows: pd.DataFrame, runs: pd.DataFrame) -> list[tuple[str, bytes]]:
+    """The plots a table asks for, from the rows it aggregates (`tables.table_rows`) and the
+    runs, as (name, PNG bytes): one per metric for ``plot: budget`` and ``plot: bars`` (the
+    table's values as bars), one for ``plot: convergence``; none without a plot or rows."""
+    from avatarbench.leaderboard.tables import aggregate
+
+    if spec.plot is None or rows.empty:
+        return []
+    if spec.plot == "bars":
+        agg = aggregate(rows, spec)
+        return [(f"{spec.name}-{m}", bar_plot(agg, m, spec.title)) for m in spec.metrics if (agg["metric"] == m).any()]
+    if spec.plot == "budget":
+        return [(f"{spec.name}-{metric}", budget_plot(rows, runs, spec, metric)) for metric in spec.metrics]
+    return [(spec.name, convergence_plot(rows, spec))]

@@ -6,13 +6,13 @@ from __future__ import annotations
 import html
 import io
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from avatarbench.geometry import atomic_write_bytes
+from avatarbench.leaderboard.report import SuiteResolver
 
 __all__ = ["build_site"]
 
@@ -45,7 +45,7 @@ def _png(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _thumbnails(runs: pd.DataFrame, scores: pd.DataFrame, results_dir: Path, img_dir: Path) -> list[tuple[str, str]]:
+def _thumbnails(runs: pd.DataFrame, scores: pd.DataFrame, store, img_dir: Path) -> list[tuple[str, str]]:
     """(caption, file) pairs: one predicted frame per method next to its ground truth."""
     from avatarbench.datasets.render import Camera, normal_image
     from avatarbench.datasets.synthetic import FrameRef, SyntheticCape
@@ -62,7 +62,7 @@ def _thumbnails(runs: pd.DataFrame, scores: pd.DataFrame, results_dir: Path, img
         first = rows.iloc[-1]  # a registration's last stage; an avatar's only mesh
         stage = first["stage"] if isinstance(first.get("stage"), str) and first.get("stage") else ""
         prefix = stage or first["split"]
-        mesh_file = _mesh_path(results_dir, run["cell"], prefix, first)
+        mesh_file = _mesh_path(store, run["cell"], prefix, first)
         if not mesh_file.exists():
             continue
         with np.load(mesh_file) as z:
@@ -88,7 +88,7 @@ def _thumbnails(runs: pd.DataFrame, scores: pd.DataFrame, results_dir: Path, img
             out.append((f"{method} input: normal map, {label}", input_name))
         out.append((f"{method}{' ' + stage if stage else ''}: {label}", name))
         if stage:
-            out.append(_uncertainty_thumbnail(method, run, rows, results_dir, img_dir, cam))
+            out.append(_uncertainty_thumbnail(method, run, rows, store, img_dir, cam))
             gt_name = f"thumb-ground-truth-body-{method}.png"
             atomic_write_bytes(img_dir / gt_name, _png(normal_image(gt, cam)))
             out.append((f"ground-truth body: {label}", gt_name))
@@ -105,15 +105,12 @@ def _view_of(row) -> int:
     return -1 if view is None or pd.isna(view) else int(view)
 
 
-def _mesh_path(results_dir: Path, cell: str, prefix: str, row) -> Path:
+def _mesh_path(store, cell: str, prefix: str, row) -> Path:
     """Where the runner stored the prediction a score row refers to."""
-    from avatarbench.benchmarks.runner import prediction_name
-
-    name = prediction_name(row["action"], int(row["frame"]), _view_of(row))
-    return results_dir / "meshes" / cell / f"{prefix}-{name}.npz"
+    return store.prediction_path(cell, prefix, row["action"], int(row["frame"]), _view_of(row))
 
 
-def _uncertainty_thumbnail(method, run, rows, results_dir: Path, img_dir: Path, cam) -> tuple[str, str] | None:
+def _uncertainty_thumbnail(method, run, rows, store, img_dir: Path, cam) -> tuple[str, str] | None:
     """The forward stage's mesh coloured by its per-vertex uncertainty (LVD Eq. 3), when stored."""
     from avatarbench.datasets.render import value_image
     from avatarbench.geometry import Mesh
@@ -121,7 +118,7 @@ def _uncertainty_thumbnail(method, run, rows, results_dir: Path, img_dir: Path, 
     forward = rows[rows["stage"] == "forward"]
     if forward.empty:
         return None
-    path = _mesh_path(results_dir, run["cell"], "forward", forward.iloc[0])
+    path = _mesh_path(store, run["cell"], "forward", forward.iloc[0])
     with np.load(path) as z:
         if "uncertainty" not in z.files:
             return None
@@ -131,67 +128,55 @@ def _uncertainty_thumbnail(method, run, rows, results_dir: Path, img_dir: Path, 
     return (f"{method} forward, uncertainty (blue 0 to red {values.max() * 1000:.1f} mm)", name)
 
 
-def build_site(results_dir: str | Path, out_dir: str | Path) -> Path:
-    """Write ``out_dir/index.html`` (and ``out_dir/img/``) for every suite in the store."""
-    from avatarbench.benchmarks.suite import SuiteError, stored_suite
-    from avatarbench.leaderboard.store import ResultsStore
-    from avatarbench.leaderboard.tables import (aggregate, bar_plot, current_revision_runs, render_table,
-                                                suite_plots, table_rows, warn_stale_revisions)
-    from avatarbench.methods.registry import MethodNotFound, get_method
+def build_site(results_dir: str | Path, out_dir: str | Path, *, resolve_suite: SuiteResolver | None = None) -> Path:
+    """Write ``out_dir/index.html`` (and ``out_dir/img/``) for every suite in the store, with
+    the tables of `avatarbench.leaderboard.report` (the same as `avatarbench table`'s).
 
+    ``resolve_suite`` loads a suite from the name or source its runs recorded; by default
+    `avatarbench.benchmarks.suite.stored_suite`."""
+    from avatarbench.leaderboard.figures import bar_plot
+    from avatarbench.leaderboard.report import read_results, store_reports
+    from avatarbench.leaderboard.store import ResultsStore
+
+    if resolve_suite is None:  # suites are parsed in benchmarks, above this package
+        from avatarbench.benchmarks.suite import stored_suite as resolve_suite
     results_dir, out_dir = Path(results_dir), Path(out_dir)
-    store = ResultsStore(results_dir)
-    runs, scores, timings = store.read("runs"), store.read("scores"), store.read("timings")
-    runs, stale = current_revision_runs(runs)
-    warn_stale_revisions(stale)
+    results = read_results(results_dir)
+    for warning in results.warnings:
+        print(f"warning: {warning}", file=sys.stderr)
     img_dir = out_dir / "img"
     parts = [f"<h1>avatarbench leaderboard</h1><p class='note'>Results in {html.escape(str(results_dir))}.</p>"]
-    if runs.empty:
+    if results.runs.empty:
         parts.append("<p>No results yet: run <code>avatarbench run smoke</code>.</p>")
-    for suite_name, suite_runs in (runs.groupby("suite", sort=False) if not runs.empty else []):
-        source = suite_runs["suite_source"].iloc[0] if "suite_source" in suite_runs else suite_name
-        try:
-            suite, note = stored_suite(source, suite_runs)
-        except SuiteError:
-            suite, note = stored_suite(suite_name, suite_runs)
-        if note:
-            print(f"note: {note}; the page follows the file as it is now", file=sys.stderr)
-        suite_scores = scores[scores["cell"].isin(suite_runs["cell"])]
-        suite_timings = timings[timings["cell"].isin(suite_runs["cell"])] if not timings.empty else timings
-        ranked = set()
-        for m in suite_runs["method"].unique():
-            try:
-                if get_method(m).spec.ranked:
-                    ranked.add(m)
-            except MethodNotFound:
-                ranked.add(m)
+    for report in store_reports(results, resolve_suite):
+        suite = report.suite
         parts.append(f"<h2>Suite {html.escape(suite.name)}</h2><p>{html.escape(suite.description)}</p>")
-        for k, spec in enumerate(suite.tables):
-            spec = replace(spec, column_order=spec.column_order or tuple(suite.order(spec.columns)))
-            rows = table_rows(spec, suite_scores, suite_runs, suite_timings)
-            agg = aggregate(rows, spec)
-            parts.append(render_table(agg, spec, fmt="html", ranked=ranked, row_order=suite.order(spec.rows)))
-            if spec.reported:  # the paper's own numbers on its data, beside ours
-                from avatarbench.leaderboard.reported import render_reported
-
-                parts.append(render_reported(spec.reported, "html"))
+        for note in report.notes:
+            print(f"note: {note}", file=sys.stderr)
+            parts.append(f"<p class='note'>Note: {html.escape(note)}</p>")
+        for k, table in enumerate(report.tables):
+            spec, agg = table.spec, table.aggregated
+            parts.append(table.render("html"))
+            reported = table.render_reported("html")  # the paper's own numbers on its data, beside ours
+            if reported:
+                parts.append(reported)
             if k == 0 and not agg.empty:
                 name = f"plot-{suite.name}.png"
                 atomic_write_bytes(img_dir / name, bar_plot(agg, spec.metrics[0], spec.title))
                 parts.append(f"<p><img src='img/{name}' alt='{html.escape(spec.metrics[0])} per method'></p>")
             if spec.plot and not agg.empty:  # the analyses: budget curves, convergence
-                for plot_name, png in suite_plots(spec, rows, suite_runs):
+                for plot_name, png in table.plots():
                     name = f"plot-{suite.name}-{plot_name}.png"
                     atomic_write_bytes(img_dir / name, png)
                     parts.append(f"<p><img src='img/{name}' alt='{html.escape(spec.title)}'></p>")
-        thumbs = _thumbnails(suite_runs, suite_scores, results_dir, img_dir)
+        thumbs = _thumbnails(report.runs, report.scores, ResultsStore(results_dir), img_dir)
         if thumbs:
             figs = "".join(f"<figure><img src='img/{f}' alt='{html.escape(c)}'><figcaption>{html.escape(c)}"
                            "</figcaption></figure>" for c, f in thumbs)
             parts.append(f"<h3>Predictions</h3><div class='thumbs'>{figs}</div>")
         prov_cols = ["method", "status", "package_version", "git_commit", "git_dirty", "python", "torch", "cpu",
                      "hostname", "started", "duration_s"]
-        prov = suite_runs[[c for c in prov_cols if c in suite_runs]].copy()
+        prov = report.runs[[c for c in prov_cols if c in report.runs]].copy()
         if "git_commit" in prov:
             prov["git_commit"] = prov["git_commit"].astype(str).str[:10]
         parts.append("<h3>Provenance</h3>" + prov.to_html(index=False, border=0, classes="provenance",

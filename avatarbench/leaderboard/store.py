@@ -5,7 +5,8 @@ Each finished cell writes its own files, each atomically (temporary file, then r
 stage) and last ``runs/<key>.parquet`` (identity, config, provenance, status, and how many
 score and timing rows it wrote), which marks the cell as finished. Parallel writers therefore
 never share a file, a killed run leaves no partial cell, and reading concatenates the parts.
-Every file carries the store's schema version.
+Every file carries the store's schema version. Predicted meshes lie beside them, under
+``meshes/<cell>/`` (`ResultsStore.prediction_path`), so metrics can be recomputed.
 
 A cell counts as stored only when all three files are present, readable and agree with the
 row counts its runs row records (`ResultsStore.check`). Reading skips a damaged cell with a
@@ -28,7 +29,8 @@ import pandas as pd
 
 from avatarbench.geometry import atomic_write_bytes
 
-__all__ = ["ResultsStore", "StoreError", "CellCheck", "SCHEMA_VERSION", "provenance", "DAMAGED_REMEDY"]
+__all__ = ["ResultsStore", "StoreError", "CellCheck", "SCHEMA_VERSION", "provenance", "prediction_name",
+           "DAMAGED_REMEDY"]
 
 SCHEMA_VERSION = "1"
 TABLES = ("runs", "scores", "timings")
@@ -37,6 +39,12 @@ _META_KEY = b"avatarbench_schema"
 
 DAMAGED_REMEDY = "`avatarbench run` re-runs the cell; `avatarbench check` lists every damaged cell"
 _COUNT_COLUMNS = {"scores": "n_score_rows", "timings": "n_timing_rows"}
+
+
+def prediction_name(action: str, index: int, view: int = -1) -> str:
+    """The stem of a stored prediction's file (after its split or stage): action, frame and,
+    for image queries, the view's yaw."""
+    return f"{action}-{index:04d}" + (f"-yaw{view:03d}" if view >= 0 else "")
 
 
 class StoreError(ValueError):
@@ -129,6 +137,12 @@ class ResultsStore:
         self.root = Path(root)
         self._warn = warn
         self._warned: set[str] = set()
+
+    def prediction_path(self, cell: str, prefix: str, action: str, index: int, view: int = -1) -> Path:
+        """Where a cell's predicted mesh of one frame is stored: ``meshes/<cell>/<prefix>-<name>.npz``
+        with ``prefix`` the split (avatar methods) or the stage (registrations) and the name
+        `prediction_name`."""
+        return self.root / "meshes" / cell / f"{prefix}-{prediction_name(action, index, view)}.npz"
 
     def _path(self, table: str, key: str) -> Path:
         return self.root / table / f"{key}.parquet"

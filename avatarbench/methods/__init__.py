@@ -1,1 +1,2 @@
-"""Method adapters: the contract (`base`), discovery (`registry`) and the methods themselves."""
+"""Method adapters: the contract (`base`, with the queries of `queries` and the typed parameters of
+`params`), discovery (`registry`) and the methods themselves."""

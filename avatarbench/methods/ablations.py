@@ -15,23 +15,42 @@ surface from PyTorch's default init). Their depth and width are not in the paper
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Literal
 
 from avatarbench.methods.base import MethodSpec
-from avatarbench.methods.canonical_sdf import CanonicalSDFAvatar, Field, load_presets
+from avatarbench.methods.canonical_sdf import CanonicalSDFAvatar, CanonicalSDFParameters, Field, load_presets
+from avatarbench.methods.metaavatar import CITATION
+from avatarbench.methods.params import parameters, training
 
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["PoseMLP", "PosEncMLP", "PoseSiren", "geometric_init"]
+__all__ = ["PoseMLP", "PosEncMLP", "PoseSiren", "MLPParameters", "SirenParameters", "geometric_init"]
 
-_PAPER = ("Wang et al. MetaAvatar (NeurIPS 2021), ablation of Sec. 5.2: pose-conditioned {} trained with "
-          "modified Reptile (Alg. 2) with phi* = 0")
+_DESCRIPTION = ("MetaAvatar's ablation of Sec. 5.2: a pose-conditioned {} meta-learned with modified Reptile "
+                "(Alg. 2) from phi* = 0.")
 _N_POSE = 23 * 4
 
 
+@parameters
+class MLPParameters(CanonicalSDFParameters):
+    """`CanonicalSDFParameters` plus the MLP's activation and initialisation (the network is
+    built in `prepare`: training keys)."""
+
+    activation: Literal["relu", "softplus"] = training("relu")
+    geometric_init: bool = training(False)
+
+
+@parameters
+class SirenParameters(CanonicalSDFParameters):
+    """`CanonicalSDFParameters` plus the bound of the first layer's point columns."""
+
+    first_layer_fan_in: Literal["all", "point"] = training("all")
+
+
 class _PoseConditioned(CanonicalSDFAvatar):
-    REQUIRED = CanonicalSDFAvatar.REQUIRED + ("meta_epochs", "inner_steps", "inner_lr", "outer_lr")
+    Parameters = MLPParameters
+    params: MLPParameters
     point_features = 3
 
     def encode_points(self, x: "torch.Tensor") -> "torch.Tensor":
@@ -44,9 +63,9 @@ class _PoseConditioned(CanonicalSDFAvatar):
 
         from avatarbench.methods.nn.mlp import MLP
 
-        activation = {"relu": nn.ReLU, "softplus": partial(nn.Softplus, beta=100.0)}[self.p.get("activation", "relu")]
-        net = MLP(in_features, self.p["sdf_width"], self.p["sdf_hidden"] + 1, 1, activation=activation)
-        if self.p.get("geometric_init", False):
+        activation = {"relu": nn.ReLU, "softplus": partial(nn.Softplus, beta=100.0)}[self.params.activation]
+        net = MLP(in_features, self.params.sdf_width, self.params.sdf_hidden + 1, 1, activation=activation)
+        if self.params.geometric_init:
             geometric_init(net, xyz_features=3)
         return net
 
@@ -93,13 +112,14 @@ def geometric_init(net, xyz_features: int = 3, radius: float = 0.5) -> None:
 
 
 class PoseMLP(_PoseConditioned):
-    spec = MethodSpec(name="mlp", title="MLP (ablation)", inputs=("depth",), paper=_PAPER.format("MLP on xyz"),
-                      presets=load_presets("mlp"))
+    spec = MethodSpec(name="mlp", title="MLP (ablation)", inputs=("depth",), citation=CITATION,
+                      description=_DESCRIPTION.format("MLP on xyz"), presets=load_presets("mlp"))
 
 
 class PosEncMLP(_PoseConditioned):
-    spec = MethodSpec(name="posenc", title="PosEnc (ablation)", inputs=("depth",),
-                      paper=_PAPER.format("MLP on 8-frequency positional encoding"), presets=load_presets("posenc"))
+    spec = MethodSpec(name="posenc", title="PosEnc (ablation)", inputs=("depth",), citation=CITATION,
+                      description=_DESCRIPTION.format("MLP on the 8-frequency positional encoding of xyz"),
+                      presets=load_presets("posenc"))
     point_features = 51
 
     def encode_points(self, x: "torch.Tensor") -> "torch.Tensor":
@@ -109,22 +129,18 @@ class PosEncMLP(_PoseConditioned):
 
 
 class PoseSiren(_PoseConditioned):
-    spec = MethodSpec(name="siren", title="SIREN (ablation)", inputs=("depth",), paper=_PAPER.format("SIREN"),
-                      presets=load_presets("siren"))
-
-    def __init__(self, seed: int = 0, device: str = "cpu", **params: Any):
-        super().__init__(seed=seed, device=device, **params)
-        self.first_layer_fan_in = self.p.get("first_layer_fan_in", "all")
-        if self.first_layer_fan_in not in ("all", "point"):
-            raise ValueError(f"siren: first_layer_fan_in must be 'all' or 'point', got {self.first_layer_fan_in!r}")
+    spec = MethodSpec(name="siren", title="SIREN (ablation)", inputs=("depth",), citation=CITATION,
+                      description=_DESCRIPTION.format("SIREN"), presets=load_presets("siren"))
+    Parameters = SirenParameters
+    params: SirenParameters
 
     def build_network(self, in_features: int) -> "torch.nn.Module":
         import torch
 
         from avatarbench.methods.nn.siren import Siren
 
-        net = Siren(in_features, self.p["sdf_width"], self.p["sdf_hidden"], 1)
-        if self.first_layer_fan_in == "point":
+        net = Siren(in_features, self.params.sdf_width, self.params.sdf_hidden, 1)
+        if self.params.first_layer_fan_in == "point":
             # SIREN's first-layer bound 1/n over the point's 3 inputs and the 92 of the pose
             # leaves the point's frequencies ~30x below a 3-input SIREN's: too smooth for hands
             n = self.point_features

@@ -14,44 +14,80 @@ import numpy as np
 
 from avatarbench.datasets.frame import Frame
 from avatarbench.geometry import Mesh
+from avatarbench.methods.params import NoParameters, build_params, check_parameters_class, training_keys
+from avatarbench.methods.queries import AvatarQuery, ImageQuery, ScanQuery
 
-__all__ = ["MethodSpec", "Method", "SubjectData", "TrainData", "Query", "Registration", "REGISTRATION_STAGES"]
+__all__ = ["MethodSpec", "Method", "SubjectData", "TrainData", "AvatarQuery", "ScanQuery", "ImageQuery",
+           "Registration", "REGISTRATION_STAGES", "TASKS", "STATUSES", "INPUTS"]
 
 # the stages of a registration, in the order of LVD's Table 2: the network's own vertices, a
 # body-model fit, and the fit with free per-vertex displacements
 REGISTRATION_STAGES = ("forward", "body", "body+d")
 
+# what a spec may declare, checked when it is defined
+TASKS = ("avatar", "registration", "image")
+STATUSES = ("complete", "partial", "reference")
+INPUTS = ("depth", "scan", "image", "gt_pose")
+
 
 @dataclass(frozen=True)
 class MethodSpec:
-    """Declarative metadata of a method.
+    """Declarative metadata of a method, checked when it is defined.
 
-    ``presets`` map a preset name (``smoke``, ``paper``) to constructor parameters;
-    ``status`` is ``"complete"``, ``"partial"`` or ``"reference"`` (a sanity baseline);
-    ``ranked=False`` keeps a method (the ground-truth oracle) out of rankings; ``reported``
-    holds numbers the paper prints, by table, for display beside reproduced ones.
-    ``inputs`` names observations the harness must render for the method's frames and
-    queries: ``"depth"`` gives every fitting / training frame and every query MetaAvatar's
-    depth points (`avatarbench.datasets.render.frame_with_depth`); ``"scan"`` a simulated scan
-    (`avatarbench.datasets.scan.frame_with_scan`); ``"image"`` normal-map / silhouette views
-    (`avatarbench.datasets.views.frame_with_views`: LVD's four yaws for queries, four seeded
-    yaws per training frame); ``"gt_pose"`` the ground-truth pose in image queries (unranked
-    references only). ``task`` is ``"avatar"`` (fit a subject's
-    frames, predict the clothed mesh for query poses) or ``"registration"`` (learn on the
-    training subjects in `prepare`, then predict the body mesh from each test scan alone;
-    `fit` is not called).
+    ``task`` is ``"avatar"`` (fit a subject's frames, predict the clothed mesh for the poses
+    of `AvatarQuery`), ``"registration"`` (learn on the training subjects in `prepare`, then
+    register the body model to each test scan of a `ScanQuery`; `fit` is not called) or
+    ``"image"`` (the same, from one view of an `ImageQuery`). ``status`` is ``"complete"``,
+    ``"partial"`` or ``"reference"`` (a sanity baseline). ``citation`` names the paper
+    (authors, title, venue; empty for the harness's own references) and ``description`` says
+    in one sentence what the method is.
+
+    ``presets`` map a preset name (``smoke``, ``paper``) to constructor parameters (the keys
+    of the method's ``Parameters``); ``ranked=False`` keeps a method (the ground-truth
+    oracle) out of rankings. ``inputs`` names observations the harness must render for
+    the method's frames and queries: ``"depth"`` gives every fitting / training frame and
+    every query MetaAvatar's depth points (`avatarbench.datasets.render.frame_with_depth`);
+    ``"scan"`` a simulated scan (`avatarbench.datasets.scan.frame_with_scan`); ``"image"``
+    normal-map / silhouette views (`avatarbench.datasets.views.frame_with_views`: LVD's four
+    yaws for queries, four seeded yaws per training frame); ``"gt_pose"`` the ground-truth
+    pose in image queries (unranked image references only).
     """
 
     name: str
     title: str
-    paper: str = ""
+    citation: str = ""
+    description: str = ""
     version: str = "1"
     presets: dict[str, dict[str, Any]] = field(default_factory=lambda: {"smoke": {}, "paper": {}})
     status: str = "complete"
     ranked: bool = True
-    reported: dict[str, Any] = field(default_factory=dict)
     inputs: tuple[str, ...] = ()
     task: str = "avatar"
+
+    def __post_init__(self):
+        where = f"method {self.name!r}"
+        if self.task not in TASKS:
+            raise ValueError(f"{where}: task {self.task!r} is not one of {', '.join(TASKS)}")
+        if self.status not in STATUSES:
+            raise ValueError(f"{where}: status {self.status!r} is not one of {', '.join(STATUSES)}")
+        if isinstance(self.inputs, str):
+            raise ValueError(f"{where}: inputs is a tuple of names, got the string {self.inputs!r} "
+                             f"(write inputs=({self.inputs!r},))")
+        object.__setattr__(self, "inputs", tuple(self.inputs))  # a list from a config reads the same
+        for name in self.inputs:
+            if name not in INPUTS:
+                raise ValueError(f"{where}: input {name!r} is not one of {', '.join(INPUTS)}")
+        # the queries of a task carry what its inputs render: a scan, or a view
+        needs = {"registration": "scan", "image": "image"}.get(self.task)
+        if needs and needs not in self.inputs:
+            raise ValueError(f"{where}: task {self.task!r} needs input {needs!r}, inputs are {self.inputs}")
+        if "gt_pose" in self.inputs:
+            if self.task != "image":
+                raise ValueError(f"{where}: input 'gt_pose' is for image methods (task 'image'), task is "
+                                 f"{self.task!r}")
+            if self.ranked:
+                raise ValueError(f"{where}: input 'gt_pose' gives the ground truth; only unranked references "
+                                 "(MethodSpec(ranked=False)) may ask for it")
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,7 +111,7 @@ class SubjectData:
     faces: np.ndarray
     frames: tuple[Frame, ...]
 
-    def posed_body(self, query: "Query") -> Mesh:
+    def posed_body(self, query: AvatarQuery) -> Mesh:
         """The subject's unclothed body in the query's pose and translation (on CPU, float64
         vertices in metres, the shared topology)."""
         import torch
@@ -96,68 +132,6 @@ class TrainData:
     subjects: tuple[SubjectData, ...]
     dataset_version: str = ""
     cache_dir: Path | None = None
-
-
-@dataclass(frozen=True, eq=False)
-class Query:
-    """What `Method.predict` sees for one test frame: the pose, never the ground truth.
-
-    ``pose`` (24, 3) axis-angle, ``transl`` (3,), ``bone_transforms`` (24, 4, 4), ``joints``
-    (24, 3); ``depth_points`` / ``depth_normals`` (N, 3) where the task gives an observation;
-    ``scan_points`` (N, 3) the scan to register, for body-fitting methods (whose queries carry
-    no pose: ``pose``, ``bone_transforms`` and ``joints`` are then None); ``view`` (a
-    `avatarbench.datasets.views.ViewImage`) the single image of image-based body estimation.
-    ``oracle_mesh`` is set only for methods whose spec is not ranked (the ground-truth oracle).
-    """
-
-    pose: np.ndarray | None
-    transl: np.ndarray | None
-    bone_transforms: np.ndarray | None
-    joints: np.ndarray | None
-    depth_points: np.ndarray | None = None
-    depth_normals: np.ndarray | None = None
-    oracle_mesh: Mesh | None = None
-    scan_points: np.ndarray | None = None
-    body: Any = None
-    view: Any = None
-
-    @classmethod
-    def from_frame(cls, frame: Frame, *, oracle: bool = False) -> "Query":
-        """The query for a test frame: its pose and observations; the ground truth only for
-        an oracle."""
-        return cls(frame.pose, frame.transl, frame.bone_transforms, frame.joints, frame.depth_points,
-                   frame.depth_normals, oracle_mesh=frame.clothed if oracle else None, scan_points=frame.scan_points)
-
-    @classmethod
-    def scan_of_frame(cls, frame: Frame, body: Any) -> "Query":
-        """A registration query: the frame's scan and the body model to fit (its topology and
-        parameterisation, not the subject's shape), no pose or skeleton."""
-        if frame.scan_points is None:
-            raise ValueError(f"{frame.subject}/{frame.action}/{frame.index}: frame has no scan")
-        return cls(None, None, None, None, scan_points=frame.scan_points, body=body)
-
-    @classmethod
-    def registration_queries(cls, frame: Frame, body: Any, spec: "MethodSpec") -> list[tuple[int, "Query"]]:
-        """A registration method's queries of a frame, as (view, query): one per view (yaw in
-        degrees) for image methods, one scan query (view -1) otherwise."""
-        if "image" not in spec.inputs:
-            return [(-1, cls.scan_of_frame(frame, body))]
-        with_pose = "gt_pose" in spec.inputs
-        if with_pose and spec.ranked:
-            raise ValueError(f"{spec.name}: input 'gt_pose' gives the ground truth; only unranked references "
-                             "(MethodSpec(ranked=False)) may ask for it")
-        return [(int(round(yaw)), cls.view_of_frame(frame, body, yaw, with_pose=with_pose))
-                for yaw in sorted(frame.views or ())]
-
-    @classmethod
-    def view_of_frame(cls, frame: Frame, body: Any, yaw_deg: float, *, with_pose: bool = False) -> "Query":
-        """An image query: one view of the frame and the body model to fit. ``with_pose`` also
-        gives the ground-truth pose and translation, for unranked references only (the mean
-        body posed like the subject)."""
-        if not frame.views or float(yaw_deg) not in frame.views:
-            raise ValueError(f"{frame.subject}/{frame.action}/{frame.index}: frame has no view at yaw {yaw_deg}")
-        pose = (frame.pose, frame.transl) if with_pose else (None, None)
-        return cls(*pose, None, None, body=body, view=frame.views[float(yaw_deg)])
 
 
 @dataclass(frozen=True, eq=False)
@@ -182,16 +156,35 @@ class Registration:
             raise ValueError(f"registration stages must be among {REGISTRATION_STAGES}, got {sorted(self.stages)}")
 
 
-class Method:
-    """Base class of adapters. Subclasses set ``spec`` and implement `fit` and `predict`.
+class _TrainingKeys:
+    """`Method.prepare_keys`: the training keys of the class's ``Parameters``, derived."""
 
-    The harness keys a cell by the method's name, preset parameters, seed, the dataset
-    version and the protocol (`avatarbench.benchmarks.runner.Cell.key`)."""
+    def __get__(self, obj: Any, owner: type) -> tuple[str, ...]:
+        return training_keys(owner.Parameters)
+
+
+class Method:
+    """Base class of adapters. Subclasses set ``spec`` and ``Parameters`` and implement `fit`
+    and `predict`.
+
+    ``Parameters`` is a dataclass of `avatarbench.methods.params` fields, each a training key
+    (read by `prepare`) or an inference key; the constructor validates the given parameters
+    against it and keeps them as ``self.params`` (attribute access). The harness keys a cell
+    by the method's name, preset parameters, seed, the dataset version and the protocol
+    (`avatarbench.benchmarks.runner.Cell.key`), and a prepared checkpoint by the training
+    keys only (`prepare_keys`), so changing an inference key reuses it."""
 
     spec: ClassVar[MethodSpec]
-    # the parameters `prepare` depends on; None: all of them. Naming them lets the harness reuse
-    # a checkpoint when only inference settings change.
-    prepare_keys: ClassVar[tuple[str, ...] | None] = None
+    Parameters: ClassVar[type] = NoParameters
+    # the keys `prepare` depends on, derived from ``Parameters``
+    prepare_keys: ClassVar[tuple[str, ...]] = _TrainingKeys()  # type: ignore[assignment]
+
+    def __init_subclass__(cls, **kwargs: Any):
+        super().__init_subclass__(**kwargs)
+        if "prepare_keys" in cls.__dict__:
+            raise TypeError(f"{cls.__qualname__}: prepare_keys is derived from Parameters; declare the keys "
+                            "`prepare` reads with training(...) and the others with inference(...)")
+        check_parameters_class(cls.Parameters)
 
     @property
     def registration_stages(self) -> tuple[str, ...]:
@@ -200,18 +193,11 @@ class Method:
         return REGISTRATION_STAGES
 
     def __init__(self, seed: int = 0, device: str = "cpu", **params: Any):
+        """``params``: the keys of ``Parameters`` (a preset's, plus overrides); a
+        `avatarbench.methods.params.ParameterError` names unknown, missing or mistyped ones."""
         self.seed = seed
         self.device = device
-        self.params = params
-
-    def require_params(self, params: dict, required) -> dict:
-        """``params`` as a dict, or a clear error naming the ``required`` keys it lacks and the
-        presets to start from."""
-        missing = [k for k in required if k not in params]
-        if missing:
-            raise ValueError(f"{self.spec.name}: missing parameter(s) {missing}; start from a preset "
-                             f"({sorted(self.spec.presets)})")
-        return dict(params)
+        self.params = build_params(type(self), params)
 
     @classmethod
     def needs_prepare(cls) -> bool:
@@ -237,7 +223,7 @@ class Method:
         """Per-subject fitting on exactly the frames given."""
         raise NotImplementedError
 
-    def predict(self, query: Query) -> "Mesh | Registration":
+    def predict(self, query: "AvatarQuery | ScanQuery | ImageQuery") -> "Mesh | Registration":
         """The posed mesh for a query frame (a `Registration` for registration methods). Must
         not change the method's state."""
         raise NotImplementedError

@@ -19,20 +19,22 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
 from avatarbench.geometry import Mesh, NormalisingCube, sample_surface
-from avatarbench.methods.base import Method, Query, SubjectData, TrainData
+from avatarbench.methods.base import Method, SubjectData, TrainData
 from avatarbench.methods.nn.progress import progress
+from avatarbench.methods.params import inference, parameters, training
+from avatarbench.methods.queries import AvatarQuery
 
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["CanonicalBox", "CanonicalSDFAvatar", "load_presets"]
+__all__ = ["CanonicalBox", "CanonicalSDFAvatar", "CanonicalSDFParameters", "load_presets"]
 
 Field = Callable[["torch.Tensor"], "torch.Tensor"]  # (B, N, 3) normalised canonical points -> (B, N) SDF
 
@@ -42,6 +44,40 @@ def load_presets(method: str) -> dict[str, dict[str, Any]]:
     from avatarbench.methods.presets import load_presets as load
 
     return load("metaavatar", method)
+
+
+@parameters
+class CanonicalSDFParameters:
+    """The keys MetaAvatar and its ablations share (``methods/presets/metaavatar.yaml`` says
+    what each is). Training keys are those `CanonicalSDFAvatar.prepare` reads: the networks,
+    the skinning networks, the samples per frame and Alg. 2; the per-subject fine-tuning and
+    the mesh extraction are inference keys, so changing them reuses the checkpoint."""
+
+    sdf_width: int = training()
+    sdf_hidden: int = training()
+    skinning_width: int = training()
+    skinning_steps: int = training()
+    skinning_batch: int = training()
+    skinning_points: int = training()
+    skinning_lr: float = training()
+    skinning_body_prior: bool = training(False)
+    n_surface: int = training()  # meta-learning reads them as well as fine-tuning
+    n_off: int = training()
+    meta_epochs: int = training()
+    inner_steps: int = training()
+    inner_lr: float = training()
+    outer_lr: float = training()
+    meta_batch: int | None = training(None)  # None: finetune_batch
+    finetune_batch: int = training()  # training: Alg. 2's frames per inner step unless meta_batch is given
+    finetune_epochs: int = inference()
+    finetune_lr: float = inference()
+    reprojection_threshold_m: float = inference()
+    resolution: int = inference()
+    coarse: int = inference()
+
+    def __post_init__(self):
+        if self.meta_batch is None:
+            object.__setattr__(self, "meta_batch", self.finetune_batch)
 
 
 class CanonicalBox(NormalisingCube):
@@ -67,18 +103,16 @@ class _SubjectFrame:
 
 
 class CanonicalSDFAvatar(Method):
-    """Base of MetaAvatar-style adapters (see the module docstring). Parameters: the keys of
-    ``methods/presets/metaavatar.yaml``."""
+    """Base of MetaAvatar-style adapters (see the module docstring). Parameters:
+    `CanonicalSDFParameters`, extended by each method."""
 
-    REQUIRED = ("n_surface", "n_off", "finetune_epochs", "finetune_batch", "finetune_lr",
-                "reprojection_threshold_m", "resolution", "coarse", "skinning_width", "skinning_steps",
-                "skinning_batch", "skinning_points", "skinning_lr", "sdf_width", "sdf_hidden")
+    Parameters = CanonicalSDFParameters
+    params: CanonicalSDFParameters
 
     def __init__(self, seed: int = 0, device: str = "cpu", **params: Any):
         import torch
 
         super().__init__(seed=seed, device=device, **params)
-        self.p = self.require_params(params, self.REQUIRED)
         self.torch_device = torch.device(device)
         self.skinning = None
         self.model: torch.nn.Module | None = None
@@ -99,8 +133,8 @@ class CanonicalSDFAvatar(Method):
 
     def meta_learn(self, frames: list[_SubjectFrame], rng: np.random.Generator) -> None:
         """Cross-subject learning of the SDF model: by default Alg. 2 (modified Reptile)."""
-        self.modified_reptile(frames, rng, epochs=self.p["meta_epochs"], inner_lr=self.p["inner_lr"],
-                              outer_lr=self.p["outer_lr"])
+        self.modified_reptile(frames, rng, epochs=self.params.meta_epochs, inner_lr=self.params.inner_lr,
+                              outer_lr=self.params.outer_lr)
 
     # ----- prepare ------------------------------------------------------------------------
 
@@ -137,7 +171,7 @@ class CanonicalSDFAvatar(Method):
     def _new_skinning(self):
         from avatarbench.methods.nn.skinning import SkinningModel
 
-        return SkinningModel(width=self.p["skinning_width"], body_prior=bool(self.p.get("skinning_body_prior"))
+        return SkinningModel(width=self.params.skinning_width, body_prior=self.params.skinning_body_prior
                              ).to(self.torch_device)
 
     def _skinning_for(self, train: TrainData):
@@ -147,7 +181,8 @@ class CanonicalSDFAvatar(Method):
 
         from avatarbench.geometry import atomic_write_bytes
 
-        config = {k: self.p[k] for k in self.p if k.startswith("skinning_")}
+        config = {f.name: getattr(self.params, f.name) for f in fields(self.params)
+                  if f.name.startswith("skinning_")}
         subjects = [(s.subject_id, s.cloth_type, len(s.frames)) for s in train.subjects]
         key = hashlib.sha256(json.dumps({"config": config, "dataset": train.dataset_version, "seed": self.seed,
                                          "subjects": subjects, "version": "1"}, sort_keys=True).encode()).hexdigest()[:20]
@@ -159,9 +194,9 @@ class CanonicalSDFAvatar(Method):
             return model
         from avatarbench.methods.nn.skinning import train_skinning
 
-        samples = _skinning_samples(train, self.p["skinning_points"], self.seed)
-        train_skinning(model, samples, steps=self.p["skinning_steps"], lr=self.p["skinning_lr"],
-                       batch_frames=self.p["skinning_batch"], n_points=self.p["skinning_points"], seed=self.seed,
+        samples = _skinning_samples(train, self.params.skinning_points, self.seed)
+        train_skinning(model, samples, steps=self.params.skinning_steps, lr=self.params.skinning_lr,
+                       batch_frames=self.params.skinning_batch, n_points=self.params.skinning_points, seed=self.seed,
                        device=self.device)
         if path is not None:
             buf = io.BytesIO()
@@ -186,7 +221,7 @@ class CanonicalSDFAvatar(Method):
         return torch.as_tensor(np.array(a, dtype=np.float32), device=self.torch_device)
 
     def _off_surface(self, batch: int, rng: np.random.Generator) -> np.ndarray:
-        return rng.uniform(-1.0, 1.0, size=(batch, self.p["n_off"], 3))
+        return rng.uniform(-1.0, 1.0, size=(batch, self.params.n_off, 3))
 
     def ground_truth_loss(self, frames: list[_SubjectFrame], rng: np.random.Generator,
                           field: Callable | None = None) -> torch.Tensor:
@@ -198,12 +233,13 @@ class CanonicalSDFAvatar(Method):
 
         on, normals = [], []
         for fr in frames:
-            pts, face = sample_surface(fr.canonical, self.p["n_surface"], seed=rng)
+            pts, face = sample_surface(fr.canonical, self.params.n_surface, seed=rng)
             on.append(fr.box.normalise(pts))
             normals.append(fr.canonical.face_normals()[face])
-        n_on = self.p["n_surface"]
+        n_on = self.params.n_surface
         x = self._tensor(np.concatenate([np.stack(on), self._off_surface(len(frames), rng)], axis=1))
-        normals = self._tensor(np.concatenate([np.stack(normals), np.zeros((len(frames), self.p["n_off"], 3))], axis=1))
+        normals = self._tensor(np.concatenate([np.stack(normals), np.zeros((len(frames), self.params.n_off, 3))],
+                                              axis=1))
         field = field or self.field
         f, g = sdf_and_gradient(field(self._tensor(np.stack([fr.pose for fr in frames])),
                                       self._tensor(np.stack([fr.joints for fr in frames]))), x)
@@ -214,7 +250,7 @@ class CanonicalSDFAvatar(Method):
                          inner_lr: float, outer_lr: float) -> list[float]:
         """Alg. 2: per outer iteration a random subject/cloth-type task, a random number M of its
         frames, ``inner_steps`` Adam steps on their mean loss (mini-batches of at most
-        ``meta_batch`` frames, default ``finetune_batch``, cycling), then the outer Adam step towards the result. An
+        ``meta_batch`` frames, cycling), then the outer Adam step towards the result. An
         epoch is as many iterations as it takes to draw as many frames as there are."""
         import torch
 
@@ -234,14 +270,14 @@ class CanonicalSDFAvatar(Method):
                 m = int(rng.integers(1, len(task) + 1))
                 chosen = [task[i] for i in rng.choice(len(task), size=m, replace=False)]
                 drawn += m
-                batch = self.p.get("meta_batch", self.p["finetune_batch"])
+                batch = self.params.meta_batch
                 n_batches = -(-m // batch)
 
                 def loss(k, chosen=chosen, batch=batch, n_batches=n_batches):
                     b = k % n_batches
                     return self.ground_truth_loss(chosen[b * batch:(b + 1) * batch], rng)
 
-                history.append(modified_reptile_step(groups, loss, inner_steps=self.p["inner_steps"],
+                history.append(modified_reptile_step(groups, loss, inner_steps=self.params.inner_steps,
                                                      inner_lr=inner_lr, outer_optimizer=outer))
         return history
 
@@ -272,19 +308,19 @@ class CanonicalSDFAvatar(Method):
         self.kept_share = float(valid.mean())
         if not valid.any(axis=1).all():
             raise ValueError(f"{subject.subject_id}: a frame has no depth point that re-projects within "
-                             f"{self.p['reprojection_threshold_m']} m")
+                             f"{self.params.reprojection_threshold_m} m")
         poses = np.stack([f.pose for f in subject.frames])
-        opt = torch.optim.Adam(self.adapt_groups(self.p["finetune_lr"]))
-        n, batch, n_on = len(subject.frames), self.p["finetune_batch"], self.p["n_surface"]
+        opt = torch.optim.Adam(self.adapt_groups(self.params.finetune_lr))
+        n, batch, n_on = len(subject.frames), self.params.finetune_batch, self.params.n_surface
         self.finetune_losses = []
-        for _ in progress(range(self.p["finetune_epochs"]), f"{self.spec.name}: fine-tuning epochs"):
+        for _ in progress(range(self.params.finetune_epochs), f"{self.spec.name}: fine-tuning epochs"):
             order = rng.permutation(n)
             for s in range(0, n, batch):
                 idx = order[s:s + batch]
                 pick = np.stack([rng.choice(canonical.shape[1], n_on, replace=canonical.shape[1] < n_on) for _ in idx])
                 on = canonical[idx[:, None], pick]
                 x = self._tensor(np.concatenate([self.box.normalise(on), self._off_surface(len(idx), rng)], axis=1))
-                keep = np.concatenate([valid[idx[:, None], pick], np.ones((len(idx), self.p["n_off"]), bool)], axis=1)
+                keep = np.concatenate([valid[idx[:, None], pick], np.ones((len(idx), self.params.n_off), bool)], axis=1)
                 on_mask = (torch.arange(x.shape[1], device=x.device) < n_on).expand(len(idx), -1)
                 f, g = sdf_and_gradient(self.field(self._tensor(poses[idx]),
                                                    self._tensor(np.repeat(self.joints[None], len(idx), 0))), x)
@@ -312,7 +348,7 @@ class CanonicalSDFAvatar(Method):
                 canonical, dist = self.skinning.reprojection_distance(self._tensor(f.depth_points)[None],
                                                                       self._tensor(f.bone_transforms)[None], **extra)
                 out.append(canonical[0].double().cpu().numpy())
-                valid.append(dist[0].cpu().numpy() <= self.p["reprojection_threshold_m"])
+                valid.append(dist[0].cpu().numpy() <= self.params.reprojection_threshold_m)
         return np.stack(out), np.stack(valid)
 
     # ----- predict ------------------------------------------------------------------------
@@ -325,11 +361,11 @@ class CanonicalSDFAvatar(Method):
 
         with torch.no_grad():
             sdf = self.field(self._tensor(pose)[None], self._tensor(self.joints)[None])
-            mesh = extract_mesh(lambda x: sdf(x[None])[0], resolution=self.p["resolution"], coarse=self.p["coarse"],
+            mesh = extract_mesh(lambda x: sdf(x[None])[0], resolution=self.params.resolution, coarse=self.params.coarse,
                                 device=self.torch_device, name=f"{self.spec.name} canonical")
         return Mesh(self.box.denormalise(mesh.vertices), mesh.faces, name=mesh.name)
 
-    def predict(self, query: Query) -> Mesh:
+    def predict(self, query: AvatarQuery) -> Mesh:
         import torch
 
         from avatarbench.datasets.lbs import skin

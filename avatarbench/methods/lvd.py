@@ -19,39 +19,82 @@ The image variant, with the training loop and the descent shared from here, is
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 
 from avatarbench.datasets.scan import check_scan, subsample_points
 from avatarbench.geometry import Mesh
-from avatarbench.methods.base import Method, MethodSpec, Query, Registration, TrainData
+from avatarbench.methods.base import Method, MethodSpec, Registration, TrainData
 from avatarbench.methods.nn.progress import progress
+from avatarbench.methods.params import inference, parameters, training
 from avatarbench.methods.presets import load_presets
+from avatarbench.methods.queries import ScanQuery
 
-__all__ = ["LVD", "VertexDescentMethod", "ScanExample", "training_points"]
+__all__ = ["LVD", "LVDParameters", "VertexDescentMethod", "VertexDescentParameters", "ScanExample",
+           "training_points", "CITATION"]
 
-REQUIRED = ("grid_resolution", "truncation", "scan_half_size_m", "encoder_channels", "displacement", "width",
-            "epochs", "decay_epochs", "batch", "lr", "points_per_scan", "near_surface_share", "near_surface_sigma",
-            "clip_share", "init", "tolerance_m", "max_iterations", "fit", "fit_vertices_steps", "fit_scan_steps",
-            "fit_scan_points", "displacement_steps", "uncertainty_samples", "uncertainty_sigma_m", "spread_inits")
-INITS = ("origin", "random", "rest")
-FITS = ("none", "body", "body+d")
+CITATION = ("Corona, Pons-Moll, Alenyà, Moreno-Noguer. Learned Vertex Descent: A New Direction for 3D Human "
+            "Model Fitting. ECCV 2022")
+Init = Literal["origin", "random", "rest"]
+Fit = Literal["none", "body", "body+d"]
+INITS, FITS = get_args(Init), get_args(Fit)
+
+
+@parameters
+class VertexDescentParameters:
+    """The keys LVD's voxel and image variants share (``methods/presets/lvd.yaml`` says what
+    each is): the displacement field and its training loop (training keys), the descent, its
+    restarts and the body fit (inference keys: changing them reuses the checkpoint)."""
+
+    width: int = training()
+    epochs: int = training()
+    decay_epochs: int = training()
+    batch: int = training()
+    lr: float = training()
+    points_per_scan: int = training()
+    near_surface_share: float = training()
+    near_surface_sigma: float = training()
+    clip_share: float = training()
+    init: Init = inference()
+    tolerance_m: float = inference()
+    max_iterations: int = inference()
+    fit: Fit = inference()
+    fit_vertices_steps: int = inference()
+    uncertainty_samples: int = inference()
+    uncertainty_sigma_m: float = inference()
+    spread_inits: int = inference()
+
+
+@parameters
+class LVDParameters(VertexDescentParameters):
+    """`VertexDescentParameters` plus the scan's distance grid and the IF-Net encoder
+    (training keys) and the fit to the scan (inference keys)."""
+
+    grid_resolution: int = training()
+    truncation: float = training()
+    scan_half_size_m: float = training()
+    encoder_channels: tuple[int, ...] = training()
+    displacement: float = training()
+    fit_scan_steps: int = inference()
+    fit_scan_points: int = inference()
+    displacement_steps: int = inference()
+    fit_target_weight: float = inference(1.0)
 
 
 class ScanExample:
     """One training scan as the network sees it: grid (R, R, R), normalised surface points
     (N, 3), normalised ground-truth body vertices (V, 3) and the clipping threshold."""
 
-    def __init__(self, scan: np.ndarray, body_vertices: np.ndarray, p: dict):
+    def __init__(self, scan: np.ndarray, body_vertices: np.ndarray, p: LVDParameters):
         from avatarbench.datasets.scan import ScanBox, distance_grid
 
-        box = ScanBox.of_points(scan, p["scan_half_size_m"])
-        self.grid = distance_grid(scan, box, p["grid_resolution"], p["truncation"])
+        box = ScanBox.of_points(scan, p.scan_half_size_m)
+        self.grid = distance_grid(scan, box, p.grid_resolution, p.truncation)
         self.surface = box.normalise(scan).astype(np.float32)
         self.vertices = box.normalise(body_vertices).astype(np.float32)
         lo, hi = np.percentile(self.surface[:, 1], [1, 99])
-        self.clip = float(p["clip_share"] * (hi - lo))  # 18% of the scan's vertical size
+        self.clip = float(p.clip_share * (hi - lo))  # 18% of the scan's vertical size
 
 
 def training_points(surface: np.ndarray, n: int, near_share: float, sigma: float, rng: np.random.Generator
@@ -64,26 +107,20 @@ def training_points(surface: np.ndarray, n: int, near_share: float, sigma: float
 
 
 class VertexDescentMethod(Method):
-    """What LVD's voxel and image variants share: parameter checks, the training loop of the
-    displacement field and the descent with its uncertainty and initialisation spread.
+    """What LVD's voxel and image variants share: the training loop of the displacement field
+    and the descent with its uncertainty and initialisation spread.
 
     A subclass builds ``self.encoder`` and ``self.field`` (`_build`), turns training frames
     into examples with ``vertices``, ``surface`` (normalised) and ``clip``, and gives
     `_train_field` the features of a batch of examples at query points."""
 
-    required: tuple[str, ...] = ()
-    fits: tuple[str, ...] = FITS
+    Parameters = VertexDescentParameters
+    params: VertexDescentParameters
 
     def __init__(self, seed: int = 0, device: str = "cpu", **params: Any):
         import torch
 
         super().__init__(seed=seed, device=device, **params)
-        name = self.spec.name
-        self.p = self.require_params(params, self.required)
-        if params["init"] not in INITS:
-            raise ValueError(f"{name}: init must be one of {INITS}, got {params['init']!r}")
-        if params["fit"] not in self.fits:
-            raise ValueError(f"{name}: fit must be one of {self.fits}, got {params['fit']!r}")
         self.torch_device = torch.device(device)
         self.encoder = self.field = None
         self.faces: np.ndarray | None = None
@@ -100,18 +137,18 @@ class VertexDescentMethod(Method):
 
         rng = np.random.default_rng(self.seed)
         params = list(self.encoder.parameters()) + list(self.field.parameters())
-        opt = torch.optim.Adam(params, lr=self.p["lr"], betas=(0.9, 0.999))
-        const, decay = self.p["epochs"], self.p["decay_epochs"]
+        opt = torch.optim.Adam(params, lr=self.params.lr, betas=(0.9, 0.999))
+        const, decay = self.params.epochs, self.params.decay_epochs
         sched = constant_then_linear_decay(opt, const, decay)
-        batch, dev = self.p["batch"], self.torch_device
+        batch, dev = self.params.batch, self.torch_device
         self.losses = []
         for _ in progress(range(const + decay), f"{self.spec.name}: epochs"):
             order = rng.permutation(len(examples))
             for s in range(0, len(order), batch):
                 chosen = [examples[i] for i in order[s:s + batch]]
                 pts = torch.as_tensor(np.stack([
-                    training_points(e.surface, self.p["points_per_scan"], self.p["near_surface_share"],
-                                    self.p["near_surface_sigma"], rng) for e in chosen]), device=dev)
+                    training_points(e.surface, self.params.points_per_scan, self.params.near_surface_share,
+                                    self.params.near_surface_sigma, rng) for e in chosen]), device=dev)
                 verts = torch.as_tensor(np.stack([e.vertices for e in chosen]), device=dev)
                 target = torch.cat([displacement_targets(pts[i:i + 1], verts[i:i + 1], float(np.float32(e.clip)))
                                     for i, e in enumerate(chosen)])
@@ -140,16 +177,16 @@ class VertexDescentMethod(Method):
 
     @property
     def registration_stages(self) -> tuple[str, ...]:
-        return ("forward", "body", "body+d")[:FITS.index(self.p["fit"]) + 1]
+        return ("forward", "body", "body+d")[:FITS.index(self.params.fit) + 1]
 
     def fit(self, subject) -> None:
         """Registration learns everything in `prepare`; nothing is fitted per subject."""
 
     def _start(self, body, n: int, rng: np.random.Generator, half_size: float) -> np.ndarray:
         """(V, 3) normalised start of the descent: every vertex at one point, or the rest body."""
-        if self.p["init"] == "origin":
+        if self.params.init == "origin":
             return np.zeros((n, 3))
-        if self.p["init"] == "random":
+        if self.params.init == "random":
             return np.repeat(rng.uniform(-0.5, 0.5, (1, 3)), n, axis=0)
         if body is None:
             raise ValueError(f"{self.spec.name}: init 'rest' needs the query's body model")
@@ -165,17 +202,17 @@ class VertexDescentMethod(Method):
         from avatarbench.methods.nn.vertex_descent import vertex_descent
 
         n = self.field.n_vertices
-        tol = self.p["tolerance_m"] / half_size
+        tol = self.params.tolerance_m / half_size
         with torch.no_grad():
             start = torch.as_tensor(self._start(body, n, rng, half_size)[None], dtype=torch.float32,
                                     device=self.torch_device)
-            v, trace = vertex_descent(step, start, tolerance=tol, max_iterations=self.p["max_iterations"],
+            v, trace = vertex_descent(step, start, tolerance=tol, max_iterations=self.params.max_iterations,
                                       started=started)
-            sigma = self.p["uncertainty_sigma_m"] / half_size
-            noise = torch.randn(self.p["uncertainty_samples"], n, 3, generator=_gen(self.seed)) * sigma
+            sigma = self.params.uncertainty_sigma_m / half_size
+            noise = torch.randn(self.params.uncertainty_samples, n, 3, generator=_gen(self.seed)) * sigma
             uncertainty = self._spread(step, v[0] + noise.to(self.torch_device), tol)
             # independent uniform positions per vertex in the inner cube, a harder start than one point
-            inits = torch.rand(self.p["spread_inits"], n, 3, generator=_gen(self.seed + 1)) * 1.6 - 0.8
+            inits = torch.rand(self.params.spread_inits, n, 3, generator=_gen(self.seed + 1)) * 1.6 - 0.8
             init_spread = self._spread(step, inits.to(self.torch_device), tol)
         return (v[0].double().cpu().numpy(), trace, uncertainty * half_size, float(init_spread.mean()) * half_size)
 
@@ -186,7 +223,7 @@ class VertexDescentMethod(Method):
 
         if len(starts) < 2:
             return np.zeros(starts.shape[1])
-        out, _ = vertex_descent(step, starts, tolerance=tol, max_iterations=self.p["max_iterations"])
+        out, _ = vertex_descent(step, starts, tolerance=tol, max_iterations=self.params.max_iterations)
         dev = out - out.mean(0, keepdim=True)
         return dev.square().sum(-1).mean(0).sqrt().double().cpu().numpy()
 
@@ -196,22 +233,21 @@ class LVD(VertexDescentMethod):
     ``methods/presets/lvd.yaml``."""
 
     spec = MethodSpec(
-        name="lvd", title="LVD (voxel)", task="registration", inputs=("scan",),
-        paper="Corona et al. Learned Vertex Descent (ECCV 2022): scan registration with an IF-Net backbone",
+        name="lvd", title="LVD (voxel)", task="registration", inputs=("scan",), citation=CITATION,
+        description="Scan registration by learned vertex descent: an IF-Net voxel encoder predicts every body "
+                    "vertex's displacement from any point.",
         presets=load_presets("lvd", "lvd"),
     )
-    required = REQUIRED
-    prepare_keys = ("grid_resolution", "truncation", "scan_half_size_m", "encoder_channels", "displacement", "width",
-                    "epochs", "decay_epochs", "batch", "lr", "points_per_scan", "near_surface_share",
-                    "near_surface_sigma", "clip_share")
+    Parameters = LVDParameters
+    params: LVDParameters
 
     def _build(self, n_vertices: int) -> None:
         from avatarbench.methods.nn.vertex_descent import DisplacementField
         from avatarbench.methods.nn.voxel_encoder import IFNetEncoder
 
-        self.encoder = IFNetEncoder(tuple(self.p["encoder_channels"]), displacement=self.p["displacement"]
+        self.encoder = IFNetEncoder(self.params.encoder_channels, displacement=self.params.displacement
                                     ).to(self.torch_device)
-        self.field = DisplacementField(self.encoder.feature_size, n_vertices, self.p["width"]).to(self.torch_device)
+        self.field = DisplacementField(self.encoder.feature_size, n_vertices, self.params.width).to(self.torch_device)
 
     def prepare(self, train: TrainData) -> None:
         import torch
@@ -223,7 +259,7 @@ class LVD(VertexDescentMethod):
         if any(f.scan_points is None for f in frames):
             raise ValueError("lvd trains on scans: frames without scan_points were given")
         self.faces = np.asarray(train.subjects[0].faces)
-        examples = [ScanExample(f.scan_points, f.body.vertices, self.p)
+        examples = [ScanExample(f.scan_points, f.body.vertices, self.params)
                     for f in progress(frames, "lvd: distance grids")]
         self._build(examples[0].vertices.shape[0])
         dev = self.torch_device
@@ -234,7 +270,7 @@ class LVD(VertexDescentMethod):
 
         self._train_field(examples, features)
 
-    def predict(self, query: Query) -> Registration:
+    def predict(self, query: ScanQuery) -> Registration:
         import torch
 
         from avatarbench.datasets.scan import ScanBox, distance_grid
@@ -244,9 +280,9 @@ class LVD(VertexDescentMethod):
         scan = check_scan(query.scan_points)
         rng = np.random.default_rng(self.seed)
         started = time.perf_counter()
-        box = ScanBox.of_points(scan, self.p["scan_half_size_m"])
+        box = ScanBox.of_points(scan, self.params.scan_half_size_m)
         with torch.no_grad():
-            grid = torch.as_tensor(distance_grid(scan, box, self.p["grid_resolution"], self.p["truncation"]),
+            grid = torch.as_tensor(distance_grid(scan, box, self.params.grid_resolution, self.params.truncation),
                                    device=self.torch_device)
             volumes = self.encoder(grid[None, None])
 
@@ -254,11 +290,11 @@ class LVD(VertexDescentMethod):
             vols = [x.expand(len(v), *x.shape[1:]) for x in volumes]
             return self.field.diagonal(self.encoder.features(vols, v), v)
 
-        v, trace, uncertainty, init_spread = self._descend(step, query.body, rng, self.p["scan_half_size_m"], started)
+        v, trace, uncertainty, init_spread = self._descend(step, query.body, rng, self.params.scan_half_size_m, started)
         trace.vertices = [box.denormalise(x) for x in trace.vertices]
         forward = box.denormalise(v)
         stages = {"forward": Mesh(forward, self.faces, name="lvd forward")}
-        if self.p["fit"] != "none":
+        if self.params.fit != "none":
             stages.update(self._fit_body(query.body, forward, scan, rng))
         return Registration(stages, trace=trace, uncertainty=uncertainty, init_spread_m=init_spread)
 
@@ -267,13 +303,13 @@ class LVD(VertexDescentMethod):
 
         if body is None:
             raise ValueError("lvd: a body fit needs the query's body model")
-        sub = subsample_points(scan, self.p["fit_scan_points"], rng)
-        fit = fit_to_vertices(body, vertices, steps=self.p["fit_vertices_steps"], device=self.device)
-        fit = fit_to_scan(body, sub, init=fit, target=vertices, target_weight=self.p.get("fit_target_weight", 1.0),
-                          steps=self.p["fit_scan_steps"], device=self.device)
+        sub = subsample_points(scan, self.params.fit_scan_points, rng)
+        fit = fit_to_vertices(body, vertices, steps=self.params.fit_vertices_steps, device=self.device)
+        fit = fit_to_scan(body, sub, init=fit, target=vertices, target_weight=self.params.fit_target_weight,
+                          steps=self.params.fit_scan_steps, device=self.device)
         out = {"body": Mesh(fit.vertices, body.faces, name="lvd body fit")}
-        if self.p["fit"] == "body+d":
-            d = fit_displacements(fit, body.faces, sub, steps=self.p["displacement_steps"], device=self.device)
+        if self.params.fit == "body+d":
+            d = fit_displacements(fit, body.faces, sub, steps=self.params.displacement_steps, device=self.device)
             out["body+d"] = Mesh(d.vertices, body.faces, name="lvd body+D fit")
         return out
 

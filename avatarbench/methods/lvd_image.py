@@ -14,22 +14,36 @@
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Literal
 
 import numpy as np
 
 from avatarbench.geometry import Mesh
-from avatarbench.methods.base import MethodSpec, Query, Registration, TrainData
-from avatarbench.methods.lvd import VertexDescentMethod
+from avatarbench.methods.base import MethodSpec, Registration, TrainData
+from avatarbench.methods.lvd import CITATION, VertexDescentMethod, VertexDescentParameters
 from avatarbench.methods.nn.progress import progress
+from avatarbench.methods.params import inference, parameters, training
 from avatarbench.methods.presets import load_presets
+from avatarbench.methods.queries import ImageQuery
 
-__all__ = ["LVDImage", "ViewExample", "image_tensor", "check_view"]
+__all__ = ["LVDImage", "LVDImageParameters", "ViewExample", "image_tensor", "check_view"]
 
-REQUIRED = ("image_size", "channels", "n_stacks", "depth", "width", "epochs", "decay_epochs", "batch", "lr",
-            "points_per_scan", "near_surface_share", "near_surface_sigma", "clip_share", "init", "tolerance_m",
-            "max_iterations", "fit", "fit_vertices_steps", "uncertainty_samples", "uncertainty_sigma_m",
-            "spread_inits")
+
+@parameters
+class LVDImageParameters(VertexDescentParameters):
+    """`VertexDescentParameters` plus the input size and the stacked hourglass (training
+    keys); the only fit is the body model's to the converged vertices."""
+
+    image_size: int = training()
+    channels: int = training()
+    n_stacks: int = training()
+    depth: int = training()
+    fit: Literal["none", "body"] = inference()
+
+    def __post_init__(self):
+        levels = 2 ** (self.depth + 1)
+        if self.image_size % levels:
+            raise ValueError(f"image_size {self.image_size} must be divisible by 2^(depth + 1) = {levels}")
 
 
 def check_view(view) -> None:
@@ -59,12 +73,12 @@ class ViewExample:
     """One training view: the image (4, S, S), the clothed surface and the ground-truth body
     vertices in the view's normalised camera frame, the clipping threshold and the projection."""
 
-    def __init__(self, frame, view, p: dict):
-        self.image = image_tensor(view, p["image_size"])
+    def __init__(self, frame, view, p: LVDImageParameters):
+        self.image = image_tensor(view, p.image_size)
         self.surface = view.to_view(frame.clothed.vertices).astype(np.float32)
         self.vertices = view.to_view(frame.body.vertices).astype(np.float32)
         lo, hi = np.percentile(self.surface[:, 1], [1, 99])
-        self.clip = float(p["clip_share"] * (hi - lo))  # 18% of the body's vertical size
+        self.clip = float(p.clip_share * (hi - lo))  # 18% of the body's vertical size
         self.projection = view.projection()
 
 
@@ -73,33 +87,26 @@ class LVDImage(VertexDescentMethod):
     ``methods/presets/lvd.yaml``."""
 
     spec = MethodSpec(
-        name="lvd-image", title="LVD (image)", task="registration", inputs=("image",),
-        paper="Corona et al. Learned Vertex Descent (ECCV 2022): body shape from one image, stacked-hourglass features",
+        name="lvd-image", title="LVD (image)", task="image", inputs=("image",), citation=CITATION,
+        description="Body shape from one image by learned vertex descent on pixel-aligned stacked-hourglass "
+                    "features.",
         presets=load_presets("lvd", "lvd-image"),
     )
-    required = REQUIRED
-    fits = ("none", "body")
-    prepare_keys = ("image_size", "channels", "n_stacks", "depth", "width", "epochs", "decay_epochs", "batch", "lr",
-                    "points_per_scan", "near_surface_share", "near_surface_sigma", "clip_share")
-
-    def __init__(self, seed: int = 0, device: str = "cpu", **params: Any):
-        super().__init__(seed=seed, device=device, **params)
-        size, levels = self.p["image_size"], 2 ** (self.p["depth"] + 1)
-        if size % levels:
-            raise ValueError(f"lvd-image: image_size {size} must be divisible by 2^(depth + 1) = {levels}")
+    Parameters = LVDImageParameters
+    params: LVDImageParameters
 
     def _build(self, n_vertices: int) -> None:
         from avatarbench.methods.nn.hourglass import StackedHourglass
         from avatarbench.methods.nn.vertex_descent import DisplacementField
 
-        self.encoder = StackedHourglass(4, self.p["channels"], self.p["n_stacks"], self.p["depth"]
+        self.encoder = StackedHourglass(4, self.params.channels, self.params.n_stacks, self.params.depth
                                         ).to(self.torch_device)
-        self.field = DisplacementField(self.encoder.feature_size, n_vertices, self.p["width"]).to(self.torch_device)
+        self.field = DisplacementField(self.encoder.feature_size, n_vertices, self.params.width).to(self.torch_device)
 
     def _start(self, body, n: int, rng: np.random.Generator, half_size: float) -> np.ndarray:
         start = super()._start(body, n, rng, half_size)
         # the rest body stands y-up facing +Z; the camera frame is y-down looking at its front
-        return start * np.array([1.0, -1.0, -1.0]) if self.p["init"] == "rest" else start
+        return start * np.array([1.0, -1.0, -1.0]) if self.params.init == "rest" else start
 
     def _pixel_features(self, maps, points, projection):
         from avatarbench.methods.nn.hourglass import project_points, sample_pixels
@@ -116,7 +123,8 @@ class LVDImage(VertexDescentMethod):
         if any(not f.views for f in frames):
             raise ValueError("lvd-image trains on images: frames without views were given")
         self.faces = np.asarray(train.subjects[0].faces)
-        examples = [ViewExample(f, v, self.p) for f in progress(frames, "lvd-image: views") for v in f.views.values()]
+        examples = [ViewExample(f, v, self.params) for f in progress(frames, "lvd-image: views")
+                    for v in f.views.values()]
         if len({e.projection for e in examples}) != 1:
             raise ValueError("lvd-image: training views must share one camera model")
         projection = examples[0].projection
@@ -129,7 +137,7 @@ class LVDImage(VertexDescentMethod):
 
         self._train_field(examples, features)
 
-    def predict(self, query: Query) -> Registration:
+    def predict(self, query: ImageQuery) -> Registration:
         import torch
 
         if self.encoder is None:
@@ -140,7 +148,7 @@ class LVDImage(VertexDescentMethod):
         started = time.perf_counter()
         projection = view.projection()
         with torch.no_grad():
-            image = torch.as_tensor(image_tensor(view, self.p["image_size"]), device=self.torch_device)
+            image = torch.as_tensor(image_tensor(view, self.params.image_size), device=self.torch_device)
             maps = self.encoder(image[None])
 
         def step(v):  # (B, V, 3) -> (B, V, 3): each vertex's displacement at its own position
@@ -151,11 +159,11 @@ class LVDImage(VertexDescentMethod):
         trace.vertices = [view.to_world(x) for x in trace.vertices]
         forward = view.to_world(v)
         stages = {"forward": Mesh(forward, self.faces, name="lvd-image forward")}
-        if self.p["fit"] == "body":
+        if self.params.fit == "body":
             from avatarbench.methods.body_fitting import fit_to_vertices
 
             if query.body is None:
                 raise ValueError("lvd-image: a body fit needs the query's body model")
-            fit = fit_to_vertices(query.body, forward, steps=self.p["fit_vertices_steps"], device=self.device)
+            fit = fit_to_vertices(query.body, forward, steps=self.params.fit_vertices_steps, device=self.device)
             stages["body"] = Mesh(fit.vertices, query.body.faces, name="lvd-image body fit")
         return Registration(stages, trace=trace, uncertainty=uncertainty, init_spread_m=init_spread)

@@ -6,23 +6,25 @@ from __future__ import annotations
 import numpy as np
 
 from avatarbench.geometry import Mesh
-from avatarbench.methods.base import Method, MethodSpec, Query, Registration
+from avatarbench.methods.base import Method, MethodSpec, Registration
+from avatarbench.methods.lvd import CITATION
+from avatarbench.methods.queries import ImageQuery
 
 __all__ = ["MeanBody"]
 
 
 class MeanBody(Method):
     spec = MethodSpec(
-        name="mean-body", title="Mean body, true pose (reference)", task="registration", inputs=("image", "gt_pose"),
-        status="reference", ranked=False, presets={"smoke": {}, "cpu": {}, "paper": {}},
-        paper="reference: the body model's default shape posed with the ground-truth pose (LVD Table 1's trivial row)",
+        name="mean-body", title="Mean body, true pose (reference)", task="image", inputs=("image", "gt_pose"),
+        status="reference", ranked=False, presets={"smoke": {}, "cpu": {}, "paper": {}}, citation=CITATION,
+        description="Reference of LVD's Table 1: the body model's default shape posed with the ground-truth pose.",
     )
     registration_stages = ("body",)
 
     def fit(self, subject) -> None:
         """Nothing to fit."""
 
-    def predict(self, query: Query) -> Registration:
+    def predict(self, query: ImageQuery) -> Registration:
         import torch
 
         if query.body is None or query.pose is None:

@@ -12,33 +12,51 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from avatarbench.methods.base import MethodSpec
-from avatarbench.methods.canonical_sdf import CanonicalSDFAvatar, Field, load_presets
+from avatarbench.methods.canonical_sdf import CanonicalSDFAvatar, CanonicalSDFParameters, Field, load_presets
 from avatarbench.methods.nn.progress import progress
+from avatarbench.methods.params import parameters, training
 
 if TYPE_CHECKING:
     import numpy as np
     import torch
 
-__all__ = ["MetaAvatar"]
+__all__ = ["MetaAvatar", "MetaAvatarParameters", "CITATION"]
+
+CITATION = ("Wang, Mihajlovic, Ma, Geiger, Tang. MetaAvatar: Learning Animatable Clothed Human Models from Few "
+            "Depth Images. NeurIPS 2021")
+
+
+@parameters
+class MetaAvatarParameters(CanonicalSDFParameters):
+    """`CanonicalSDFParameters` plus Alg. 1 and the hypernetwork, all read by `prepare`
+    (``pose_lr`` too: Alg. 2 adapts the pose encoder at that rate, as fine-tuning does)."""
+
+    static_iterations: int = training()
+    static_batch: int = training()
+    static_inner_steps: int = training()
+    static_inner_lr: float = training()
+    static_outer_lr: float = training()
+    hyper_hidden: int = training()
+    hyper_layers: int = training()
+    pose_features: int = training()
+    pose_lr: float = training()
 
 
 class MetaAvatar(CanonicalSDFAvatar):
     spec = MethodSpec(
-        name="metaavatar", title="MetaAvatar", version="1", inputs=("depth",),
-        paper="Wang, Mihajlovic, Ma, Geiger, Tang. MetaAvatar: Learning Animatable Clothed Human Models "
-              "from Few Depth Images. NeurIPS 2021",
+        name="metaavatar", title="MetaAvatar", version="1", inputs=("depth",), citation=CITATION,
+        description="A meta-learned hypernetwork SDF in canonical space, fine-tuned on a subject's depth frames "
+                    "and posed by learned skinning.",
         presets=load_presets("metaavatar"),
     )
-    REQUIRED = CanonicalSDFAvatar.REQUIRED + (
-        "static_iterations", "static_batch", "static_inner_steps", "static_inner_lr", "static_outer_lr",
-        "meta_epochs", "inner_steps", "inner_lr", "outer_lr", "hyper_hidden", "hyper_layers", "pose_features",
-        "pose_lr")
+    Parameters = MetaAvatarParameters
+    params: MetaAvatarParameters
 
     def build(self) -> "torch.nn.Module":
         from avatarbench.methods.nn.hypernetwork import PoseHyperSiren
 
-        p = self.p
-        return PoseHyperSiren(p["sdf_width"], p["sdf_hidden"], p["hyper_hidden"], p["hyper_layers"], p["pose_features"])
+        p = self.params
+        return PoseHyperSiren(p.sdf_width, p.sdf_hidden, p.hyper_hidden, p.hyper_layers, p.pose_features)
 
     def field(self, pose: "torch.Tensor", joints: "torch.Tensor") -> Field:
         from avatarbench.methods.nn.siren import siren_forward
@@ -52,23 +70,23 @@ class MetaAvatar(CanonicalSDFAvatar):
 
     def adapt_groups(self, lr: float) -> list[dict]:
         return [{"params": list(self.model.hyper.parameters()), "lr": lr},
-                {"params": list(self.model.pose_encoder.parameters()), "lr": self.p["pose_lr"]}]
+                {"params": list(self.model.pose_encoder.parameters()), "lr": self.params.pose_lr}]
 
     def meta_learn(self, frames, rng: "np.random.Generator") -> None:
         import torch
 
         from avatarbench.methods.nn.reptile import reptile_step
 
-        p = self.p
+        p = self.params
         static_params = list(self.model.static.parameters())
-        outer = torch.optim.Adam(static_params, lr=p["static_outer_lr"])
+        outer = torch.optim.Adam(static_params, lr=p.static_outer_lr)
         self.static_losses = []
-        for _ in progress(range(p["static_iterations"]), "metaavatar: Alg. 1 iterations"):  # the static SDF alone
-            pick = rng.choice(len(frames), size=min(p["static_batch"], len(frames)), replace=False)
+        for _ in progress(range(p.static_iterations), "metaavatar: Alg. 1 iterations"):  # the static SDF alone
+            pick = rng.choice(len(frames), size=min(p.static_batch, len(frames)), replace=False)
             batch = [frames[i] for i in pick]
             tasks = [lambda k, fr=fr: self.ground_truth_loss([fr], rng, field=self.static_field) for fr in batch]
-            self.static_losses.append(reptile_step(static_params, tasks, inner_steps=p["static_inner_steps"],
-                                                   inner_lr=p["static_inner_lr"], outer_optimizer=outer))
+            self.static_losses.append(reptile_step(static_params, tasks, inner_steps=p.static_inner_steps,
+                                                   inner_lr=p.static_inner_lr, outer_optimizer=outer))
         self.model.hyper.set_base(self.model.static.weights())
-        self.meta_losses = self.modified_reptile(frames, rng, epochs=p["meta_epochs"], inner_lr=p["inner_lr"],
-                                                 outer_lr=p["outer_lr"])
+        self.meta_losses = self.modified_reptile(frames, rng, epochs=p.meta_epochs, inner_lr=p.inner_lr,
+                                                 outer_lr=p.outer_lr)

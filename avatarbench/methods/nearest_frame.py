@@ -5,12 +5,14 @@ import numpy as np
 
 from avatarbench.datasets.lbs_numpy import pose_distance, skin_numpy
 from avatarbench.geometry import Mesh
-from avatarbench.methods.base import Method, MethodSpec, Query, SubjectData
+from avatarbench.methods.base import Method, MethodSpec, SubjectData
+from avatarbench.methods.queries import AvatarQuery
 
 
 class NearestFrame(Method):
     spec = MethodSpec(name="nearest-frame", title="Nearest training frame, re-posed", status="reference",
-                      paper="reference baseline: canonical clothing of the closest fitted pose, posed by LBS")
+                      description="Reference: the canonical clothing of the fitted frame with the closest pose, "
+                                  "posed by LBS.")
 
     def fit(self, subject: SubjectData) -> None:
         if not subject.frames:
@@ -20,7 +22,7 @@ class NearestFrame(Method):
         self._poses = np.stack([f.pose for f in subject.frames])
         self._canonical = [f.canonical.vertices for f in subject.frames]
 
-    def predict(self, query: Query) -> Mesh:
+    def predict(self, query: AvatarQuery) -> Mesh:
         best = int(np.argmin(pose_distance(query.pose, self._poses)))
         return Mesh(skin_numpy(self._canonical[best], self._weights, query.bone_transforms), self._faces,
                     name="nearest-frame")

@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import zlib
 
-__all__ = ["observe", "training_view_seed", "INPUTS"]
+from avatarbench.methods.base import INPUTS
 
-INPUTS = ("depth", "scan", "image", "gt_pose")
+__all__ = ["observe", "training_view_seed", "INPUTS"]
 
 
 def training_view_seed(seed: int, subject: str, cloth_type: str, action: str, index: int) -> int:

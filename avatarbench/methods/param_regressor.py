@@ -16,14 +16,15 @@ from typing import Any
 import numpy as np
 
 from avatarbench.geometry import Mesh
-from avatarbench.methods.base import Method, MethodSpec, Query, Registration, TrainData
+from avatarbench.methods.base import Method, MethodSpec, Registration, TrainData
+from avatarbench.methods.lvd import CITATION
 from avatarbench.methods.lvd_image import check_view, image_tensor
 from avatarbench.methods.nn.progress import progress
+from avatarbench.methods.params import parameters, training
 from avatarbench.methods.presets import load_presets
+from avatarbench.methods.queries import ImageQuery
 
-__all__ = ["ParamRegressor", "rotation_6d_to_matrix"]
-
-REQUIRED = ("image_size", "channels", "blocks_per_stage", "epochs", "decay_epochs", "batch", "lr")
+__all__ = ["ParamRegressor", "ParamRegressorParameters", "rotation_6d_to_matrix"]
 FRONTAL = np.array([1.0, -1.0, -1.0])  # model axes (y up, facing +Z) seen by the yaw-0 camera
 
 
@@ -38,22 +39,38 @@ def rotation_6d_to_matrix(x):
     return torch.stack([c1, c2, torch.cross(c1, c2, dim=-1)], dim=-1)
 
 
+@parameters
+class ParamRegressorParameters:
+    """The input size, the ResNet and its training: all read by `prepare` (nothing is tuned at
+    inference)."""
+
+    image_size: int = training()
+    channels: tuple[int, ...] = training()
+    blocks_per_stage: int = training()
+    epochs: int = training()
+    decay_epochs: int = training()
+    batch: int = training()
+    lr: float = training()
+
+
 class ParamRegressor(Method):
     """See the module docstring; parameters: the ``param-regressor`` keys of
     ``methods/presets/lvd.yaml``."""
 
     spec = MethodSpec(
-        name="param-regressor", title="Parameter regressor (ResNet)", task="registration", inputs=("image",),
-        paper="LVD's ResNet baseline: body shape and pose regressed from the image in one pass (Corona et al. 2022)",
+        name="param-regressor", title="Parameter regressor (ResNet)", task="image", inputs=("image",),
+        citation=CITATION,
+        description="LVD's ResNet baseline: the body model's shape and pose regressed from one image in one pass.",
         presets=load_presets("lvd", "param-regressor"),
     )
+    Parameters = ParamRegressorParameters
+    params: ParamRegressorParameters
     registration_stages = ("body",)
 
     def __init__(self, seed: int = 0, device: str = "cpu", **params: Any):
         import torch
 
         super().__init__(seed=seed, device=device, **params)
-        self.p = self.require_params(params, REQUIRED)
         self.torch_device = torch.device(device)
         self.net = None
         self.body = None
@@ -68,7 +85,7 @@ class ParamRegressor(Method):
 
         self.body = body
         encode, self.decode_shape = shape_codec(body)
-        encoder = ResNetEncoder(4, tuple(self.p["channels"]), self.p["blocks_per_stage"])
+        encoder = ResNetEncoder(4, self.params.channels, self.params.blocks_per_stage)
         head = torch.nn.Linear(encoder.feature_size, body.shape_size + 24 * 6 + 3)
         with torch.no_grad():  # start at the default shape, no rotation, centred
             head.weight.mul_(0.01)
@@ -107,18 +124,19 @@ class ParamRegressor(Method):
             raise ValueError("param-regressor trains on images: no frames, or frames without views")
         views = [(f, v) for f in frames for v in f.views.values()]
         half = views[0][1].half_size_m
-        images = np.stack([image_tensor(v, self.p["image_size"]) for _, v in progress(views, "param-regressor: views")])
+        images = np.stack([image_tensor(v, self.params.image_size)
+                           for _, v in progress(views, "param-regressor: views")])
         targets = np.stack([v.to_view(f.body.vertices) for f, v in views])
         self._build(train.subjects[0].body)
-        opt = torch.optim.Adam(self.net.parameters(), lr=self.p["lr"])
-        const, decay = self.p["epochs"], self.p["decay_epochs"]
+        opt = torch.optim.Adam(self.net.parameters(), lr=self.params.lr)
+        const, decay = self.params.epochs, self.params.decay_epochs
         sched = constant_then_linear_decay(opt, const, decay)
         dev = self.torch_device
         self.losses = []
         for _ in progress(range(const + decay), "param-regressor: epochs"):
             order = rng.permutation(len(views))
-            for s in range(0, len(order), self.p["batch"]):
-                idx = order[s:s + self.p["batch"]]
+            for s in range(0, len(order), self.params.batch):
+                idx = order[s:s + self.params.batch]
                 pred = self._vertices(torch.as_tensor(images[idx], device=dev), half)
                 loss = (pred - torch.as_tensor(targets[idx], device=dev)).norm(dim=-1).mean()
                 opt.zero_grad(set_to_none=True)
@@ -139,7 +157,7 @@ class ParamRegressor(Method):
     def fit(self, subject) -> None:
         """Everything is learnt in `prepare`; nothing is fitted per subject."""
 
-    def predict(self, query: Query) -> Registration:
+    def predict(self, query: ImageQuery) -> Registration:
         import torch
 
         view = query.view
@@ -153,6 +171,6 @@ class ParamRegressor(Method):
             self.net.load_state_dict(self._state["net"])
             self.net.eval()
         with torch.no_grad():
-            image = torch.as_tensor(image_tensor(view, self.p["image_size"]), device=self.torch_device)
+            image = torch.as_tensor(image_tensor(view, self.params.image_size), device=self.torch_device)
             v = self._vertices(image[None], view.half_size_m)[0].cpu().numpy()
         return Registration({"body": Mesh(view.to_world(v), query.body.faces, name="param-regressor")})

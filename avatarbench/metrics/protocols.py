@@ -16,12 +16,14 @@ from typing import Callable
 import numpy as np
 
 from avatarbench.geometry import Mesh, MeshError
+from avatarbench.metrics.declarations import MetricInfo, metric_info
 from avatarbench.metrics.distances import SurfaceIndex, match_surface_samples, nearest_neighbor, v2s, v2v
 from avatarbench.metrics.masks import METAAVATAR_PARTS, part_mask
 from avatarbench.metrics.volume import iou
 
 __all__ = [
     "MetricInfo",
+    "ProtocolMetric",
     "Protocol",
     "PROTOCOLS",
     "get_protocol",
@@ -32,19 +34,35 @@ M_TO_CM, M_TO_MM = 100.0, 1000.0
 
 
 @dataclass(frozen=True)
-class MetricInfo:
-    """One scalar a protocol reports: its key (unit in the name), unit, and direction.
+class ProtocolMetric:
+    """One scalar a protocol reports: its declaration (`avatarbench.metrics.declarations`:
+    key, unit, direction, aggregation), the penalty and what this protocol measures.
 
     ``penalty`` is the value given to an empty or failed prediction: a number, or
     ``"gt_diagonal"`` for the ground truth's bounding-box diagonal in the metric's unit (a
     distance no reasonable prediction exceeds).
     """
 
-    key: str
-    unit: str
-    higher_is_better: bool
+    info: MetricInfo
     penalty: float | str
     description: str
+
+    @property
+    def key(self) -> str:
+        return self.info.key
+
+    @property
+    def unit(self) -> str:
+        return self.info.unit
+
+    @property
+    def higher_is_better(self) -> bool:
+        return self.info.higher_is_better
+
+
+def _metric(key: str, penalty: float | str, description: str) -> ProtocolMetric:
+    """A declared metric as a protocol reports it."""
+    return ProtocolMetric(metric_info(key), penalty, description)
 
 
 @dataclass(frozen=True)
@@ -61,7 +79,7 @@ class Protocol:
 
     name: str
     description: str
-    metrics: tuple[MetricInfo, ...]
+    metrics: tuple[ProtocolMetric, ...]
     compute: Callable[[Mesh, Mesh, "_Context"], dict] = field(repr=False)
     seed: int = 0
     uses_part_mask: bool = False
@@ -186,11 +204,11 @@ def _lvd_image_v1(pred: Mesh, gt: Mesh, ctx: _Context) -> dict:
 
 
 _LVD_SCAN_METRICS = tuple(
-    MetricInfo(f"{kind}_{direction}_mm", "mm", False, "gt_diagonal", f"{kind.upper()} {direction}")
+    _metric(f"{kind}_{direction}_mm", "gt_diagonal", f"{kind.upper()} {direction}")
     for direction in ("recon_to_scan", "scan_to_recon")
     for kind in ("v2v", "v2s")
 )
-_IOU = MetricInfo("iou", "", True, 0.0, "volumetric intersection over union")
+_IOU = _metric("iou", 0.0, "volumetric intersection over union")
 _METAAVATAR_MASK = (
     "{0,1,2,3,4,5,6,9,13,14,16,17,18,19} (hands, wrists, feet, ankles, neck and head excluded; "
     "needs the GT's part weights)"
@@ -201,9 +219,7 @@ _METAAVATAR_NC_AND_IOU = (
     "vertex_normals, which MetaAvatar's evaluation uses); exact IoU (manifold3d, "
     "additivity-checked, 1M-point sampled fallback)."
 )
-_METAAVATAR_NC_METRIC = MetricInfo(
-    "normal_consistency", "", True, -1.0, "1 - mean difference of angle-weighted vertex normals"
-)
+_METAAVATAR_NC_METRIC = _metric("normal_consistency", -1.0, "1 - mean difference of angle-weighted vertex normals")
 
 PROTOCOLS: dict[str, Protocol] = {
     p.name: p
@@ -224,8 +240,8 @@ PROTOCOLS: dict[str, Protocol] = {
             ),
             metrics=(
                 _IOU,
-                MetricInfo("chamfer_l1_cm", "cm", False, "gt_diagonal", "symmetric Chamfer-L1 on samples"),
-                MetricInfo("normal_consistency", "", True, -1.0, "mean |cos| of nearest-sample normals"),
+                _metric("chamfer_l1_cm", "gt_diagonal", "symmetric Chamfer-L1 on samples"),
+                _metric("normal_consistency", -1.0, "mean |cos| of nearest-sample normals"),
             ),
             compute=_occnet_v1,
             revision=2,
@@ -240,8 +256,8 @@ PROTOCOLS: dict[str, Protocol] = {
                 + _METAAVATAR_NC_AND_IOU + " Revision 2 (revision 1 weighted vertex normals by area)."
             ),
             metrics=(
-                MetricInfo("chamfer_cm", "cm", False, "gt_diagonal", "GT vertices -> predicted vertices"),
-                MetricInfo("p2s_cm", "cm", False, "gt_diagonal", "GT vertices -> predicted surface"),
+                _metric("chamfer_cm", "gt_diagonal", "GT vertices -> predicted vertices"),
+                _metric("p2s_cm", "gt_diagonal", "GT vertices -> predicted surface"),
                 _METAAVATAR_NC_METRIC,
                 _IOU,
             ),
@@ -262,8 +278,8 @@ PROTOCOLS: dict[str, Protocol] = {
                 + _METAAVATAR_NC_AND_IOU
             ),
             metrics=(
-                MetricInfo("chamfer_cm", "cm", False, "gt_diagonal", "mean of both vertex directions"),
-                MetricInfo("p2s_cm", "cm", False, "gt_diagonal", "mean of both vertex-to-surface directions"),
+                _metric("chamfer_cm", "gt_diagonal", "mean of both vertex directions"),
+                _metric("p2s_cm", "gt_diagonal", "mean of both vertex-to-surface directions"),
                 _METAAVATAR_NC_METRIC,
                 _IOU,
             ),
@@ -289,8 +305,8 @@ PROTOCOLS: dict[str, Protocol] = {
                 "reconstruction and the scan surface (the clean clothed mesh), both directions."
             ),
             metrics=(
-                MetricInfo("joint_error_cm", "cm", False, "gt_diagonal", "regressed joints, pred vs GT body"),
-                MetricInfo("vertex_error_cm", "cm", False, "gt_diagonal", "corresponding body vertices"),
+                _metric("joint_error_cm", "gt_diagonal", "regressed joints, pred vs GT body"),
+                _metric("vertex_error_cm", "gt_diagonal", "corresponding body vertices"),
             ) + _LVD_SCAN_METRICS,
             compute=_lvd_registration_v1,
             needs_body=True,
@@ -305,8 +321,8 @@ PROTOCOLS: dict[str, Protocol] = {
                 "alignment: the view's camera is known (`datasets.views`)."
             ),
             metrics=(
-                MetricInfo("v2v_mm", "mm", False, "gt_diagonal", "corresponding body vertices"),
-                MetricInfo("v2s_mm", "mm", False, "gt_diagonal", "predicted vertices -> GT body surface"),
+                _metric("v2v_mm", "gt_diagonal", "corresponding body vertices"),
+                _metric("v2s_mm", "gt_diagonal", "predicted vertices -> GT body surface"),
             ),
             compute=_lvd_image_v1,
             needs_body=True,

@@ -6,7 +6,7 @@ protocol: metaavatar-cape-v1
 methods:
   - {name: grown-body, preset: smoke}
   - {name: body-lbs, preset: smoke}
-budgets: [1]
+budgets: [all]
 seeds: [0]
 eval_splits: [interpolation, extrapolation]
 tables:

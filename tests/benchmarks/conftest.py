@@ -11,11 +11,11 @@ description: smoke suite on tiny data, for tests
 dataset: {name: synthetic-cape, preset: smoke, seed: 0, overrides: {frames_per_action: 5, interpolation_every: 3, interpolation_offset: 1, garments: layer}}
 protocol: metaavatar-cape-v1
 methods: [%s]
-budgets: [1, one]
+budgets: [all, one-per-sequence]
 seeds: [0]
 eval_splits: [interpolation, extrapolation]
 tables:
-  - {name: main, title: Tiny, rows: method, columns: split, metrics: [chamfer_cm, iou], where: {budget: "1"}}
+  - {name: main, title: Tiny, rows: method, columns: split, metrics: [chamfer_cm, iou], where: {budget: all}}
 """
 
 

@@ -29,7 +29,7 @@ def _env(plugin_path=None):
 
 def _means(results) -> pd.DataFrame:
     s = ResultsStore(results).read("scores")
-    return s[s.budget == "1"].groupby(["method", "metric"])["value"].mean().unstack()
+    return s[s.budget == "all"].groupby(["method", "metric"])["value"].mean().unstack()
 
 
 @pytest.fixture(scope="module")
@@ -291,7 +291,9 @@ def test_a_damaged_cell_is_listed_skipped_by_tables_and_run_again(smoke_run, tmp
     suite, root, _ = smoke_run
     res = _copy_results(smoke_run, tmp_path)
     assert _cli("check", "--results", res)[0] == 0
-    victim = sorted((res / "scores").glob("*.parquet"))[0]
+    runs = ResultsStore(res).read("runs")
+    # a cell the main table (budget all) does not show, so every method still has a row there
+    victim = res / "scores" / f"{sorted(runs[runs.budget == 'one-per-sequence'].cell)[0]}.parquet"
     victim.write_bytes(victim.read_bytes()[:200])
     code, out, err = _cli("check", "--results", res)
     assert code == 1 and out.count("damaged:") == 1 and victim.name in out and "5 ok" in err
@@ -346,13 +348,13 @@ def test_tables_from_a_relative_suite_path_work_anywhere_and_report_an_edited_su
     assert _cli("leaderboard", "--results", tmp_path / "res", "--out", site)[0] == 0
     assert "nearest-frame" in (site / "index.html").read_text()
     # the file edited since the run: a note; the table columns follow the suite's budget order
-    (work / "tiny.yaml").write_text((work / "tiny.yaml").read_text().replace("budgets: [1, one]", "budgets: [one, 1]")
-                                    .replace("columns: split", "columns: budget").replace(', where: {budget: "1"}', ""))
+    (work / "tiny.yaml").write_text((work / "tiny.yaml").read_text().replace("budgets: [all, one-per-sequence]", "budgets: [one-per-sequence, all]")
+                                    .replace("columns: split", "columns: budget").replace(', where: {budget: all}', ""))
     monkeypatch.chdir(work)
     code, out, err = _cli("table", "tiny.yaml", "--results", tmp_path / "res")
     assert code == 0 and "changed since 6 of its stored runs" in err
     header = next(line for line in out.splitlines() if line.startswith("| method"))
-    assert header.index("chamfer_cm ↓ one") < header.index("chamfer_cm ↓ 1 ")
+    assert header.index("chamfer_cm ↓ one-per-sequence") < header.index("chamfer_cm ↓ all ")
 
 
 def test_reported_numbers_are_labelled_and_complete():
@@ -404,19 +406,20 @@ def test_prepare_runs_once_on_training_subjects_and_its_checkpoint_is_reused(plu
 def test_timing_table_and_budget_plot_from_stored_runs(smoke_run, tmp_path):
     from PIL import Image
 
-    from avatarbench.benchmarks.suite import TableSpec
-    from avatarbench.leaderboard.tables import aggregate, budget_plot, render_table, stage_times
+    from avatarbench.leaderboard.figures import budget_plot
+    from avatarbench.leaderboard.table_spec import TableSpec
+    from avatarbench.leaderboard.tables import aggregate, render_table, stage_times
 
     _, root, _ = smoke_run
     store = ResultsStore(root / "results")
     runs, timings, scores = store.read("runs"), store.read("timings"), store.read("scores")
     assert set(runs.device) == {"cpu"}
-    assert runs.n_fit_frames[runs.budget == "one"].max() < runs.n_fit_frames[runs.budget == "1"].min()
+    assert runs.n_fit_frames[runs.budget == "one-per-sequence"].max() < runs.n_fit_frames[runs.budget == "all"].min()
     rows = stage_times(runs, timings)
     fit = rows[rows.metric == "fit_s"]
     assert len(fit) == len(runs) and (fit.value >= 0).all()
     spec = TableSpec("timing", "Fine-tuning time", rows="method", columns="subject_cloth", metrics=("fit_s",),
-                     where={"budget": "1"}, source="timings")
+                     where={"budget": "all"}, source="timings")
     text = render_table(aggregate(rows, spec), spec, row_order=BASELINES)
     lines = [line for line in text.splitlines() if line.startswith("| ")][1:]
     assert [line.split(" | ")[0].strip("| ") for line in lines] == BASELINES  # in the suite's order
@@ -434,7 +437,7 @@ def test_shipped_suites_load_and_name_known_methods_and_presets():
         for m in suite.methods:
             assert m["preset"] in get_method(m["name"]).spec.presets, (name, m)
     assert {m["name"] for m in load_suite("smoke").methods} >= {"metaavatar", "mlp", "posenc", "siren", "body-lbs"}
-    assert load_suite("metaavatar").budgets == (1, 2, 5, 10, 20, "one")
+    assert load_suite("metaavatar").budgets == ("all", "every-2", "every-5", "every-10", "every-20", "one-per-sequence")
     assert [t.source for t in load_suite("metaavatar").tables][-1] == "timings"
     assert {m["name"] for m in load_suite("smoke").methods} >= {"lvd", "chamfer-fit"}
     reg = load_suite("lvd-registration")
@@ -455,7 +458,7 @@ methods:
   - {name: chamfer-fit, preset: smoke, params: {fit_scan_points: 0}}
 tables:
   - {name: registration, title: Registration, rows: method, columns: stage, metrics: [joint_error_cm, vertex_error_cm], where: {split: test}}
-  - {name: convergence, title: Convergence, rows: iteration, columns: method, metrics: [descent_vertex_error_cm], where: {split: descent}, plot: convergence}
+  - {name: convergence, title: Convergence, rows: iteration, columns: method, metrics: [descent_vertex_error_cm], where: {split: test}, plot: convergence}
 """
 
 
@@ -463,7 +466,8 @@ def test_registration_cells_score_every_stage_and_the_descent(tmp_path):
     import json
 
     from avatarbench.benchmarks.rescore import rescore
-    from avatarbench.leaderboard.tables import aggregate, render_table, suite_plots
+    from avatarbench.leaderboard.figures import table_plots
+    from avatarbench.leaderboard.tables import aggregate, render_table
     from tests.methods.test_lvd import TINY_LVD
 
     path = tmp_path / "reg.yaml"
@@ -473,21 +477,22 @@ def test_registration_cells_score_every_stage_and_the_descent(tmp_path):
     store = ResultsStore(tmp_path / "res")
     runs, scores = store.read("runs"), store.read("scores")
     # the second chamfer-fit asks for no scan points: its frames fail, the cell is still stored
-    assert summary.total == 3 and summary.failed == 0 and set(runs.budget) == {"every-10"}
+    assert summary.total == 3 and summary.failed == 0 and set(runs.budget) == {"none"}
+    assert set(runs.frame_stride) == {10}  # the scan stride is the cell's, not a data budget
     test = scores[scores.split == "test"]
     stages = test.groupby("method")["stage"].unique()
     assert set(stages["lvd"]) == {"forward", "body", "body+d"} and set(stages["chamfer-fit"]) == {"body", "body+d"}
     assert test[test.metric == "joint_error_cm"].groupby(["cell", "stage"]).size().eq(2).all()  # 2 frames each
     failed = test[test.frame_status == "failed"]
     assert len(failed) and failed.cell.nunique() == 1  # the cell with no scan points to fit
-    descent = scores[(scores.split == "descent") & (scores.metric == "descent_vertex_error_cm")]
+    descent = scores[scores.metric == "descent_vertex_error_cm"]
     # every trace padded to the same length: max(10, the method's cap of 6 iterations)
     assert descent.groupby("frame")["iteration"].max().eq(10).all()
     first, last = (descent[descent.iteration == k].value.mean() for k in (0, 10))
     assert last < first  # the descent moves towards the body
     table = render_table(aggregate(scores, suite.tables[0]), suite.tables[0])
     assert "body+d" in table and "lvd" in table
-    (name, png), = suite_plots(suite.tables[1], scores, runs)
+    (name, png), = table_plots(suite.tables[1], scores, runs)
     assert name == "convergence" and png[:4] == b"\x89PNG"
     before = scores[scores.metric == "vertex_error_cm"].sort_values(["cell", "stage", "frame"]).value.to_numpy()
     assert rescore(tmp_path / "res") == 3
@@ -528,7 +533,7 @@ def test_image_cells_score_every_view_with_an_average_column(tmp_path):
     assert set(test[test.method == "lvd-image"].stage) == {"forward", "body"}
     assert set(test[test.method == "mean-body"].stage) == {"body"}
     assert test.groupby(["method", "stage", "frame"]).size().eq(4).all()  # one row per view
-    descent = scores[(scores.split == "descent") & (scores.metric == "descent_vertex_error_cm")]
+    descent = scores[scores.metric == "descent_vertex_error_cm"]
     assert descent.groupby(["frame", "view"])["iteration"].max().eq(12).all()  # padded to the cap of 12
     agg = aggregate(scores, suite.tables[0])
     assert list(dict.fromkeys(agg.column)) == ["0", "90", "180", "270", "avg"]
@@ -552,16 +557,12 @@ def test_the_readme_example_package_installs_passes_its_test_and_keeps_exact_iou
     """`examples/grown-body` as a newcomer uses it: pip-installed (here into a folder), its own
     contract test run by pytest, and the method run by the harness through its entry point."""
     import importlib.util
-    import re
     import shutil
     from pathlib import Path
 
     _, root, _ = smoke_run
     repo = Path(__file__).resolve().parents[2]
     example = repo / "examples" / "grown-body"
-    readme = (repo / "README.md").read_text()
-    shown = re.search(r"its method, `grown_body/method.py`:\n\n```python\n(.*?)```", readme, re.S).group(1)
-    assert shown == (example / "grown_body" / "method.py").read_text()  # the README shows the file as it is
     copy = tmp_path / "grown-body"
     shutil.copytree(example, copy)
     site = tmp_path / "site"

@@ -2,7 +2,6 @@
 import numpy as np
 import pytest
 import torch
-from scipy.spatial.transform import Rotation
 
 from avatarbench.datasets.actions import ACTION_SECONDS, action_poses
 from avatarbench.datasets.anny_body import LIGHT_TOPOLOGY, AnnyBody

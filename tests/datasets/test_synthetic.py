@@ -149,13 +149,16 @@ def test_splits_follow_metaavatar(dataset):
     assert {r.action for r in extra} == set(sp["test_actions"]) and not {r.action for r in extra} & set(sp["finetune_actions"])
     assert all(r.index % 3 == 1 for r in inter)
     assert all(r.index % 3 != 1 for r in fine)
-    assert len(dataset.split_frames(test, "finetune", budget=2)) < len(fine)
-    one = dataset.split_frames(test, "finetune", budget="one")
+    assert dataset.split_frames(test, "finetune", budget="all") == fine
+    assert len(dataset.split_frames(test, "finetune", budget="every-2")) < len(fine)
+    one = dataset.split_frames(test, "finetune", budget="one-per-sequence")
     assert len(one) == len({(r.cloth_type, r.action) for r in fine})
     with pytest.raises(DatasetError, match="training subject"):
         dataset.split_frames(sp["train_subjects"][0], "finetune")
-    with pytest.raises(DatasetError, match="unknown budget"):
+    with pytest.raises(DatasetError, match="unknown data budget 3"):
         dataset.split_frames(test, "finetune", budget=3)
+    with pytest.raises(DatasetError, match="'1' is now named 'all'"):
+        dataset.split_frames(test, "finetune", budget=1)
 
 
 def test_depth_points_lie_on_the_visible_surface(dataset):
@@ -238,7 +241,7 @@ def _check_stats_against_a_direct_computation(data, folder):
     """`data stats` (stored in the manifest at generation) against the `nearest-frame` and
     `body-lbs` adapters scored by `evaluate` under metaavatar-cape-v1, and offsets from the frames."""
     from avatarbench.datasets.cloth import LOOSE_CLOTH_TYPES
-    from avatarbench.methods.base import Query, SubjectData
+    from avatarbench.methods.base import AvatarQuery, SubjectData
     from avatarbench.methods.nearest_frame import NearestFrame
     from avatarbench.metrics import evaluate
 
@@ -259,7 +262,7 @@ def _check_stats_against_a_direct_computation(data, folder):
         nearest, body = [], []
         for ref in data.split_frames(test, split):
             f = data.load(ref)
-            pred = method.predict(Query(f.pose, f.transl, f.bone_transforms, f.joints))
+            pred = method.predict(AvatarQuery.of_frame(f))
             nearest.append(evaluate(pred, f.clothed, "metaavatar-cape-v1", gt_part_weights=weights)["chamfer_cm"])
             body.append(evaluate(f.body, f.clothed, "metaavatar-cape-v1", gt_part_weights=weights)["chamfer_cm"])
         row = rows[(cloth, split)]

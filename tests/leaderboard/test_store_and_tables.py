@@ -4,8 +4,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from avatarbench.benchmarks.suite import TableSpec
 from avatarbench.leaderboard.store import ResultsStore, StoreError
+from avatarbench.leaderboard.table_spec import TableSpec
 from avatarbench.leaderboard.tables import aggregate, bootstrap_interval, render_table
 
 
@@ -189,22 +189,23 @@ def test_average_column_is_each_subjects_mean_over_the_columns():
 
 
 def _descent_scores(with_seconds: bool) -> pd.DataFrame:
-    rows = []
+    rows = []  # no stored unit or direction: plots take them from the metrics' declarations
     for k in range(4):
-        rows.append({"method": "lvd", "subject": "s0", "split": "descent", "iteration": k, "metric": "err_cm",
-                     "value": 10.0 / (k + 1), "unit": "cm", "higher_is_better": False})
+        rows.append({"method": "lvd", "subject": "s0", "split": "descent", "iteration": k,
+                     "metric": "descent_vertex_error_cm", "value": 10.0 / (k + 1)})
         if with_seconds:
             rows.append({"method": "lvd", "subject": "s0", "split": "descent", "iteration": k,
-                         "metric": "descent_seconds", "value": 0.1 * k, "unit": "s", "higher_is_better": False})
+                         "metric": "descent_seconds", "value": 0.1 * k})
     return pd.DataFrame(rows)
 
 
 def test_convergence_plot_adds_a_seconds_panel_when_the_table_has_seconds():
     import struct
 
-    from avatarbench.leaderboard.tables import convergence_plot
+    from avatarbench.leaderboard.figures import convergence_plot
 
-    spec = TableSpec(name="c", title="C", rows="iteration", columns="method", metrics=("err_cm", "descent_seconds"),
+    spec = TableSpec(name="c", title="C", rows="iteration", columns="method",
+                     metrics=("descent_vertex_error_cm", "descent_seconds"),
                      where={"split": "descent"}, plot="convergence")
     widths = []
     for with_seconds in (False, True):
@@ -213,7 +214,7 @@ def test_convergence_plot_adds_a_seconds_panel_when_the_table_has_seconds():
         widths.append(struct.unpack(">I", png[16:20])[0])  # IHDR width
     assert widths == [600, 1000]  # 6 in, then 10 in for two panels, at 100 dpi
     with pytest.raises(ValueError, match="no per-iteration errors"):
-        convergence_plot(_descent_scores(True).query("unit == 's'"), spec)
+        convergence_plot(_descent_scores(True).query("metric == 'descent_seconds'"), spec)
 
 
 def test_a_table_may_show_reported_numbers_and_unknown_ones_are_named(tmp_path):
@@ -228,8 +229,8 @@ def test_a_table_may_show_reported_numbers_and_unknown_ones_are_named(tmp_path):
         load_suite(tmp_path / "bad.yaml")
 
 
-def test_cells_scored_under_an_earlier_protocol_revision_are_left_out(capsys):
-    from avatarbench.leaderboard.tables import current_revision_runs, warn_stale_revisions
+def test_cells_scored_under_an_earlier_protocol_revision_are_left_out():
+    from avatarbench.leaderboard.report import current_revision_runs
     from avatarbench.metrics.protocols import get_protocol
 
     now = get_protocol("metaavatar-cape-v1").revision
@@ -239,6 +240,3 @@ def test_cells_scored_under_an_earlier_protocol_revision_are_left_out(capsys):
                          "protocol_revision": [1, None, now, 1]})
     kept, stale = current_revision_runs(runs)
     assert kept.cell.tolist() == ["new", "lvd"] and stale == {"metaavatar-cape-v1": 2}
-    warn_stale_revisions(stale)
-    err = capsys.readouterr().err
-    assert "2 stored cells" in err and "metaavatar-cape-v1" in err and "avatarbench run" in err

@@ -66,7 +66,7 @@ def _posed_body_points(frames):
 def test_skinning_networks_learn_weights_and_round_trip_body_vertices(tiny):
     body = AnnyBody(tiny.manifest["body_model"]["topology"])
     weights = tiny.skinning_weights
-    train = training_data(tiny, body, weights, MetaAvatar, 0)
+    train = training_data(tiny, MetaAvatar, 0)
     samples = _skinning_samples(train, 512, 0)
     test_subject = tiny.splits["test_subjects"][0]
     held_out = [tiny.load(r) for r in tiny.split_frames(test_subject, "extrapolation")[:3]]
@@ -107,10 +107,10 @@ def test_skinning_networks_learn_weights_and_round_trip_body_vertices(tiny):
 
 
 def test_fit_keeps_reprojecting_depth_points_and_names_frames_without_any(tiny):
-    body = AnnyBody(tiny.manifest["body_model"]["topology"])
-    params = {**PosEncMLP.spec.presets["smoke"], **TINY_TRAINING}
+    # the ablations have no Alg. 1: an unknown key would be refused
+    params = {**PosEncMLP.spec.presets["smoke"], **{k: v for k, v in TINY_TRAINING.items() if k != "static_iterations"}}
     method = PosEncMLP(**params)
-    train = training_data(tiny, body, tiny.skinning_weights, PosEncMLP, 0)
+    train = training_data(tiny, PosEncMLP, 0)
     method.prepare(train)
     subject = train.subjects[0]
     method.fit(subject)

@@ -148,7 +148,7 @@ def _vertex_normals(v, faces):
 def test_scan_example_clips_at_18_percent_of_the_scans_height():
     rng = np.random.default_rng(0)
     scan = rng.uniform([-0.3, 0.0, -0.2], [0.3, 1.8, 0.2], (4000, 3))
-    ex = ScanExample(scan, scan[:10], {**LVD.spec.presets["smoke"]})
+    ex = ScanExample(scan, scan[:10], LVD(**LVD.spec.presets["smoke"]).params)
     height_normalised = np.ptp(np.percentile(scan[:, 1], [1, 99])) / 1.2
     assert ex.clip == pytest.approx(0.18 * height_normalised, rel=1e-6)
     assert ex.grid.shape == (32, 32, 32) and ex.grid.min() == pytest.approx(0.0, abs=0.05)
@@ -166,17 +166,17 @@ def test_registration_adapters_pass_the_contract_check(data_dir):
 
 
 def test_bad_registration_inputs_are_named():
-    from avatarbench.methods.base import Query, Registration
+    from avatarbench.methods.base import Registration, ScanQuery
 
     with pytest.raises(ValueError, match="init must be one of"):
         LVD(**{**LVD.spec.presets["smoke"], "init": "centre"})
     with pytest.raises(ValueError, match=r"missing parameter\(s\) \['width'"):
         LVD(**{k: v for k, v in LVD.spec.presets["smoke"].items() if k != "width"})
     with pytest.raises(RuntimeError, match="before prepare"):
-        LVD(**LVD.spec.presets["smoke"]).predict(Query(None, None, None, None, scan_points=np.zeros((5, 3))))
+        LVD(**LVD.spec.presets["smoke"]).predict(ScanQuery(np.zeros((5, 3)), None))
     fitter = ChamferFit(**ChamferFit.spec.presets["smoke"])
     with pytest.raises(ValueError, match="no body model"):
-        fitter.predict(Query(None, None, None, None, scan_points=np.zeros((5, 3))))
+        fitter.predict(ScanQuery(np.zeros((5, 3)), None))
     with pytest.raises(ValueError, match="stages must be among"):
         Registration({"refined": None})
 
@@ -184,16 +184,16 @@ def test_bad_registration_inputs_are_named():
 def test_a_prepared_lvd_names_empty_and_nan_scans(data_dir, body):
     from avatarbench.benchmarks.runner import training_data
     from avatarbench.datasets.synthetic import SyntheticCape, synthesize
-    from avatarbench.methods.base import Query
+    from avatarbench.methods.base import ScanQuery
     from avatarbench.testing import TINY_DATASET
 
     data = SyntheticCape(synthesize("smoke", seed=0, data_dir=data_dir, overrides=TINY_DATASET, progress=False))
     lvd = LVD(**{**LVD.spec.presets["smoke"], **TINY_LVD})
-    lvd.prepare(training_data(data, body, data.skinning_weights, LVD, 0))
+    lvd.prepare(training_data(data, LVD, 0))
     assert lvd.losses[-1] < lvd.losses[0]  # it learns
     for scan, message in ((np.zeros((0, 3)), "scan is empty"), (np.full((100, 3), np.nan), "NaN")):
         with pytest.raises(ValueError, match=message):
-            lvd.predict(Query(None, None, None, None, scan_points=scan, body=body))
+            lvd.predict(ScanQuery(scan, body))
 
 
 def test_the_bodys_joint_regressor_reproduces_its_default_joints(body):

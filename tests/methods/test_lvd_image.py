@@ -138,7 +138,7 @@ def test_image_adapters_pass_the_contract_check(data_dir):
 def test_bad_image_inputs_are_named(body):
     from avatarbench.datasets.views import ViewImage, view_camera
     from avatarbench.geometry import Mesh
-    from avatarbench.methods.base import Query
+    from avatarbench.methods.base import ImageQuery
 
     with pytest.raises(ValueError, match="no view"):
         check_view(None)
@@ -158,9 +158,9 @@ def test_bad_image_inputs_are_named(body):
     with pytest.raises(ValueError, match=r"missing parameter\(s\) \['lr'\]"):
         ParamRegressor(**{k: v for k, v in ParamRegressor.spec.presets["smoke"].items() if k != "lr"})
     with pytest.raises(RuntimeError, match="before prepare"):
-        LVDImage(**LVDImage.spec.presets["smoke"]).predict(Query(None, None, None, None, body=body))
+        LVDImage(**LVDImage.spec.presets["smoke"]).predict(ImageQuery(None, body))
     with pytest.raises(ValueError, match="ground-truth pose"):
-        MeanBody().predict(Query(None, None, None, None, body=body))
+        MeanBody().predict(ImageQuery(None, body))
     from dataclasses import replace
 
     from avatarbench.datasets.frame import Frame
@@ -168,8 +168,9 @@ def test_bad_image_inputs_are_named(body):
     mesh = Mesh(np.eye(3), np.array([[0, 1, 2]]))
     frame = Frame("s", "c", "a", 0, mesh, mesh, mesh, np.zeros((24, 3)), np.zeros(3), np.zeros((24, 4, 4)),
                   np.zeros((24, 3)), views={0.0: None})
-    assert Query.registration_queries(frame, body, MeanBody.spec)[0][1].pose is not None
-    with pytest.raises(ValueError, match="only unranked references"):
-        Query.registration_queries(frame, body, replace(MeanBody.spec, ranked=True))
+    assert ImageQuery.of_frame(frame, body, 0.0, with_pose=True).pose is not None
+    assert ImageQuery.of_frame(frame, body, 0.0).pose is None
+    with pytest.raises(ValueError, match="only unranked references"):  # the spec itself is refused
+        replace(MeanBody.spec, ranked=True)
     with pytest.raises(ValueError, match="no view at yaw 90"):
-        Query.view_of_frame(frame, body, 90)
+        ImageQuery.of_frame(frame, body, 90)

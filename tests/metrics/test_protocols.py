@@ -281,3 +281,42 @@ def test_occnet_iou_samples_the_ground_truths_cube():
     assert row["iou"] == pytest.approx(expected, abs=4 * sigma)
     assert row["iou_method"] == "sampled"
     assert expected > 1.15 * _convex_volume(gt) / _convex_volume(pred)  # the true IoU
+
+
+def test_protocol_metrics_are_the_declared_ones():
+    from avatarbench.metrics.declarations import METRICS, metric_info
+
+    for proto in PROTOCOLS.values():
+        for m in proto.metrics:
+            assert m.info is metric_info(m.key), (proto.name, m.key)  # one declaration, not a copy
+            assert (m.unit, m.higher_is_better) == (METRICS[m.key].unit, METRICS[m.key].higher_is_better)
+
+
+def test_declarations_give_each_key_once_with_the_unit_its_name_ends_in():
+    from avatarbench.metrics import declarations
+    from avatarbench.metrics.declarations import AGGREGATIONS, METRICS, MetricInfo
+
+    assert len(METRICS) == len(declarations._DECLARED)  # no key declared twice
+    suffix_units = {"cm": "cm", "mm": "mm", "s": "s", "seconds": "s"}
+    for key, info in METRICS.items():
+        assert info.key == key and info.aggregation in AGGREGATIONS and info.description
+        tail = key.rsplit("_", 1)[-1] if "_" in key else ""
+        if key.startswith("descent_vertex_error_cm"):
+            tail = "cm"  # the region follows the unit
+        assert info.unit == suffix_units.get(tail, ""), key
+    assert METRICS["converged"].aggregation == "share" and METRICS["converged"].higher_is_better
+    assert METRICS["iterations"].aggregation == "mean" and not METRICS["iterations"].higher_is_better
+    assert {"fit_s", "predict_s", "prepare_s", "descent_seconds", "descent_vertex_error_cm_torso"} <= set(METRICS)
+    assert METRICS["iou"].arrow == "↑" and METRICS["chamfer_cm"].arrow == "↓"
+    assert METRICS["uncertainty_mm"].row_fields() == {"metric": "uncertainty_mm", "unit": "mm",
+                                                      "higher_is_better": False}
+    with pytest.raises(ValueError, match="aggregation 'median'"):
+        MetricInfo("x", "", False, "median")
+
+
+def test_an_undeclared_metric_is_named():
+    from avatarbench.metrics.declarations import UnknownMetric, metric_info
+
+    with pytest.raises(UnknownMetric, match="undeclared metric 'chamfer_mm'") as err:
+        metric_info("chamfer_mm")
+    assert isinstance(err.value, KeyError) and str(err.value).startswith("undeclared")  # no KeyError quotes

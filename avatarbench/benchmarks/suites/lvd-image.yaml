@@ -4,7 +4,7 @@
 # (`avatarbench.datasets.views`). LVD's image variant (`cpu` preset: sized for a 2-core CPU)
 # against the parameter-regression baseline trained on the same images, and the mean body in
 # the true pose as the trivial (unranked) reference. Every fourth frame of each held-out
-# subject is used.
+# subject is used, each once per view.
 name: lvd-image
 description: LVD (image) vs a parameter regressor on synthetic-cape fitting data, per viewing angle (LVD Table 1 layout), with convergence and spread analyses.
 dataset: {name: synthetic-cape, preset: fitting, seed: 0}
@@ -37,7 +37,7 @@ tables:
     rows: iteration
     columns: method
     metrics: [descent_vertex_error_cm, descent_vertex_error_cm_torso, descent_vertex_error_cm_head, descent_vertex_error_cm_arms, descent_vertex_error_cm_legs, descent_seconds]
-    where: {split: descent}
+    where: {split: test}
     plot: convergence
   - name: image-spread
     title: "LVD (image) iterations to converge, share converged, per-vertex uncertainty (Eq. 3, mm) and spread over random initialisations (mm)"

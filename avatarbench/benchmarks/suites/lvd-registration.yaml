@@ -26,7 +26,7 @@ tables:
     rows: iteration
     columns: method
     metrics: [descent_vertex_error_cm, descent_vertex_error_cm_torso, descent_vertex_error_cm_head, descent_vertex_error_cm_arms, descent_vertex_error_cm_legs, descent_seconds]
-    where: {split: descent}
+    where: {split: test}
     plot: convergence
   - name: spread
     title: "LVD iterations to converge, share converged, per-vertex uncertainty (Eq. 3, mm) and spread over random initialisations (mm)"

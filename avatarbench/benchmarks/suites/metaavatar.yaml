@@ -1,7 +1,9 @@
 # MetaAvatar's comparison with its ablations (main paper Sec. 5.2), its data-budget study and its
 # fine-tuning-time table (supplementary Table 1), on synthetic-cape (default preset: 10 training
 # and 4 test subjects, full Anny topology) with the `paper` presets. This is a GPU-scale run:
-# the paper's settings meta-learn for 160k + 50 epochs of iterations.
+# at the `paper` presets MetaAvatar's Alg. 1 alone is 160k iterations, then 50 epochs of Alg. 2.
+# The budgets are those of the paper's data-budget study: every fine-tuning frame, every k-th,
+# and one per sequence.
 name: metaavatar
 description: MetaAvatar vs its MLP / PosEnc / SIREN ablations and reference baselines, by data budget.
 dataset: {name: synthetic-cape, preset: default, seed: 0}
@@ -14,7 +16,7 @@ methods:
   - {name: body-lbs, preset: paper}
   - {name: nearest-frame, preset: paper}
   - {name: gt-oracle, preset: paper}
-budgets: [1, 2, 5, 10, 20, one]
+budgets: [all, every-2, every-5, every-10, every-20, one-per-sequence]
 seeds: [0]
 eval_splits: [interpolation, extrapolation]
 tables:
@@ -23,16 +25,16 @@ tables:
     rows: method
     columns: split
     metrics: [chamfer_cm, p2s_cm, normal_consistency, iou]
-    where: {budget: "1"}
+    where: {budget: all}
   - name: budgets-interpolation
-    title: Data budget (subsampling rate; 'one' = one frame per sequence), interpolation
+    title: Data budget (which fine-tuning frames are kept), interpolation
     rows: method
     columns: budget
     metrics: [chamfer_cm, p2s_cm, normal_consistency]
     where: {split: interpolation}
     plot: budget
   - name: budgets-extrapolation
-    title: Data budget (subsampling rate; 'one' = one frame per sequence), extrapolation
+    title: Data budget (which fine-tuning frames are kept), extrapolation
     rows: method
     columns: budget
     metrics: [chamfer_cm, p2s_cm, normal_consistency]
@@ -44,4 +46,4 @@ tables:
     rows: method
     columns: subject_cloth
     metrics: [fit_s]
-    where: {budget: "1"}
+    where: {budget: all}

@@ -18,7 +18,7 @@ methods:
   - {name: lvd, preset: smoke}
   - {name: chamfer-fit, preset: smoke}
 registration: {protocol: lvd-registration-v1, frame_stride: 8}
-budgets: [1, one]
+budgets: [all, one-per-sequence]
 seeds: [0]
 eval_splits: [interpolation, extrapolation]
 tables:
@@ -27,7 +27,7 @@ tables:
     rows: method
     columns: split
     metrics: [chamfer_cm, p2s_cm, normal_consistency, iou]
-    where: {budget: "1"}
+    where: {budget: all}
   - name: budgets
     title: Chamfer (cm) by data budget, interpolation frames
     rows: method
@@ -41,7 +41,7 @@ tables:
     rows: method
     columns: subject_cloth
     metrics: [fit_s]
-    where: {budget: "1"}
+    where: {budget: all}
   - name: registration
     title: Body registration of simulated scans (LVD Table 2 layout), every eighth frame
     rows: method

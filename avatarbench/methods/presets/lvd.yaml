@@ -20,6 +20,7 @@
 #   init, tolerance_m, max_iterations               inference: start (origin | random | rest), stop
 #   fit                                             none | body | body+d (stages after the forward pass)
 #   fit_vertices_steps, fit_scan_steps, fit_scan_points, displacement_steps   body fit (L-BFGS) and +D (Adam)
+#   fit_target_weight                               optional (default 1): weight of the converged vertices in the scan fit
 #   uncertainty_samples, uncertainty_sigma_m        Eq. 3: perturbed restarts around the result
 #   spread_inits                                    random initialisations for the spread analysis
 
@@ -120,10 +121,10 @@ chamfer-fit:
 # LVD's image variant (`lvd-image`). `paper`: the supplementary's 256 x 256 input, a stacked
 # hourglass of 4 stacks with group norm and 256 channels (features 128 x 128, F = 1024), the
 # 3-layer weight-normalised MLP, Adam 1e-3, batch 4, 500 + 500 epochs. `cpu`: sized down for
-# a CPU (64 x 64 input, 2 stacks of 32 channels, 20 + 8 epochs over 4 views of every training
-# frame: 77 min of training alone on 2 cores; with 8 + 4 the loss was still falling 7% per
-# epoch and LVD lost to the regressor at 0 degrees, with 20 + 8 it ties there and wins on
-# average, the loss still falling 3% per epoch).
+# a 2-core CPU (64 x 64 input, 2 stacks of 32 channels, 20 + 8 epochs over 4 views of every
+# training frame: about 77 min of training), long enough for LVD to tie the parameter
+# regressor on the frontal view and beat it on the average of the four views (`fitting`
+# data); the loss still falls about 3% per epoch at the end: it is not trained to convergence.
 # `smoke`: a check that the pipeline learns.
 #   image_size                 input side (the harness renders 256; area-averaged down)
 #   channels, n_stacks, depth  hourglass width, stacks, levels per hourglass

@@ -26,6 +26,9 @@
 # MetaAvatar only:
 #   static_iterations, static_batch, static_inner_steps, static_inner_lr, static_outer_lr   Alg. 1
 #   hyper_hidden, hyper_layers, pose_features, pose_lr    hypernetwork and pose encoder
+#
+# finetune_epochs, finetune_lr, reprojection_threshold_m, resolution and coarse are inference keys:
+# changing only them reuses the prepared checkpoint (`canonical_sdf.CanonicalSDFParameters`).
 
 common:
   paper: &common_paper
@@ -86,7 +89,7 @@ metaavatar:
     static_inner_steps: 6
     static_inner_lr: 1.0e-4
     static_outer_lr: 1.0e-3
-    meta_epochs: 10        # 2 epochs at the paper's 1e-6 left Alg. 2 a no-op; see README
+    meta_epochs: 10        # with inner / outer lr 1e-5: enough Alg. 2 steps to move the hypernetwork
     inner_lr: 1.0e-5
     outer_lr: 1.0e-5
     hyper_hidden: 32
@@ -121,7 +124,7 @@ mlp:
     sdf_hidden: 2
     activation: softplus
     geometric_init: true
-    meta_epochs: 100       # the paper's count for the ablations; 20 lost the hands and feet, see README
+    meta_epochs: 100       # the paper's count for the ablations; from scratch, the hands and feet need it
     meta_batch: 3
     inner_steps: 6
     inner_lr: 1.0e-4

@@ -1,0 +1,275 @@
+"""The report of a results store, one for every reader: `avatarbench table` (and the tables
+`avatarbench run` prints at its end), `avatarbench check` and the leaderboard site. For a suite
+it says which tables there are, the rows each aggregates and its rendered content, which
+methods are ranked, and the notes on what was left out or needs a look.
+
+Which stored runs a suite's tables show: runs of the methods the suite lists, with a preset it
+lists for them, scored under one of its protocols (``protocol``, ``registration.protocol``),
+and stored by this suite or by another suite on the same dataset. A cell's key does not
+include the suite, so a cell another suite stored on the same data is this suite's cell too
+(`avatarbench run` skips it as stored). Runs scored under an earlier revision of their
+protocol are left out, with a note (`current_revision_runs`); failed cells are counted in a
+note; damaged cells are skipped by the store, with a warning (`StoredResults.warnings`).
+
+Ranking (which rows may be bold): a method the registry knows is ranked as its spec says
+(``ranked=False`` keeps the ground-truth oracle out). A method the registry does not know or
+cannot load (a third-party package uninstalled since the run, an import that fails) keeps its
+rows and is ranked, unless its stored runs record ``ranked`` false, and a note names it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Callable, Protocol
+
+import pandas as pd
+
+from avatarbench.leaderboard.table_spec import TableSpec
+from avatarbench.leaderboard.tables import aggregate, render_table, table_rows
+
+__all__ = ["SuiteDefinition", "StoredResults", "ReportTable", "SuiteReport", "read_results", "suite_runs",
+           "current_revision_runs", "ranked_methods", "suite_report", "store_reports", "store_notes"]
+
+
+class SuiteDefinition(Protocol):
+    """What the report reads of a suite (`avatarbench.benchmarks.suite.Suite` has it)."""
+
+    name: str
+    description: str
+    dataset: dict
+    protocol: str | None
+    registration: dict
+    methods: tuple[dict, ...]
+    tables: tuple[TableSpec, ...]
+
+    def order(self, field_name: str) -> list[str]: ...
+
+
+# (suite name or source, the store's runs) -> (the suite, a note when its runs used other text);
+# `avatarbench.benchmarks.suite.stored_suite` is one
+SuiteResolver = Callable[[str, pd.DataFrame], tuple[SuiteDefinition, str | None]]
+
+
+@dataclass(frozen=True)
+class StoredResults:
+    """Everything a store holds, read once: its complete cells' runs, scores and timings, and
+    ``warnings``, one sentence per damaged cell the store skipped (with the remedy)."""
+
+    root: Path
+    runs: pd.DataFrame
+    scores: pd.DataFrame
+    timings: pd.DataFrame
+    warnings: tuple[str, ...] = ()
+
+
+def read_results(results_dir: str | Path) -> StoredResults:
+    """Read the store under ``results_dir``; damaged cells are left out and named in
+    ``warnings`` rather than printed."""
+    from avatarbench.leaderboard.store import ResultsStore
+
+    warnings: list[str] = []
+    store = ResultsStore(results_dir, warn=warnings.append)
+    runs, scores, timings = store.read("runs"), store.read("scores"), store.read("timings")
+    return StoredResults(Path(results_dir), runs, scores, timings, tuple(warnings))
+
+
+@dataclass(frozen=True)
+class ReportTable:
+    """One table of a suite as shown: ``spec`` (the suite's order of its columns filled in, a
+    timing table's title naming the device), the ``rows`` it aggregates (scores, or stage
+    timings), the suite's ``runs``, ``aggregated`` (`tables.aggregate`), the ``ranked`` rows
+    and the suite's ``row_order``."""
+
+    spec: TableSpec
+    rows: pd.DataFrame
+    runs: pd.DataFrame
+    aggregated: pd.DataFrame
+    ranked: frozenset[str]
+    row_order: tuple[str, ...]
+
+    def render(self, fmt: str = "md") -> str:
+        """The table in Markdown, LaTeX, HTML or CSV (`tables.FORMATS`)."""
+        return render_table(self.aggregated, self.spec, fmt=fmt, ranked=set(self.ranked),
+                            row_order=list(self.row_order))
+
+    def render_reported(self, fmt: str = "md") -> str | None:
+        """The paper's own numbers printed beside this table (``reported``), or None."""
+        if self.spec.reported is None:
+            return None
+        from avatarbench.leaderboard.reported import render_reported
+
+        return render_reported(self.spec.reported, fmt)
+
+    def plots(self) -> list[tuple[str, bytes]]:
+        """The plots the table asks for (`figures.table_plots`), as (name, PNG bytes)."""
+        from avatarbench.leaderboard.figures import table_plots
+
+        return table_plots(self.spec, self.rows, self.runs)
+
+
+@dataclass(frozen=True)
+class SuiteReport:
+    """A suite's part of a store: its ``runs`` (current protocol revisions), ``scores`` and
+    ``timings``, its ``tables`` in the suite's order, and ``notes``, one sentence each, for
+    whoever reads the tables (a changed suite file, stale, failed or unknown-method cells)."""
+
+    suite: SuiteDefinition
+    runs: pd.DataFrame
+    scores: pd.DataFrame
+    timings: pd.DataFrame
+    tables: tuple[ReportTable, ...]
+    notes: tuple[str, ...]
+
+
+def _dataset_of(suite_text) -> dict | None:
+    """The ``dataset`` mapping of a suite's stored YAML text, None without one."""
+    import yaml
+
+    if not isinstance(suite_text, str) or not suite_text.strip():
+        return None
+    try:
+        data = yaml.safe_load(suite_text)
+    except yaml.YAMLError:
+        return None
+    return data.get("dataset") if isinstance(data, dict) else None
+
+
+def suite_runs(runs: pd.DataFrame, suite: SuiteDefinition) -> pd.DataFrame:
+    """The stored runs whose cells ``suite``'s tables show (see the module's docstring); a
+    condition on a column that old stores lack is not applied."""
+    if runs.empty or "method" not in runs.columns:
+        return runs
+    keep = runs["method"].isin([m["name"] for m in suite.methods])
+    if "preset" in runs.columns:
+        presets = {(m["name"], m.get("preset")) for m in suite.methods}
+        keep &= pd.Series([pd.isna(p) or (m, p) in presets for m, p in zip(runs["method"], runs["preset"])],
+                          index=runs.index, dtype=bool)
+    if "protocol" in runs.columns:
+        keep &= runs["protocol"].isin({suite.protocol, (suite.registration or {}).get("protocol")} - {None})
+    if "suite" in runs.columns:
+        same_data = pd.Series(False, index=runs.index)
+        if "suite_text" in runs.columns:
+            datasets = {text: _dataset_of(text) == suite.dataset for text in runs["suite_text"].dropna().unique()}
+            same_data = runs["suite_text"].map(lambda text: datasets.get(text, False)).astype(bool)
+        keep &= (runs["suite"] == suite.name) | same_data
+    return runs[keep]
+
+
+def current_revision_runs(runs: pd.DataFrame) -> tuple[pd.DataFrame, dict[str, int]]:
+    """The runs scored under their protocol's current revision, and per protocol how many were
+    scored under an earlier one (left out: their numbers are not comparable; `avatarbench
+    run` runs them again). Runs stored before revisions were recorded count as revision 1."""
+    from avatarbench.metrics.protocols import PROTOCOLS
+
+    if runs.empty or "protocol" not in runs.columns:
+        return runs, {}
+    stored = runs["protocol_revision"] if "protocol_revision" in runs.columns else pd.Series(1, index=runs.index)
+    current = runs["protocol"].map(lambda p: getattr(PROTOCOLS.get(p), "revision", 1))
+    stale = stored.fillna(1).astype(int) != current
+    return runs[~stale], runs[stale].groupby("protocol").size().to_dict()
+
+
+def _revision_notes(stale: dict[str, int]) -> list[str]:
+    return [f"{n} stored cells were scored under an earlier revision of {protocol} and are left out; "
+            "`avatarbench run` runs them again" for protocol, n in stale.items()]
+
+
+def ranked_methods(runs: pd.DataFrame) -> tuple[frozenset[str], list[str]]:
+    """Which methods of ``runs`` may be marked best, and a note for each method the registry
+    does not know or cannot load: such a method is ranked unless its runs record ``ranked``
+    false."""
+    from avatarbench.methods.registry import MethodNotFound, get_method
+
+    ranked, notes = set(), []
+    if runs.empty or "method" not in runs.columns:
+        return frozenset(), notes
+    for method, group in runs.groupby("method", sort=False):
+        try:
+            known = get_method(method).spec.ranked
+        except MethodNotFound as exc:
+            stored = group["ranked"].dropna().astype(bool) if "ranked" in group.columns else pd.Series(dtype=bool)
+            known = bool(stored.all()) if len(stored) else True
+            ranking = "rank them" if known else "do not rank them, as its runs recorded"
+            notes.append(f"method {method!r} is not available here ({exc.args[0]}); tables keep its {len(group)} "
+                         f"stored cells as they are and {ranking}")
+        if known:
+            ranked.add(method)
+    return frozenset(ranked), notes
+
+
+def _failed_note(runs: pd.DataFrame) -> list[str]:
+    if runs.empty or "status" not in runs.columns:
+        return []
+    failed = runs[runs["status"] != "ok"].groupby("method", sort=False).size()
+    if failed.empty:
+        return []
+    counts = ", ".join(f"{method}: {n}" for method, n in failed.items())
+    return [f"{failed.sum()} stored cells failed ({counts}); `avatarbench run` runs them again and prints their errors"]
+
+
+def _unlisted_note(runs: pd.DataFrame, shown: pd.DataFrame, suite: SuiteDefinition) -> list[str]:
+    """A note on the cells this suite stored that its tables do not show (the suite as it is
+    now lists another method, preset or protocol: an edited file, a rescore under another
+    protocol)."""
+    if runs.empty or "suite" not in runs.columns or "cell" not in runs.columns:
+        return []
+    hidden = runs[(runs["suite"] == suite.name) & ~runs["cell"].isin(shown["cell"])]
+    if hidden.empty:
+        return []
+    return [f"{len(hidden)} stored cells of this suite are not shown: the suite as it is now does not list their "
+            f"method, preset or protocol ({', '.join(sorted(set(hidden['method'].astype(str))))})"]
+
+
+def _shown_spec(spec: TableSpec, suite: SuiteDefinition, runs: pd.DataFrame) -> TableSpec:
+    """The spec as a table shows it: the suite's order of its column values where the table
+    gives none; a timing table's title names the devices and the CPU its numbers come from."""
+    title = spec.title
+    if spec.source == "timings" and "device" in runs.columns and len(runs):
+        devices = sorted(set(runs["device"].dropna().astype(str)))
+        cpu = runs["cpu"].dropna().iloc[0] if "cpu" in runs.columns and runs["cpu"].notna().any() else ""
+        title = f"{spec.title} (device: {', '.join(devices)}{'; ' + cpu if cpu else ''})"
+    return replace(spec, title=title, column_order=spec.column_order or tuple(suite.order(spec.columns)))
+
+
+def suite_report(results: StoredResults, suite: SuiteDefinition, *, suite_note: str | None = None) -> SuiteReport:
+    """``suite``'s tables from ``results``; ``suite_note`` says the suite file changed since
+    its runs (`stored_suite`'s note) and leads the notes."""
+    listed = suite_runs(results.runs, suite)
+    runs, stale = current_revision_runs(listed)
+    ranked, unknown = ranked_methods(runs)
+    cells = runs["cell"] if "cell" in runs.columns else pd.Series(dtype=str)
+    scores = results.scores[results.scores["cell"].isin(cells)] if not results.scores.empty else results.scores
+    timings = results.timings[results.timings["cell"].isin(cells)] if not results.timings.empty else results.timings
+    tables = []
+    for spec in suite.tables:
+        spec = _shown_spec(spec, suite, runs)
+        rows = table_rows(spec, scores, runs, timings)
+        tables.append(ReportTable(spec, rows, runs, aggregate(rows, spec), ranked, tuple(suite.order(spec.rows))))
+    notes = ([f"{suite_note}; the tables follow the file as it is now"] if suite_note else [])
+    notes += _unlisted_note(results.runs, listed, suite) + _revision_notes(stale) + unknown + _failed_note(runs)
+    return SuiteReport(suite, runs, scores, timings, tuple(tables), tuple(notes))
+
+
+def store_reports(results: StoredResults, resolve_suite: SuiteResolver) -> list[SuiteReport]:
+    """A report for every suite that stored runs, in the order they appear: each suite loaded
+    by ``resolve_suite`` from the source its runs recorded (a shipped name or a file), or else
+    by its name (the text stored with its runs)."""
+    runs = results.runs
+    if runs.empty or "suite" not in runs.columns:
+        return []
+    reports = []
+    for name, group in runs.groupby("suite", sort=False):
+        source = group["suite_source"].iloc[0] if "suite_source" in group.columns else name
+        try:
+            suite, note = resolve_suite(source, runs)
+        except ValueError:  # a suite file moved or gone: the text stored under its name
+            suite, note = resolve_suite(name, runs)
+        reports.append(suite_report(results, suite, suite_note=note))
+    return reports
+
+
+def store_notes(runs: pd.DataFrame) -> list[str]:
+    """The notes on a store's ``runs``, whatever their suites: cells of earlier protocol
+    revisions (tables leave them out) and methods the registry does not know."""
+    runs, stale = current_revision_runs(runs)
+    return _revision_notes(stale) + ranked_methods(runs)[1]

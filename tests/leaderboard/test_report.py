@@ -1,0 +1,221 @@
+"""The one report behind `avatarbench table`, `check` and the leaderboard site, on a hand-built
+store whose table cells are worked out by hand."""
+import contextlib
+import hashlib
+import io
+import re
+
+import pandas as pd
+import pytest
+
+from avatarbench.benchmarks.suite import SuiteError, load_suite, stored_suite
+from avatarbench.leaderboard.report import ranked_methods, read_results, store_reports, suite_report
+from avatarbench.leaderboard.site import build_site
+from avatarbench.leaderboard.store import ResultsStore
+
+SUITE = """
+name: report-test
+description: a hand-built store
+dataset: {name: synthetic-cape, preset: smoke, seed: 0}
+protocol: metaavatar-cape-v1
+registration: {protocol: lvd-registration-v1}
+methods: [gt-oracle, body-lbs, nearest-frame, ghost-method, lvd]
+tables:
+  - {name: main, title: Main, rows: method, columns: split, metrics: [chamfer_cm, iou]}
+  - {name: timing, title: Fit time, source: timings, rows: method, columns: subject_cloth, metrics: [fit_s]}
+  - {name: spread, title: Spread, rows: method, columns: stage, metrics: [iterations, converged], where: {split: test}}
+"""
+# a suite on the same data (its cells are this suite's cells too) and one on other data
+SIBLING = SUITE.replace("name: report-test", "name: sibling")
+OTHER = SUITE.replace("name: report-test", "name: other").replace("seed: 0}", "seed: 1}")
+
+
+def _cli(*argv) -> tuple[int, str, str]:
+    from avatarbench.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(a) for a in argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+def _run(method, subject, *, suite_text=SUITE, source="", protocol="metaavatar-cape-v1", revision=2, status="ok"):
+    name = re.search(r"name: ([\w-]+)", suite_text).group(1)
+    return {"method": method, "preset": "smoke", "subject": subject, "cloth_type": "longshort", "budget": "all",
+            "seed": 0, "protocol": protocol, "protocol_revision": revision, "suite": name, "suite_source": source,
+            "suite_text": suite_text, "suite_sha256": hashlib.sha256(suite_text.encode()).hexdigest(),
+            "status": status, "error": None if status == "ok" else "RuntimeError: boom", "device": "cpu",
+            "cpu": "Test CPU", "n_fit_frames": 4, "dataset_path": "", "started": "2024-01-01", "duration_s": 1.0}
+
+
+def _scores(method, subject, values, *, status=None, **fields) -> pd.DataFrame:
+    """Score rows: ``values`` maps (split, metric) to per-frame values. Each row stores the
+    wrong direction and no unit: tables read both from the metrics' declarations."""
+    rows = []
+    for (split, metric), frames in values.items():
+        for frame, value in enumerate(frames):
+            failed = status is not None and status.get((split, metric, frame)) == "failed"
+            rows.append({"method": method, "subject": subject, "cloth_type": "longshort", "budget": "all", "seed": 0,
+                         "split": split, "stage": fields.get("stage", ""), "iteration": -1, "view": -1,
+                         "action": "walk", "frame": frame, "metric": metric, "value": float(value),
+                         "unit": "?", "higher_is_better": metric not in ("iou", "converged"),
+                         "frame_status": "failed" if failed else "ok", "iou_method": None, "mesh_sha256": None})
+    return pd.DataFrame(rows)
+
+
+def _timings(fit_s: float) -> pd.DataFrame:
+    return pd.DataFrame({"stage": ["fit", "predict"], "wall_s": [fit_s, 0.5], "cpu_s": [fit_s, 0.5],
+                         "peak_memory_mb": [1.0, 1.0]})
+
+
+NO_TIMINGS = pd.DataFrame(columns=["stage", "wall_s", "cpu_s", "peak_memory_mb"])
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("report")
+    suite_path = root / "report.yaml"
+    suite_path.write_text(SUITE)
+    source = str(suite_path.resolve())
+    s = ResultsStore(root / "results")
+    for subject in ("s1", "s2"):  # the oracle is best but not ranked
+        s.write_cell(f"gt-{subject}", _run("gt-oracle", subject, source=source),
+                     _scores("gt-oracle", subject, {("interpolation", "chamfer_cm"): [0.0],
+                                                    ("extrapolation", "chamfer_cm"): [0.0],
+                                                    ("interpolation", "iou"): [1.0]}), _timings(0.1))
+    # body-lbs: s2 stored by the sibling suite on the same data
+    s.write_cell("lbs-s1", _run("body-lbs", "s1", source=source),
+                 _scores("body-lbs", "s1", {("interpolation", "chamfer_cm"): [1.0, 3.0],
+                                            ("extrapolation", "chamfer_cm"): [2.0],
+                                            ("interpolation", "iou"): [0.5, 0.7]}), _timings(2.0))
+    s.write_cell("lbs-s2", _run("body-lbs", "s2", suite_text=SIBLING, source="elsewhere/sibling.yaml"),
+                 _scores("body-lbs", "s2", {("interpolation", "chamfer_cm"): [4.0, 4.0],
+                                            ("extrapolation", "chamfer_cm"): [2.0],
+                                            ("interpolation", "iou"): [0.8]}), _timings(4.0))
+    # left out: an earlier protocol revision, another dataset; counted: a failed cell
+    s.write_cell("lbs-stale", _run("body-lbs", "s3", source=source, revision=1),
+                 _scores("body-lbs", "s3", {("interpolation", "chamfer_cm"): [100.0]}), _timings(9.0))
+    s.write_cell("lbs-other", _run("body-lbs", "s3", suite_text=OTHER, source="elsewhere/other.yaml"),
+                 _scores("body-lbs", "s3", {("interpolation", "chamfer_cm"): [50.0]}), _timings(9.0))
+    s.write_cell("lbs-failed", _run("body-lbs", "s4", source=source, status="failed"), _scores("x", "s4", {}),
+                 NO_TIMINGS)
+    s.write_cell("mlp-s1", _run("mlp", "s1", source=source),  # a method the suite no longer lists
+                 _scores("mlp", "s1", {("interpolation", "chamfer_cm"): [0.01]}), _timings(1.0))
+    # nearest-frame: one of s1's two extrapolation frames failed (penalty 10)
+    s.write_cell("nf-s1", _run("nearest-frame", "s1", source=source),
+                 _scores("nearest-frame", "s1", {("interpolation", "chamfer_cm"): [1.5],
+                                                 ("extrapolation", "chamfer_cm"): [10.0, 1.0],
+                                                 ("interpolation", "iou"): [0.9]},
+                         status={("extrapolation", "chamfer_cm", 0): "failed"}), _timings(1.0))
+    s.write_cell("nf-s2", _run("nearest-frame", "s2", source=source),
+                 _scores("nearest-frame", "s2", {("interpolation", "chamfer_cm"): [2.5],
+                                                 ("extrapolation", "chamfer_cm"): [1.0],
+                                                 ("interpolation", "iou"): [0.7]}), _timings(1.0))
+    # a method no registry knows (an uninstalled package): kept and ranked
+    for subject, chamfer in (("s1", 1.0), ("s2", 1.4)):
+        s.write_cell(f"ghost-{subject}", _run("ghost-method", subject, source=source),
+                     _scores("ghost-method", subject, {("interpolation", "chamfer_cm"): [chamfer],
+                                                       ("extrapolation", "chamfer_cm"): [3.0],
+                                                       ("interpolation", "iou"): [0.6]}), _timings(3.0))
+    # a registration: iterations are a mean, converged a share
+    lvd = {"s1": {("test", "iterations"): [4, 6], ("test", "converged"): [1, 0]},
+           "s2": {("test", "iterations"): [3], ("test", "converged"): [1]}}
+    for subject, values in lvd.items():
+        s.write_cell(f"lvd-{subject}", _run("lvd", subject, source=source, protocol="lvd-registration-v1", revision=1),
+                     _scores("lvd", subject, values, stage="forward"), _timings(0.0).iloc[1:])
+    return suite_path, root / "results"
+
+
+def _cells(md: str, title: str) -> dict[tuple[str, str], str]:
+    """A Markdown table's cells by (row, header), the interval left off."""
+    block = md.split(f"**{title}**", 1)[1].strip().split("\n\n")[0].splitlines()
+    headers = [h.strip() for h in block[0].strip("|").split("|")]
+    out = {}
+    for line in block[2:]:
+        values = [v.strip() for v in line.strip("|").split("|")]
+        out.update({(values[0], h): v.split(" [")[0] for h, v in zip(headers[1:], values[1:])})
+    return out
+
+
+def test_tables_hold_the_hand_computed_means_bold_and_notes(store):
+    suite_path, results = store
+    code, out, err = _cli("table", suite_path, "--results", results)
+    assert code == 0, err
+    main = _cells(out, "Main")
+    rows = [line.split(" |")[0][2:] for line in out.split("**Main**")[1].split("\n\n")[1].splitlines()[2:]]
+    assert rows == ["gt-oracle", "body-lbs", "nearest-frame", "ghost-method"]  # the suite's order; lvd has none
+    expected = {  # frames averaged within a subject, then subjects
+        ("gt-oracle", "chamfer_cm ↓ interpolation"): "0.000",  # best, but the oracle is not ranked
+        ("body-lbs", "chamfer_cm ↓ interpolation"): "3.000",  # s1 (1+3)/2 = 2, s2 4: 3
+        ("nearest-frame", "chamfer_cm ↓ interpolation"): "2.000",
+        ("ghost-method", "chamfer_cm ↓ interpolation"): "**1.200",  # unknown method: ranked
+        ("body-lbs", "chamfer_cm ↓ extrapolation"): "**2.000",
+        ("nearest-frame", "chamfer_cm ↓ extrapolation"): "3.250*",  # s1 (10+1)/2, a failed frame; s2 1
+        ("ghost-method", "chamfer_cm ↓ extrapolation"): "3.000",
+        ("gt-oracle", "iou ↑ interpolation"): "1.000",
+        ("body-lbs", "iou ↑ interpolation"): "0.700",  # s1 0.6, s2 0.8
+        ("nearest-frame", "iou ↑ interpolation"): "**0.800",  # higher is better, as declared
+        ("ghost-method", "iou ↑ interpolation"): "0.600",
+        ("body-lbs", "iou ↑ extrapolation"): "",
+        ("body-lbs", "n"): "2",
+    }
+    assert {k: main[k] for k in expected} == expected
+    assert "some frames failed" in out
+    timing = _cells(out, "Fit time (device: cpu; Test CPU)")  # the stale 9 s cell is left out
+    assert timing[("body-lbs", "fit_s ↓ s1-longshort")] == "2.000"
+    assert timing[("body-lbs", "fit_s ↓ s2-longshort")] == "4.000"
+    spread = _cells(out, "Spread")
+    assert spread[("lvd", "iterations ↓ forward")] == "**4.000"  # s1 mean 5, s2 3
+    assert spread[("lvd", "converged ↑ forward")] == "**0.750"  # s1 a share of 0.5, s2 1
+    assert "1 stored cells were scored under an earlier revision of metaavatar-cape-v1" in err
+    assert "1 stored cells failed (body-lbs: 1)" in err
+    assert "1 stored cells of this suite are not shown: the suite as it is now does not list their method" in err
+    assert "method 'ghost-method' is not available here (unknown method 'ghost-method'" in err
+    assert "tables keep its 2 stored cells as they are and rank them" in err
+
+
+def test_the_cli_and_the_site_show_the_same_tables(store, tmp_path):
+    suite_path, results = store
+    report = suite_report(read_results(results), load_suite(suite_path))
+    assert [t.spec.name for t in report.tables] == ["main", "timing", "spread"]
+    for fmt in ("md", "tex", "html", "csv"):
+        code, out, _ = _cli("table", suite_path, "--results", results, "--format", fmt)
+        assert code == 0 and out == "".join(t.render(fmt) + "\n" for t in report.tables), fmt
+    _, html_out, _ = _cli("table", suite_path, "--results", results, "--format", "html")
+    page = build_site(results, tmp_path / "site", resolve_suite=stored_suite).read_text()
+    page_suite = page.split("<h2>Suite report-test</h2>", 1)[1].split("<h2>", 1)[0]
+
+    def tables(text):
+        return re.findall(r'<table[^>]*class="dataframe results">.*?</table>', text, re.S)
+
+    assert len(tables(html_out)) == 3 and tables(page_suite) == tables(html_out)
+    assert "Note: method &#x27;ghost-method&#x27; is not available here" in page_suite
+    # the site's report of the store is the CLI's: same runs, tables and notes
+    reports = {r.suite.name: r for r in store_reports(read_results(results), stored_suite)}
+    assert set(reports) == {"report-test", "sibling", "other"}
+    site_report = reports["report-test"]
+    assert site_report.notes == report.notes and site_report.runs.cell.tolist() == report.runs.cell.tolist()
+    assert "lbs-s2" in report.runs.cell.tolist() and not {"lbs-stale", "lbs-other"} & set(report.runs.cell)
+    assert reports["other"].runs.cell.tolist() == ["lbs-other"]  # its own data only
+
+
+def test_check_names_stale_cells_and_unknown_methods(store):
+    _, results = store
+    code, out, err = _cli("check", "--results", results)
+    assert code == 0 and "damaged:" not in out
+    assert "earlier revision of metaavatar-cape-v1" in err and "'ghost-method' is not available here" in err
+
+
+def test_an_unknown_method_keeps_the_ranking_its_runs_recorded():
+    runs = pd.DataFrame({"method": ["ghost-method", "ghost-method", "ghost-oracle", "body-lbs", "gt-oracle"],
+                         "ranked": [True, True, False, None, None]})
+    ranked, notes = ranked_methods(runs)
+    assert ranked == {"ghost-method", "body-lbs"}  # the registry decides for the methods it knows
+    assert len(notes) == 2 and "keep its 1 stored cells as they are and do not rank them" in notes[1]
+
+
+def test_an_undeclared_metric_in_a_suite_table_is_named(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(SUITE.replace("metrics: [chamfer_cm, iou]", "metrics: [chamfer_cm, chamfer_mm]"))
+    with pytest.raises(SuiteError, match=r"bad.yaml: table 'main': undeclared metric 'chamfer_mm'; declared"):
+        load_suite(bad)
