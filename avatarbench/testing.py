@@ -9,9 +9,10 @@ and its checkpoint (`prepared_state` -> `load_prepared_state`) restores the same
 receives only fine-tuning frames; `predict` returns a valid, non-empty mesh placed where the
 query's body is; `predict` does not change the method (the same query twice gives the same
 mesh); and two instances with the same seed agree. Frames carry the observations the spec's
-``inputs`` ask for, as in the harness. A registration method (``spec.task ==
-"registration"``) gets scan queries (image methods: the first view) and must return a `Registration` whose every stage is a
-valid mesh on the body topology, placed where the frame's body is.
+``inputs`` ask for, as in the harness. A registration method (``spec.task`` ``"registration"``)
+gets scan queries, an image method (``"image"``) one query per view, and each must return a
+`Registration` whose every stage is a valid mesh on the body topology, placed where the frame's
+body is. ``max_frames`` caps the queries checked (for image methods, views of one frame).
 """
 from __future__ import annotations
 

@@ -54,17 +54,6 @@ def _frames_from_dataset(run, dataset) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _stored_dataset(run):
-    """The dataset a stored run was scored on: its locator, or (runs stored before locators)
-    the synthetic-cape folder it names."""
-    from avatarbench.datasets.registry import reopen_dataset
-
-    locator = run.get("dataset_locator")
-    if isinstance(locator, str) and locator:
-        return reopen_dataset(json.loads(locator))
-    return reopen_dataset({"name": "synthetic-cape", "path": run["dataset_path"]})
-
-
 def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
     """Rescore every finished cell; returns how many cells were written.
 
@@ -80,6 +69,7 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
     """
     from avatarbench.benchmarks.tasks import protocol_rows
     from avatarbench.datasets.dataset import FrameRef
+    from avatarbench.datasets.registry import dataset_of_run
     from avatarbench.geometry import Mesh
     from avatarbench.leaderboard.store import ResultsStore, StoreError, prediction_name
     from avatarbench.metrics.protocols import get_protocol
@@ -101,7 +91,7 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
             problems.append(f"cell {state.key} ({run['method']}): {state.problem or 'scores unreadable'}; a "
                             "registration's descent traces are stored only there: re-run the cell")
             continue
-        dataset = _stored_dataset(run)
+        dataset = dataset_of_run(run)
         if cell_scores is None:
             frames, rows = _frames_from_dataset(run, dataset), []
         else:
@@ -133,8 +123,10 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
                 with np.load(path) as z:
                     pred = Mesh(z["vertices"], z["faces"])
             frame = dataset.load(FrameRef(run["subject"], run["cloth_type"], f["action"], int(f["frame"])))
+            # a frame whose predict raised stored no mesh: it stays failed, with the penalties
+            error = "predict failed (as stored)" if pred is None and f.get("frame_status") == "failed" else None
             rows += protocol_rows(f[_FRAME_KEYS].to_dict(), proto, pred, frame, seed=int(run["seed"]), sha=sha,
-                                  **context)
+                                  error=error, **context)
         if missing:
             problems.append(f"cell {state.key} ({run['method']} {run['subject']}/{run['cloth_type']}): "
                             f"{len(missing)} stored prediction(s) missing, e.g. {missing[0]}")

@@ -62,7 +62,7 @@ class Cell:
         return hashlib.sha256(payload.encode()).hexdigest()[:20]
 
     def label(self) -> str:
-        stride = f" every {self.frame_stride}th frame" if self.frame_stride != 1 else ""
+        stride = f" frame-stride={self.frame_stride}" if self.frame_stride != 1 else ""
         return f"{self.method} {self.subject}/{self.cloth_type} budget={self.budget}{stride} seed={self.seed}"
 
 
@@ -208,7 +208,7 @@ def run_cell(cell: Cell, dataset_locator: dict, results_dir: str, suite_name: st
     torch.manual_seed(cell.seed)
     np.random.seed(cell.seed)
     try:
-        dataset = reopen_dataset(dataset_locator)
+        dataset = reopen_dataset(dataset_locator, expect_version=cell.dataset_version)
         cls = get_method(cell.method)
         method_version, ranked = cls.spec.version, cls.spec.ranked
         method = cls(seed=cell.seed, device=device, **dict(cell.params))

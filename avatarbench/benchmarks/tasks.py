@@ -30,6 +30,7 @@ from typing import Any, ClassVar, Iterator
 import numpy as np
 
 from avatarbench.leaderboard.store import prediction_name
+from avatarbench.methods.queries import AvatarQuery, ImageQuery, ScanQuery
 
 __all__ = ["Task", "AvatarTask", "ScanRegistrationTask", "ImageRegistrationTask", "TASKS", "task_for", "Probe",
            "CellContext", "protocol_rows", "SCORE_COLUMNS"]
@@ -99,10 +100,8 @@ def score_row(coords: dict, metric: str, value: float, *, status: str = "ok", io
     with the metric's declared unit and direction."""
     from avatarbench.metrics.declarations import metric_info
 
-    info = metric_info(metric)
-    return {**coords, "metric": metric, "value": float(value), "unit": info.unit,
-            "higher_is_better": info.higher_is_better, "frame_status": status, "iou_method": iou_method,
-            "mesh_sha256": sha}
+    return {**coords, **metric_info(metric).row_fields(), "value": float(value), "frame_status": status,
+            "iou_method": iou_method, "mesh_sha256": sha}
 
 
 def frame_coords(cell, split: str, frame, *, stage: str = "", iteration: int = -1, view: int = -1) -> dict:
@@ -174,11 +173,7 @@ class AvatarTask(Task):
     name = "avatar"
     fits_subjects = True
 
-    @property
-    def query_type(self):
-        from avatarbench.methods.queries import AvatarQuery
-
-        return AvatarQuery
+    query_type = AvatarQuery
 
     def budgets(self, suite) -> tuple[str, ...]:
         return tuple(suite.budgets)
@@ -190,7 +185,8 @@ class AvatarTask(Task):
         from avatarbench.methods.base import SubjectData
 
         cell, dataset = ctx.cell, ctx.dataset
-        refs = [r for r in dataset.split_frames(cell.subject, "finetune", cell.budget) if r.cloth_type == cell.cloth_type]
+        refs = [r for r in dataset.split_frames(cell.subject, "finetune", cell.budget)
+                if r.cloth_type == cell.cloth_type]
         body, shape = dataset.subject_body(cell.subject)
         frames = tuple(observe_frame(r, test=False) for r in refs)
         method.fit(SubjectData(cell.subject, cell.cloth_type, body, shape, dataset.skinning_weights, dataset.faces,
@@ -198,8 +194,6 @@ class AvatarTask(Task):
         return len(refs)
 
     def probes(self, ctx: CellContext, observe_frame) -> Iterator[Probe]:
-        from avatarbench.methods.queries import AvatarQuery
-
         cell = ctx.cell
         oracle = not ctx.method_cls.spec.ranked
         for split in ctx.eval_splits:
@@ -212,7 +206,8 @@ class AvatarTask(Task):
         from avatarbench.geometry import Mesh
 
         if prediction is not None and not isinstance(prediction, Mesh):
-            prediction, error = None, f"TypeError: {ctx.cell.method}.predict returned {type(prediction).__name__}, not a Mesh"
+            prediction, error = None, (f"TypeError: {ctx.cell.method}.predict returned {type(prediction).__name__}, "
+                                       "not a Mesh")
         sha = None
         if prediction is not None and prediction.n_vertices:
             sha = save_prediction(prediction, ctx.mesh_dir / f"{probe.split}-{probe.name}.npz")
@@ -227,11 +222,7 @@ class ScanRegistrationTask(Task):
     name = "registration"
     budget = "none"  # registration fits no per-subject frames: the method learns in `prepare`
 
-    @property
-    def query_type(self):
-        from avatarbench.methods.queries import ScanQuery
-
-        return ScanQuery
+    query_type = ScanQuery
 
     def budgets(self, suite) -> tuple[str, ...]:
         return (self.budget,)
@@ -249,8 +240,6 @@ class ScanRegistrationTask(Task):
             yield observe_frame(ref, test=True)
 
     def probes(self, ctx: CellContext, observe_frame) -> Iterator[Probe]:
-        from avatarbench.methods.queries import ScanQuery
-
         body = ctx.dataset.body_model
         for frame in self._frames(ctx, observe_frame):
             yield Probe("test", -1, frame, ScanQuery.of_frame(frame, body))
@@ -304,15 +293,9 @@ class ImageRegistrationTask(ScanRegistrationTask):
 
     name = "image"
 
-    @property
-    def query_type(self):
-        from avatarbench.methods.queries import ImageQuery
-
-        return ImageQuery
+    query_type = ImageQuery
 
     def probes(self, ctx: CellContext, observe_frame) -> Iterator[Probe]:
-        from avatarbench.methods.queries import ImageQuery
-
         with_pose = "gt_pose" in ctx.method_cls.spec.inputs  # unranked references only (`MethodSpec`)
         body = ctx.dataset.body_model
         for frame in self._frames(ctx, observe_frame):

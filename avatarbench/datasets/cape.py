@@ -132,14 +132,18 @@ class CapeDataset(Dataset):
         self.smpl_path = Path(smpl_model).expanduser()
         self.smpl = SMPLBody(self.smpl_path)
         self.faces = self.smpl.faces
-        shapes = self.root.parent / "minimal_body_shape" if minimal_shapes is None else Path(minimal_shapes).expanduser()
-        self.minimal_shapes = shapes
+        self.minimal_shapes = (self.root.parent / "minimal_body_shape" if minimal_shapes is None
+                               else Path(minimal_shapes).expanduser())
         self.betas = {str(k): list(v) for k, v in (betas or {}).items()}
-        if int(interpolation_every) < 2:
-            raise DatasetError(f"interpolation_every must be at least 2, got {interpolation_every}")
+        def names(key, value):  # YAML reads an unquoted 00032 as the number 32: say so
+            if isinstance(value, str) or not isinstance(value, (list, tuple)):
+                raise DatasetError(f"cape: {key} must be a list, got {value!r}")
+            return tuple(str(v) for v in value)
+
         self.split_protocol = SplitProtocol(
-            tuple(str(s) for s in train_subjects), tuple(str(s) for s in test_subjects),
-            tuple(finetune_actions), tuple(test_actions), int(interpolation_every), int(interpolation_offset))
+            names("train_subjects", train_subjects), names("test_subjects", test_subjects),
+            names("finetune_actions", finetune_actions), names("test_actions", test_actions),
+            interpolation_every, interpolation_offset)
         self._paths: dict[FrameRef, Path] = {}
         for subject in self.split_protocol.train_subjects + self.split_protocol.test_subjects:
             folder = self.root / subject
@@ -154,6 +158,11 @@ class CapeDataset(Dataset):
             if not any(r.subject == subject for r in self._paths):
                 raise DatasetError(f"{folder}: subject {subject!r} has no sequences")
         self._refs = sorted(self._paths, key=lambda r: (r.subject, r.cloth_type, r.action, r.index))
+        found = {r.action for r in self._refs}
+        absent = [a for a in self.split_protocol.finetune_actions + self.split_protocol.test_actions if a not in found]
+        if absent:
+            raise DatasetError(f"{self.root}: no sequence of action(s) {absent}; actions found: "
+                               f"{', '.join(sorted(found))}")
         self._options = {"root": str(self.root), "smpl_model": str(self.smpl_path),
                          "minimal_shapes": str(self.minimal_shapes), "betas": self.betas,
                          "train_subjects": list(self.train_subjects), "test_subjects": list(self.test_subjects),

@@ -23,11 +23,12 @@ import numpy as np
 from avatarbench.datasets.errors import DatasetError
 from avatarbench.datasets.frame import Frame
 
-__all__ = ["Dataset", "FrameRef", "SplitProtocol", "BUDGETS", "check_budget"]
+__all__ = ["Dataset", "FrameRef", "SplitProtocol", "BUDGETS", "RENAMED_BUDGETS", "SPLITS", "check_budget"]
 
 BUDGETS = ("all", "every-2", "every-5", "every-10", "every-20", "one-per-sequence")
-# the names budgets had before they were named by what they keep, for a helpful error
-_RENAMED_BUDGETS = {"1": "all", "2": "every-2", "5": "every-5", "10": "every-10", "20": "every-20",
+# the names budgets had before they were named by what they keep: for a helpful error, and to
+# leave cells stored under them out of tables
+RENAMED_BUDGETS = {"1": "all", "2": "every-2", "5": "every-5", "10": "every-10", "20": "every-20",
                     "one": "one-per-sequence"}
 
 _SPLIT_WORDS = {"train": "training", "val": "validation", "test": "test"}
@@ -39,7 +40,7 @@ def check_budget(budget: Any) -> str:
     name = str(budget)
     if name in BUDGETS:
         return name
-    hint = f" ({name!r} is now named {_RENAMED_BUDGETS[name]!r})" if name in _RENAMED_BUDGETS else ""
+    hint = f" ({name!r} is now named {RENAMED_BUDGETS[name]!r})" if name in RENAMED_BUDGETS else ""
     raise DatasetError(f"unknown data budget {budget!r}{hint}; budgets: {', '.join(BUDGETS)}")
 
 
@@ -64,6 +65,27 @@ class SplitProtocol:
     interpolation_every: int
     interpolation_offset: int
     val_subjects: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        groups = {"train_subjects": self.train_subjects, "val_subjects": self.val_subjects,
+                  "test_subjects": self.test_subjects, "finetune_actions": self.finetune_actions,
+                  "test_actions": self.test_actions}
+        for key, names in groups.items():
+            if isinstance(names, str) or not all(isinstance(n, str) for n in names):
+                raise DatasetError(f"{key} must be a list of names, got {names!r}")
+        subjects = self.train_subjects + self.val_subjects + self.test_subjects
+        twice = sorted({s for s in subjects if subjects.count(s) > 1})
+        if twice:
+            raise DatasetError(f"subject(s) {twice} are in more than one of train, val and test subjects")
+        both = sorted(set(self.finetune_actions) & set(self.test_actions))
+        if both:  # a test action's frames would reach fit
+            raise DatasetError(f"action(s) {both} are both fine-tuning and test actions")
+        if not self.test_subjects:
+            raise DatasetError("no test subjects")
+        every, offset = self.interpolation_every, self.interpolation_offset
+        if not (isinstance(every, int) and isinstance(offset, int) and every >= 2 and 0 <= offset < every):
+            raise DatasetError(f"interpolation holds out frames t % every == offset: every must be an integer >= 2 "
+                               f"and 0 <= offset < every, got every={every!r}, offset={offset!r}")
 
     def subject_split(self, subject: str) -> str:
         for name, ids in (("train", self.train_subjects), ("val", self.val_subjects), ("test", self.test_subjects)):

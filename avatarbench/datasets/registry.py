@@ -13,7 +13,7 @@ from typing import Any
 from avatarbench.datasets.dataset import Dataset
 from avatarbench.datasets.errors import DatasetError
 
-__all__ = ["DATASET_OPTIONS", "check_dataset_spec", "open_dataset", "reopen_dataset"]
+__all__ = ["DATASET_OPTIONS", "check_dataset_spec", "open_dataset", "reopen_dataset", "dataset_of_run"]
 
 # the keys a suite's dataset entry may hold, by dataset name (required keys first)
 DATASET_OPTIONS: dict[str, dict[str, tuple[str, ...]]] = {
@@ -23,6 +23,13 @@ DATASET_OPTIONS: dict[str, dict[str, tuple[str, ...]]] = {
              "optional": ("interpolation_offset", "minimal_shapes", "betas")},
 }
 _PATH_KEYS = ("root", "smpl_model", "minimal_shapes")
+# the types of the options that have one: (types, as an error names them)
+_OPTION_TYPES = {
+    **dict.fromkeys(("train_subjects", "test_subjects", "finetune_actions", "test_actions"), ((list,), "a list")),
+    **dict.fromkeys(("interpolation_every", "interpolation_offset", "seed"), ((int,), "an integer")),
+    **dict.fromkeys(("root", "smpl_model", "minimal_shapes", "preset"), ((str,), "a string")),
+    **dict.fromkeys(("betas", "overrides"), ((dict,), "a mapping")),
+}
 
 
 def check_dataset_spec(spec: Any, where: str = "suite") -> dict:
@@ -40,11 +47,18 @@ def check_dataset_spec(spec: Any, where: str = "suite") -> dict:
     missing = [k for k in opts["required"] if k not in spec]
     if missing:
         raise DatasetError(f"{where}: dataset {name!r} needs key(s) {missing}")
+    for key, value in spec.items():
+        expected = _OPTION_TYPES.get(key)
+        if expected is not None and (not isinstance(value, expected[0]) or isinstance(value, bool)):
+            raise DatasetError(f"{where}: dataset {name!r}: {key} must be {expected[1]}, got {value!r}")
     return dict(spec)
 
 
 def _path(value: Any, base_dir: Path | None) -> Path:
-    path = Path(os.path.expandvars(str(value))).expanduser()
+    expanded = os.path.expandvars(str(value))
+    if "$" in expanded:  # expandvars leaves an unset variable as it is
+        raise DatasetError(f"dataset path {value!r}: environment variable not set")
+    path = Path(expanded).expanduser()
     return path if path.is_absolute() or base_dir is None else base_dir / path
 
 
@@ -66,15 +80,34 @@ def open_dataset(spec: dict, *, data_dir: str | Path | None = None, base_dir: st
     return CapeDataset(**options)
 
 
-def reopen_dataset(locator: dict) -> Dataset:
-    """The dataset a `Dataset.locator` describes (paths in it are absolute)."""
+def reopen_dataset(locator: dict, *, expect_version: str | None = None) -> Dataset:
+    """The dataset a `Dataset.locator` describes (paths in it are absolute). With
+    ``expect_version``, data that changed since (another version) are an error, so nothing is
+    scored against other ground truth under an old cell key."""
     name = locator.get("name")
     if name == "synthetic-cape":
         from avatarbench.datasets.synthetic import SyntheticCape
 
-        return SyntheticCape(locator["path"])
-    if name == "cape":
+        dataset = SyntheticCape(locator["path"])
+    elif name == "cape":
         from avatarbench.datasets.cape import CapeDataset
 
-        return CapeDataset(**{k: v for k, v in locator.items() if k != "name"})
-    raise DatasetError(f"unknown dataset {name!r} in a stored locator; datasets: {', '.join(DATASET_OPTIONS)}")
+        dataset = CapeDataset(**{k: v for k, v in locator.items() if k != "name"})
+    else:
+        raise DatasetError(f"unknown dataset {name!r} in a stored locator; datasets: {', '.join(DATASET_OPTIONS)}")
+    if expect_version is not None and dataset.version != expect_version:
+        raise DatasetError(f"{name} at {locator.get('path', locator.get('root'))}: version {dataset.version}, "
+                           f"expected {expect_version}: the data changed since the cell was made")
+    return dataset
+
+
+def dataset_of_run(run) -> Dataset:
+    """The dataset a stored runs row was scored on (its ``dataset_locator``; runs stored before
+    locators name a synthetic-cape folder), checked against the row's dataset version."""
+    import json
+
+    locator = run.get("dataset_locator")
+    locator = json.loads(locator) if isinstance(locator, str) and locator else \
+        {"name": "synthetic-cape", "path": run["dataset_path"]}
+    version = run.get("dataset_version")
+    return reopen_dataset(locator, expect_version=version if isinstance(version, str) else None)

@@ -169,6 +169,27 @@ def current_revision_runs(runs: pd.DataFrame) -> tuple[pd.DataFrame, dict[str, i
     return runs[~stale], runs[stale].groupby("protocol").size().to_dict()
 
 
+def current_budget_runs(runs: pd.DataFrame) -> tuple[pd.DataFrame, int]:
+    """The runs whose budget has its current name, and how many were stored under the names of
+    earlier versions (``1``, ``one``, ..., and a registration's ``every-<k>`` stride): left out,
+    since their cells are new cells now and `avatarbench run` runs them again."""
+    from avatarbench.datasets.dataset import RENAMED_BUDGETS
+    from avatarbench.metrics.protocols import PROTOCOLS
+
+    if runs.empty or "budget" not in runs.columns:
+        return runs, 0
+    budget = runs["budget"].astype(str)
+    protocol = runs["protocol"] if "protocol" in runs.columns else pd.Series(None, index=runs.index)
+    registration = protocol.map(lambda p: bool(getattr(PROTOCOLS.get(p), "needs_body", False)))
+    old = budget.isin(list(RENAMED_BUDGETS)) | (registration & budget.str.startswith("every-"))
+    return runs[~old], int(old.sum())
+
+
+def _budget_note(n_old: int) -> list[str]:
+    return [f"{n_old} stored cells were made under the budget names of an earlier version (1, one, every-<k> "
+            "scans) and are left out; `avatarbench run` runs them again"] if n_old else []
+
+
 def _revision_notes(stale: dict[str, int]) -> list[str]:
     return [f"{n} stored cells were scored under an earlier revision of {protocol} and are left out; "
             "`avatarbench run` runs them again" for protocol, n in stale.items()]
@@ -236,6 +257,7 @@ def suite_report(results: StoredResults, suite: SuiteDefinition, *, suite_note: 
     its runs (`stored_suite`'s note) and leads the notes."""
     listed = suite_runs(results.runs, suite)
     runs, stale = current_revision_runs(listed)
+    runs, n_old_budgets = current_budget_runs(runs)
     ranked, unknown = ranked_methods(runs)
     cells = runs["cell"] if "cell" in runs.columns else pd.Series(dtype=str)
     scores = results.scores[results.scores["cell"].isin(cells)] if not results.scores.empty else results.scores
@@ -246,14 +268,17 @@ def suite_report(results: StoredResults, suite: SuiteDefinition, *, suite_note: 
         rows = table_rows(spec, scores, runs, timings)
         tables.append(ReportTable(spec, rows, runs, aggregate(rows, spec), ranked, tuple(suite.order(spec.rows))))
     notes = ([f"{suite_note}; the tables follow the file as it is now"] if suite_note else [])
-    notes += _unlisted_note(results.runs, listed, suite) + _revision_notes(stale) + unknown + _failed_note(runs)
+    notes += (_unlisted_note(results.runs, listed, suite) + _revision_notes(stale) + _budget_note(n_old_budgets)
+              + unknown + _failed_note(runs))
     return SuiteReport(suite, runs, scores, timings, tuple(tables), tuple(notes))
 
 
-def store_reports(results: StoredResults, resolve_suite: SuiteResolver) -> list[SuiteReport]:
+def store_reports(results: StoredResults, resolve_suite: SuiteResolver,
+                  skipped: list[str] | None = None) -> list[SuiteReport]:
     """A report for every suite that stored runs, in the order they appear: each suite loaded
     by ``resolve_suite`` from the source its runs recorded (a shipped name or a file), or else
-    by its name (the text stored with its runs)."""
+    by its name (the text stored with its runs). A suite that cannot be loaded either way
+    (stored text an earlier version wrote) is left out, with a sentence in ``skipped``."""
     runs = results.runs
     if runs.empty or "suite" not in runs.columns:
         return []
@@ -261,9 +286,14 @@ def store_reports(results: StoredResults, resolve_suite: SuiteResolver) -> list[
     for name, group in runs.groupby("suite", sort=False):
         source = group["suite_source"].iloc[0] if "suite_source" in group.columns else name
         try:
-            suite, note = resolve_suite(source, runs)
-        except ValueError:  # a suite file moved or gone: the text stored under its name
-            suite, note = resolve_suite(name, runs)
+            try:
+                suite, note = resolve_suite(source, runs)
+            except ValueError:  # a suite file moved or gone: the text stored under its name
+                suite, note = resolve_suite(name, runs)
+        except ValueError as exc:  # stored text this version cannot read: the other suites still show
+            if skipped is not None:
+                skipped.append(f"suite {name!r} is left out: {exc}")
+            continue
         reports.append(suite_report(results, suite, suite_note=note))
     return reports
 
@@ -272,4 +302,5 @@ def store_notes(runs: pd.DataFrame) -> list[str]:
     """The notes on a store's ``runs``, whatever their suites: cells of earlier protocol
     revisions (tables leave them out) and methods the registry does not know."""
     runs, stale = current_revision_runs(runs)
-    return _revision_notes(stale) + ranked_methods(runs)[1]
+    runs, n_old_budgets = current_budget_runs(runs)
+    return _revision_notes(stale) + _budget_note(n_old_budgets) + ranked_methods(runs)[1]

@@ -48,7 +48,9 @@ def _png(array: np.ndarray) -> bytes:
 def _thumbnails(runs: pd.DataFrame, scores: pd.DataFrame, store, img_dir: Path) -> list[tuple[str, str]]:
     """(caption, file) pairs: one predicted frame per method next to its ground truth."""
     from avatarbench.datasets.render import Camera, normal_image
-    from avatarbench.datasets.synthetic import FrameRef, SyntheticCape
+    from avatarbench.datasets.dataset import FrameRef
+    from avatarbench.datasets.errors import DatasetError
+    from avatarbench.datasets.registry import dataset_of_run
     from avatarbench.geometry import Mesh
 
     out: list[tuple[str, str]] = []
@@ -57,7 +59,7 @@ def _thumbnails(runs: pd.DataFrame, scores: pd.DataFrame, store, img_dir: Path) 
     for method, group in ok.groupby("method", sort=False):
         run = group.iloc[0]
         rows = scores[(scores["cell"] == run["cell"]) & scores["mesh_sha256"].notna()]
-        if rows.empty or not run.get("dataset_path"):
+        if rows.empty:
             continue
         first = rows.iloc[-1]  # a registration's last stage; an avatar's only mesh
         stage = first["stage"] if isinstance(first.get("stage"), str) and first.get("stage") else ""
@@ -67,8 +69,11 @@ def _thumbnails(runs: pd.DataFrame, scores: pd.DataFrame, store, img_dir: Path) 
             continue
         with np.load(mesh_file) as z:
             pred = Mesh(z["vertices"], z["faces"])
-        dataset = SyntheticCape(run["dataset_path"])
-        frame = dataset.load(FrameRef(run["subject"], run["cloth_type"], first["action"], int(first["frame"])))
+        try:  # the ground truth, from the data the run was scored on, if they are still there
+            dataset = dataset_of_run(run)
+            frame = dataset.load(FrameRef(run["subject"], run["cloth_type"], first["action"], int(first["frame"])))
+        except DatasetError:
+            continue
         gt = frame.body if stage else frame.clothed  # registration fits the body inside the clothes
         height = float(np.ptp(gt.vertices[:, 1])) + 0.2
         cam = Camera(width=140, height=210, focal=210 * 3.0 / height, yaw_deg=25.0,
@@ -148,7 +153,12 @@ def build_site(results_dir: str | Path, out_dir: str | Path, *, resolve_suite: S
     parts = [f"<h1>avatarbench leaderboard</h1><p class='note'>Results in {html.escape(str(results_dir))}.</p>"]
     if results.runs.empty:
         parts.append("<p>No results yet: run <code>avatarbench run smoke</code>.</p>")
-    for report in store_reports(results, resolve_suite):
+    skipped: list[str] = []
+    reports = store_reports(results, resolve_suite, skipped)
+    for note in skipped:
+        print(f"note: {note}", file=sys.stderr)
+        parts.append(f"<p class='note'>Note: {html.escape(note)}</p>")
+    for report in reports:
         suite = report.suite
         parts.append(f"<h2>Suite {html.escape(suite.name)}</h2><p>{html.escape(suite.description)}</p>")
         for note in report.notes:

@@ -69,6 +69,7 @@ class TableSpec:
             if bad:
                 raise TableSpecError(f"table {self.name!r}: {role} names unknown field(s) {bad}; "
                                      f"fields: {', '.join(TABLE_FIELDS)}")
+        self._check_where_values()
         if self.source not in TABLE_SOURCES or self.plot not in (None, *PLOTS):
             raise TableSpecError(f"table {self.name!r}: source is 'scores' or 'timings', "
                                  f"plot is one of {', '.join(PLOTS)} or absent")
@@ -78,6 +79,24 @@ class TableSpec:
             if self.reported not in reported_tables():
                 raise TableSpecError(f"table {self.name!r}: unknown reported table {self.reported!r}; "
                                      f"known: {', '.join(reported_tables())}")
+
+    def _check_where_values(self) -> None:
+        """A ``where`` on budget or split names a value score rows can hold (the names of
+        earlier versions get the new one)."""
+        from avatarbench.datasets.dataset import BUDGETS, RENAMED_BUDGETS, SPLITS
+
+        budget, split = self.where.get("budget"), self.where.get("split")
+        budgets = (*BUDGETS, "none")  # none: the cells of tasks that fit no per-subject frames
+        if budget is not None and budget not in budgets:
+            hint = f" (now named {RENAMED_BUDGETS[budget]!r})" if budget in RENAMED_BUDGETS else ""
+            raise TableSpecError(f"table {self.name!r}: where budget {budget!r} is no budget{hint}; budgets: "
+                                 f"{', '.join(budgets)}")
+        if split == "descent":
+            raise TableSpecError(f"table {self.name!r}: a registration's descent rows are in split 'test' (the "
+                                 "rows with an iteration); write where: {split: test}")
+        if split is not None and split not in (*SPLITS, "test"):
+            raise TableSpecError(f"table {self.name!r}: where split {split!r} is no split; splits: "
+                                 f"{', '.join((*SPLITS, 'test'))}")
 
     @classmethod
     def from_mapping(cls, entry: dict, position: int = 1) -> TableSpec:

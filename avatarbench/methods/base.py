@@ -18,14 +18,14 @@ from avatarbench.methods.params import NoParameters, build_params, check_paramet
 from avatarbench.methods.queries import AvatarQuery, ImageQuery, ScanQuery
 
 __all__ = ["MethodSpec", "Method", "SubjectData", "TrainData", "AvatarQuery", "ScanQuery", "ImageQuery",
-           "Registration", "REGISTRATION_STAGES", "TASKS", "STATUSES", "INPUTS"]
+           "Registration", "REGISTRATION_STAGES", "TASK_NAMES", "STATUSES", "INPUTS"]
 
 # the stages of a registration, in the order of LVD's Table 2: the network's own vertices, a
 # body-model fit, and the fit with free per-vertex displacements
 REGISTRATION_STAGES = ("forward", "body", "body+d")
 
 # what a spec may declare, checked when it is defined
-TASKS = ("avatar", "registration", "image")
+TASK_NAMES = ("avatar", "registration", "image")  # the tasks: `avatarbench.benchmarks.tasks`
 STATUSES = ("complete", "partial", "reference")
 INPUTS = ("depth", "scan", "image", "gt_pose")
 
@@ -66,8 +66,8 @@ class MethodSpec:
 
     def __post_init__(self):
         where = f"method {self.name!r}"
-        if self.task not in TASKS:
-            raise ValueError(f"{where}: task {self.task!r} is not one of {', '.join(TASKS)}")
+        if self.task not in TASK_NAMES:
+            raise ValueError(f"{where}: task {self.task!r} is not one of {', '.join(TASK_NAMES)}")
         if self.status not in STATUSES:
             raise ValueError(f"{where}: status {self.status!r} is not one of {', '.join(STATUSES)}")
         if isinstance(self.inputs, str):

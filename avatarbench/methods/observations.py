@@ -25,9 +25,6 @@ def training_view_seed(seed: int, subject: str, cloth_type: str, action: str, in
 
 def observe(frame, spec, seed: int, *, test: bool):
     """``frame`` with the observations ``spec.inputs`` names attached."""
-    unknown = set(spec.inputs) - set(INPUTS)
-    if unknown:
-        raise ValueError(f"{spec.name}: unknown input(s) {sorted(unknown)}; the harness gives {', '.join(INPUTS)}")
     frame_seed = training_view_seed(seed, frame.subject, frame.cloth_type, frame.action, frame.index)
     if "scan" in spec.inputs:
         from avatarbench.datasets.scan import frame_with_scan

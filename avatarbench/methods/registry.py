@@ -48,8 +48,8 @@ def get_method(name: str) -> type[Method]:
     module, _, attr = table[name].partition(":")
     try:
         cls = getattr(importlib.import_module(module), attr)
-    except (ImportError, AttributeError) as exc:
-        raise MethodNotFound(f"method {name!r}: cannot load {table[name]} ({exc})") from exc
+    except Exception as exc:  # a missing module, or a class its definition-time checks refuse
+        raise MethodNotFound(f"method {name!r}: cannot load {table[name]} ({type(exc).__name__}: {exc})") from exc
     if not (isinstance(cls, type) and issubclass(cls, Method)):
         raise MethodNotFound(f"method {name!r}: {table[name]} is not an avatarbench Method")
     return cls

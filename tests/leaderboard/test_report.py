@@ -219,3 +219,30 @@ def test_an_undeclared_metric_in_a_suite_table_is_named(tmp_path):
     bad.write_text(SUITE.replace("metrics: [chamfer_cm, iou]", "metrics: [chamfer_cm, chamfer_mm]"))
     with pytest.raises(SuiteError, match=r"bad.yaml: table 'main': undeclared metric 'chamfer_mm'; declared"):
         load_suite(bad)
+
+
+def test_cells_under_renamed_budgets_are_left_out_with_a_note_and_an_unreadable_suite_is_skipped(tmp_path):
+    s = ResultsStore(tmp_path / "results")
+    for key, budget, value in (("new", "all", 1.0), ("old", "1", 7.0)):
+        s.write_cell(key, {**_run("body-lbs", "s1"), "budget": budget},
+                     _scores("body-lbs", "s1", {("interpolation", "chamfer_cm"): [value]}).assign(budget=budget),
+                     _timings(1.0))
+    old_suite = SUITE.replace("name: report-test", "name: old").replace("protocol: metaavatar", "budgets: [1]\n"
+                                                                         "protocol: metaavatar")
+    s.write_cell("old-suite", {**_run("body-lbs", "s2", suite_text=old_suite, source="gone/old.yaml"), "budget": "1"},
+                 _scores("body-lbs", "s2", {("interpolation", "chamfer_cm"): [9.0]}).assign(budget="1"), _timings(1.0))
+    results = read_results(tmp_path / "results")
+    report = suite_report(results, load_suite_text_of(SUITE))
+    main = report.tables[0].aggregated
+    assert main[(main.row == "body-lbs") & (main.metric == "chamfer_cm")]["mean"].tolist() == [1.0]
+    # both budget-1 cells (this suite's, and the old suite's on the same data)
+    assert any("budget names of an earlier version" in n and n.startswith("2 stored") for n in report.notes)
+    skipped: list[str] = []
+    names = [r.suite.name for r in store_reports(results, stored_suite, skipped)]
+    assert names == ["report-test"] and len(skipped) == 1 and "'1' is now named 'all'" in skipped[0]
+
+
+def load_suite_text_of(text):
+    from avatarbench.benchmarks.suite import load_suite_text
+
+    return load_suite_text(text, "test")

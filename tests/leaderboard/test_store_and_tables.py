@@ -14,7 +14,7 @@ def _scores(values: dict[tuple[str, str], list[float]], metric="chamfer_cm", hig
     for (method, split), per_subject in values.items():
         for i, v in enumerate(per_subject):
             for frame in range(2):  # two frames per subject, same value
-                rows.append({"method": method, "split": split, "subject": f"s{i}", "budget": "1", "metric": metric,
+                rows.append({"method": method, "split": split, "subject": f"s{i}", "budget": "all", "metric": metric,
                              "value": v, "unit": "cm", "higher_is_better": higher, "frame": frame})
     return pd.DataFrame(rows)
 
@@ -164,9 +164,9 @@ def test_aggregate_weights_subjects_equally_and_marks_the_best():
 
 
 def test_where_filters_rows_and_higher_is_better_flips_the_best():
-    spec = TableSpec(name="t", title="T", rows="method", columns="split", metrics=("iou",), where={"budget": "1"})
+    spec = TableSpec(name="t", title="T", rows="method", columns="split", metrics=("iou",), where={"budget": "all"})
     scores = _scores({("a", "x"): [0.9], ("b", "x"): [0.7]}, metric="iou", higher=True)
-    scores = pd.concat([scores, scores.assign(budget="one", value=0.1)])
+    scores = pd.concat([scores, scores.assign(budget="one-per-sequence", value=0.1)])
     agg = aggregate(scores, spec)
     assert agg.set_index("row")["mean"].to_dict() == {"a": 0.9, "b": 0.7}
     assert "| a | **0.900** |" in render_table(agg, spec, fmt="md")
@@ -191,10 +191,10 @@ def test_average_column_is_each_subjects_mean_over_the_columns():
 def _descent_scores(with_seconds: bool) -> pd.DataFrame:
     rows = []  # no stored unit or direction: plots take them from the metrics' declarations
     for k in range(4):
-        rows.append({"method": "lvd", "subject": "s0", "split": "descent", "iteration": k,
+        rows.append({"method": "lvd", "subject": "s0", "split": "test", "iteration": k,
                      "metric": "descent_vertex_error_cm", "value": 10.0 / (k + 1)})
         if with_seconds:
-            rows.append({"method": "lvd", "subject": "s0", "split": "descent", "iteration": k,
+            rows.append({"method": "lvd", "subject": "s0", "split": "test", "iteration": k,
                          "metric": "descent_seconds", "value": 0.1 * k})
     return pd.DataFrame(rows)
 
@@ -206,7 +206,7 @@ def test_convergence_plot_adds_a_seconds_panel_when_the_table_has_seconds():
 
     spec = TableSpec(name="c", title="C", rows="iteration", columns="method",
                      metrics=("descent_vertex_error_cm", "descent_seconds"),
-                     where={"split": "descent"}, plot="convergence")
+                     where={"split": "test"}, plot="convergence")
     widths = []
     for with_seconds in (False, True):
         png = convergence_plot(_descent_scores(with_seconds), spec)
@@ -240,3 +240,15 @@ def test_cells_scored_under_an_earlier_protocol_revision_are_left_out():
                          "protocol_revision": [1, None, now, 1]})
     kept, stale = current_revision_runs(runs)
     assert kept.cell.tolist() == ["new", "lvd"] and stale == {"metaavatar-cape-v1": 2}
+
+
+def test_a_where_on_a_renamed_budget_or_the_old_descent_split_names_the_new_one():
+    with pytest.raises(ValueError, match="where budget '1' is no budget \\(now named 'all'\\)"):
+        TableSpec(name="t", title="T", rows="method", columns="split", metrics=("iou",), where={"budget": "1"})
+    with pytest.raises(ValueError, match="descent rows are in split 'test'"):
+        TableSpec(name="t", title="T", rows="iteration", columns="method", metrics=("descent_vertex_error_cm",),
+                  where={"split": "descent"})
+    with pytest.raises(ValueError, match="where split 'interp' is no split"):
+        TableSpec(name="t", title="T", rows="method", columns="split", metrics=("iou",), where={"split": "interp"})
+    assert TableSpec(name="t", title="T", rows="method", columns="split", metrics=("iou",),
+                     where={"budget": "none", "split": "test"}).where == {"budget": "none", "split": "test"}
