@@ -32,8 +32,8 @@ __all__ = ["Cell", "expand_cells", "run_suite", "RunSummary"]
 
 @dataclass(frozen=True)
 class Cell:
-    """One unit of work: a method at a preset (``params``: its resolved parameters, sorted
-    items) on one held-out subject in one cloth type, at a data budget
+    """One unit of work: a method at a preset (``params``: all its parameter values, defaults
+    included, as sorted items) on one held-out subject in one cloth type, at a data budget
     (`avatarbench.datasets.dataset.BUDGETS`, or ``none`` for tasks that fit no per-subject
     frames) and seed, under a protocol."""
 
@@ -104,7 +104,7 @@ def expand_cells(suite: Suite, dataset, method_filter: list[str] | None = None) 
         if method_filter and m["name"] not in method_filter:
             continue
         cls = get_method(m["name"])
-        params = resolve_params(cls, m["preset"], m["params"])  # explicit keys only: they enter the key
+        params = resolve_params(cls, m["preset"], m["params"])  # every value, defaults included: the key
         task = task_for(cls.spec)
         protocol = task.protocol_name(suite)
         if protocol is None:

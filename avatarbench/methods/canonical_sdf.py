@@ -11,8 +11,9 @@
 Canonical points are normalised per subject to the cube [-1, 1]^3 by the bounding box of the
 subject's rest (canonical, unclothed) body, padded by 25 % so that clothing and an
 imperfect SDF stay clear of the cube's border (MetaAvatar normalises by the registered body
-too). A subclass supplies the network (`build`, `field`, `adapt_groups`) and
-may replace the meta-learning (`meta_learn`).
+too). A subclass supplies the network (`build`, `field`, `adapt_groups`), may add a
+regulariser to the losses of Alg. 2 and fine-tuning (`field_and_regulariser`) and may replace
+the meta-learning (`meta_learn`).
 """
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ import io
 import json
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Literal
 
 import numpy as np
 
@@ -65,6 +66,7 @@ class CanonicalSDFParameters:
     n_off: int = training()
     meta_epochs: int = training()
     inner_steps: int = training()
+    inner_unit: Literal["passes", "steps"] = training()  # what inner_steps counts: see `inner_schedule`
     inner_lr: float = training()
     outer_lr: float = training()
     meta_batch: int | None = training(None)  # None: finetune_batch
@@ -128,8 +130,16 @@ class CanonicalSDFAvatar(Method):
         raise NotImplementedError
 
     def adapt_groups(self, lr: float) -> list[dict]:
-        """Adam parameter groups adapted by Alg. 2 and fine-tuning (``lr`` where not overridden)."""
+        """Adam parameter groups adapted by Alg. 2 and fine-tuning (``lr`` where not overridden).
+        Alg. 2's inner and outer optimisers and the fine-tuning optimiser are each built from
+        them, so a group with its own rate keeps it in all three."""
         raise NotImplementedError
+
+    def field_and_regulariser(self, pose: torch.Tensor, joints: torch.Tensor
+                              ) -> tuple[Field, torch.Tensor | None]:
+        """`field`, and the regulariser added to the loss of each inner step of Alg. 2 and of
+        each fine-tuning step (None: none, the default)."""
+        return self.field(pose, joints), None
 
     def meta_learn(self, frames: list[_SubjectFrame], rng: np.random.Generator) -> None:
         """Cross-subject learning of the SDF model: by default Alg. 2 (modified Reptile)."""
@@ -226,10 +236,9 @@ class CanonicalSDFAvatar(Method):
     def ground_truth_loss(self, frames: list[_SubjectFrame], rng: np.random.Generator,
                           field: Callable | None = None) -> torch.Tensor:
         """IGR loss (with normals) on surface samples of ground-truth canonical frames, for the
-        method's `field` or another one with its signature."""
+        method's field plus its regulariser, or for another ``field`` with `field`'s signature
+        (see `field_loss`)."""
         import torch
-
-        from avatarbench.methods.nn.sdf_loss import sdf_and_gradient, sdf_loss
 
         on, normals = [], []
         for fr in frames:
@@ -240,20 +249,58 @@ class CanonicalSDFAvatar(Method):
         x = self._tensor(np.concatenate([np.stack(on), self._off_surface(len(frames), rng)], axis=1))
         normals = self._tensor(np.concatenate([np.stack(normals), np.zeros((len(frames), self.params.n_off, 3))],
                                               axis=1))
-        field = field or self.field
-        f, g = sdf_and_gradient(field(self._tensor(np.stack([fr.pose for fr in frames])),
-                                      self._tensor(np.stack([fr.joints for fr in frames]))), x)
         on_mask = (torch.arange(x.shape[1], device=x.device) < n_on).expand(len(frames), -1)
-        return sdf_loss(f, g, on_mask, normals=normals)["total"]
+        return self.field_loss(self._tensor(np.stack([fr.pose for fr in frames])),
+                               self._tensor(np.stack([fr.joints for fr in frames])), x, on_mask, field=field,
+                               normals=normals)
+
+    def field_loss(self, pose: torch.Tensor, joints: torch.Tensor, x: torch.Tensor, on_mask: torch.Tensor, *,
+                   field: Callable | None = None, **terms: Any) -> torch.Tensor:
+        """The SDF loss (`sdf_loss`'s total; ``terms``: its ``normals`` / ``valid``) at points
+        ``x`` (B, N, 3) for poses and joints (B, 24, 3): of the method's field plus its
+        regulariser (`field_and_regulariser`), or of another ``field`` with `field`'s
+        signature, unregularised."""
+        from avatarbench.methods.nn.sdf_loss import sdf_and_gradient, sdf_loss
+
+        penalty = None
+        if field is None:
+            fn, penalty = self.field_and_regulariser(pose, joints)
+        else:
+            fn = field(pose, joints)
+        f, g = sdf_and_gradient(fn, x)
+        loss = sdf_loss(f, g, on_mask, **terms)["total"]
+        return loss if penalty is None else loss + penalty
+
+    def meta_optimizer(self, outer_lr: float) -> torch.optim.Optimizer:
+        """Alg. 2's outer optimiser: Adam over `adapt_groups` (``outer_lr`` where a group sets
+        no rate of its own)."""
+        import torch
+
+        return torch.optim.Adam(self.adapt_groups(outer_lr))
+
+    def inner_schedule(self, m: int, rng: np.random.Generator) -> list[np.ndarray]:
+        """The frames (indices into the M = ``m`` drawn frames) of each inner Adam step of Alg. 2,
+        in batches of ``meta_batch`` (the last one smaller). ``inner_unit: passes`` (the official
+        code): ``inner_steps`` passes over the M frames, each in a new random order, so
+        inner_steps x ceil(M / meta_batch) steps; ``steps``: ``inner_steps`` steps in all,
+        cycling over the batches in the order drawn."""
+        p = self.params
+        batch = p.meta_batch
+        if p.inner_unit == "passes":
+            out = []
+            for _ in range(p.inner_steps):
+                order = rng.permutation(m)
+                out += [order[s:s + batch] for s in range(0, m, batch)]
+            return out
+        n_batches = -(-m // batch)
+        return [np.arange(m)[(k % n_batches) * batch:(k % n_batches + 1) * batch] for k in range(p.inner_steps)]
 
     def modified_reptile(self, frames: list[_SubjectFrame], rng: np.random.Generator, *, epochs: int,
                          inner_lr: float, outer_lr: float) -> list[float]:
         """Alg. 2: per outer iteration a random subject/cloth-type task, a random number M of its
-        frames, ``inner_steps`` Adam steps on their mean loss (mini-batches of at most
-        ``meta_batch`` frames, cycling), then the outer Adam step towards the result. An
-        epoch is as many iterations as it takes to draw as many frames as there are."""
-        import torch
-
+        frames, the inner Adam steps of `inner_schedule` on mini-batches of them, then the outer
+        Adam step (`meta_optimizer`, per-group rates kept) towards the result. An epoch is as
+        many iterations as it takes to draw as many frames as there are."""
         from avatarbench.methods.nn.reptile import modified_reptile_step
 
         tasks: dict[str, list[_SubjectFrame]] = {}
@@ -261,7 +308,7 @@ class CanonicalSDFAvatar(Method):
             tasks.setdefault(fr.task, []).append(fr)
         names = sorted(tasks)
         groups = self.adapt_groups(inner_lr)
-        outer = torch.optim.Adam([p for g in groups for p in g["params"]], lr=outer_lr)
+        outer = self.meta_optimizer(outer_lr)
         history = []
         for _ in progress(range(epochs), f"{self.spec.name}: Alg. 2 epochs"):
             drawn = 0
@@ -270,14 +317,12 @@ class CanonicalSDFAvatar(Method):
                 m = int(rng.integers(1, len(task) + 1))
                 chosen = [task[i] for i in rng.choice(len(task), size=m, replace=False)]
                 drawn += m
-                batch = self.params.meta_batch
-                n_batches = -(-m // batch)
+                schedule = self.inner_schedule(m, rng)
 
-                def loss(k, chosen=chosen, batch=batch, n_batches=n_batches):
-                    b = k % n_batches
-                    return self.ground_truth_loss(chosen[b * batch:(b + 1) * batch], rng)
+                def loss(k, chosen=chosen, schedule=schedule):
+                    return self.ground_truth_loss([chosen[i] for i in schedule[k]], rng)
 
-                history.append(modified_reptile_step(groups, loss, inner_steps=self.params.inner_steps,
+                history.append(modified_reptile_step(groups, loss, inner_steps=len(schedule),
                                                      inner_lr=inner_lr, outer_optimizer=outer))
         return history
 
@@ -285,8 +330,6 @@ class CanonicalSDFAvatar(Method):
 
     def fit(self, subject: SubjectData) -> None:
         import torch
-
-        from avatarbench.methods.nn.sdf_loss import sdf_and_gradient, sdf_loss
 
         if self.model is None:
             raise RuntimeError(f"{self.spec.name}: fit before prepare (no meta-learned model)")
@@ -322,9 +365,9 @@ class CanonicalSDFAvatar(Method):
                 x = self._tensor(np.concatenate([self.box.normalise(on), self._off_surface(len(idx), rng)], axis=1))
                 keep = np.concatenate([valid[idx[:, None], pick], np.ones((len(idx), self.params.n_off), bool)], axis=1)
                 on_mask = (torch.arange(x.shape[1], device=x.device) < n_on).expand(len(idx), -1)
-                f, g = sdf_and_gradient(self.field(self._tensor(poses[idx]),
-                                                   self._tensor(np.repeat(self.joints[None], len(idx), 0))), x)
-                loss = sdf_loss(f, g, on_mask, valid=torch.as_tensor(keep, device=x.device))["total"]
+                joints = self._tensor(np.repeat(self.joints[None], len(idx), 0))
+                loss = self.field_loss(self._tensor(poses[idx]), joints, x, on_mask,
+                                       valid=torch.as_tensor(keep, device=x.device))
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()

@@ -10,8 +10,11 @@
   update falls below ``tolerance_m`` (`nn.vertex_descent`). Then, by ``fit``, the body model's
   shape and pose are fitted to the converged vertices and refined on the scan by Chamfer
   (``body``), and free per-vertex displacements are added (``body+d``): LVD's Table 2
-  stages, all returned for scoring. The per-vertex uncertainty of Eq. 3 (spread of restarts
-  from perturbed results) and the spread over random initialisations come with it.
+  stages, all returned for scoring. As in the paper (Sec. 5.3), the converged vertices only
+  initialise the Chamfer stage; ``fit_target_weight`` > 0 adds, as an option, a pull towards
+  them there (that weight x their mean squared distance). The per-vertex uncertainty of Eq. 3
+  (spread of restarts from perturbed results) and the spread over random initialisations come
+  with it.
 
 The image variant, with the training loop and the descent shared from here, is
 `avatarbench.methods.lvd_image`.
@@ -69,7 +72,9 @@ class VertexDescentParameters:
 @parameters
 class LVDParameters(VertexDescentParameters):
     """`VertexDescentParameters` plus the scan's distance grid and the IF-Net encoder
-    (training keys) and the fit to the scan (inference keys)."""
+    (training keys) and the fit to the scan (inference keys). ``fit_target_weight``: weight of
+    the mean squared distance to the converged vertices in the Chamfer stage; 0 (the default,
+    as the paper): none, the converged vertices only initialise it."""
 
     grid_resolution: int = training()
     truncation: float = training()
@@ -79,7 +84,11 @@ class LVDParameters(VertexDescentParameters):
     fit_scan_steps: int = inference()
     fit_scan_points: int = inference()
     displacement_steps: int = inference()
-    fit_target_weight: float = inference(1.0)
+    fit_target_weight: float = inference(0.0)
+
+    def __post_init__(self):
+        if not self.fit_target_weight >= 0.0:  # also rejects NaN
+            raise ValueError(f"fit_target_weight must be >= 0, got {self.fit_target_weight}")
 
 
 class ScanExample:
@@ -305,7 +314,8 @@ class LVD(VertexDescentMethod):
             raise ValueError("lvd: a body fit needs the query's body model")
         sub = subsample_points(scan, self.params.fit_scan_points, rng)
         fit = fit_to_vertices(body, vertices, steps=self.params.fit_vertices_steps, device=self.device)
-        fit = fit_to_scan(body, sub, init=fit, target=vertices, target_weight=self.params.fit_target_weight,
+        pull = self.params.fit_target_weight
+        fit = fit_to_scan(body, sub, init=fit, target=vertices if pull > 0 else None, target_weight=pull,
                           steps=self.params.fit_scan_steps, device=self.device)
         out = {"body": Mesh(fit.vertices, body.faces, name="lvd body fit")}
         if self.params.fit == "body+d":

@@ -6,6 +6,11 @@ relative joint rotations then adds pose-dependent residuals to its weights, meta
 the modified Reptile of Alg. 2. A new subject is fitted by fine-tuning the hypernetwork (and
 pose encoder) on its canonicalised depth points; the rest of the pipeline is
 `avatarbench.methods.canonical_sdf`.
+
+The pose encoder keeps its own rate ``pose_lr`` in Alg. 2's inner and outer optimisers and in
+fine-tuning (`adapt_groups`). Every inner step of Alg. 2 and every fine-tuning step adds
+``hyper_reg`` x `weight_norm_penalty` of the predicted SIREN weights to the SDF loss
+(`field_and_regulariser`); Alg. 1, on the static SIREN, has no such term.
 """
 from __future__ import annotations
 
@@ -29,7 +34,9 @@ CITATION = ("Wang, Mihajlovic, Ma, Geiger, Tang. MetaAvatar: Learning Animatable
 @parameters
 class MetaAvatarParameters(CanonicalSDFParameters):
     """`CanonicalSDFParameters` plus Alg. 1 and the hypernetwork, all read by `prepare`
-    (``pose_lr`` too: Alg. 2 adapts the pose encoder at that rate, as fine-tuning does)."""
+    (``pose_lr`` too: Alg. 2 adapts the pose encoder at that rate, as fine-tuning does; and
+    ``hyper_reg``, the weight of the regulariser on the hypernetwork's output in Alg. 2 and in
+    fine-tuning)."""
 
     static_iterations: int = training()
     static_batch: int = training()
@@ -40,6 +47,7 @@ class MetaAvatarParameters(CanonicalSDFParameters):
     hyper_layers: int = training()
     pose_features: int = training()
     pose_lr: float = training()
+    hyper_reg: float = training()
 
 
 class MetaAvatar(CanonicalSDFAvatar):
@@ -59,16 +67,25 @@ class MetaAvatar(CanonicalSDFAvatar):
         return PoseHyperSiren(p.sdf_width, p.sdf_hidden, p.hyper_hidden, p.hyper_layers, p.pose_features)
 
     def field(self, pose: "torch.Tensor", joints: "torch.Tensor") -> Field:
-        from avatarbench.methods.nn.siren import siren_forward
+        return _siren_field(self.model.weights(pose, joints))
+
+    def field_and_regulariser(self, pose: "torch.Tensor", joints: "torch.Tensor"
+                              ) -> "tuple[Field, torch.Tensor | None]":
+        """The field and ``hyper_reg`` x `weight_norm_penalty` of the SIREN weights the
+        hypernetwork predicts for these poses (None when ``hyper_reg`` is 0)."""
+        from avatarbench.methods.nn.hypernetwork import weight_norm_penalty
 
         weights = self.model.weights(pose, joints)
-        return lambda x: siren_forward(x, weights)[..., 0]
+        reg = self.params.hyper_reg
+        return _siren_field(weights), (reg * weight_norm_penalty(weights) if reg else None)
 
     def static_field(self, pose: "torch.Tensor", joints: "torch.Tensor") -> Field:
         """Alg. 1's SDF: the static SIREN, the same for every pose."""
         return lambda x: self.model.static(x)[..., 0]
 
     def adapt_groups(self, lr: float) -> list[dict]:
+        """The hypernetwork at ``lr``, the pose encoder at ``pose_lr`` (Alg. 2's inner and
+        outer optimisers, fine-tuning)."""
         return [{"params": list(self.model.hyper.parameters()), "lr": lr},
                 {"params": list(self.model.pose_encoder.parameters()), "lr": self.params.pose_lr}]
 
@@ -90,3 +107,9 @@ class MetaAvatar(CanonicalSDFAvatar):
         self.model.hyper.set_base(self.model.static.weights())
         self.meta_losses = self.modified_reptile(frames, rng, epochs=p.meta_epochs, inner_lr=p.inner_lr,
                                                  outer_lr=p.outer_lr)
+
+
+def _siren_field(weights) -> Field:
+    from avatarbench.methods.nn.siren import siren_forward
+
+    return lambda x: siren_forward(x, weights)[..., 0]

@@ -7,7 +7,8 @@ shape codec: Anny's phenotypes via a sigmoid), 24 rotations in the continuous 6D
 al., CVPR 2019: two columns, Gram-Schmidt) and a translation. The root rotation is taken
 relative to the camera (as for LVD, the network never sees the yaw), so the posed body is
 turned into the view's normalised camera frame by the frontal camera's axes; the loss is the
-mean L1 distance to the ground-truth body vertices there, through `BodyModel.pose`.
+mean Euclidean distance to the ground-truth body vertices there (the L2 norm of each vertex's
+error, not squared, averaged over vertices and views), through `BodyModel.pose`.
 """
 from __future__ import annotations
 

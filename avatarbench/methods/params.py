@@ -14,8 +14,8 @@ A method declares its parameters as a dataclass whose every field is a `training
 
 ``Method.__init__(seed, device, **params)`` builds ``self.params`` (an instance, attribute
 access) through `build_params`, which names unknown, missing and wrongly typed keys;
-`resolve_params` does the same for a suite's preset plus overrides and returns the explicit
-key/values only (the harness hashes them into the cell key). Types: ``int``, ``float`` (an
+`resolve_params` does the same for a suite's preset plus overrides and returns every value,
+defaults included (the harness hashes them into the cell key). Types: ``int``, ``float`` (an
 ``int`` is accepted), ``str``, ``bool`` (never an ``int``), ``Literal[...]``, ``tuple[...]``
 (a list is accepted, as YAML gives lists), ``list[...]`` and ``X | None``.
 """
@@ -258,13 +258,18 @@ def build_params(method_cls: type, params: Mapping[str, Any], *, where: str = ""
 
 def resolve_params(method_cls: type, preset: str, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """A suite's parameters of a method: preset ``preset`` of ``method_cls.spec.presets`` with
-    ``overrides`` on top, validated as `build_params` does. Returns only the explicit
-    key/values (no defaults filled in, values as given), so a cell key hashed from them stays
-    the same for an unchanged preset."""
+    ``overrides`` on top, validated as `build_params` does. Returns every parameter's value,
+    the declared defaults included (tuples as lists, as YAML writes them): a cell key hashed
+    from them changes when a default does, so a changed default is never a stored result."""
     presets = method_cls.spec.presets
     if preset not in presets:
         raise ParameterError(f"method {method_cls.spec.name!r} has no preset {preset!r}; "
                              f"presets: {', '.join(presets)}")
     merged = {**presets[preset], **(overrides or {})}
-    build_params(method_cls, merged, where=f"preset {preset!r}" + (" with the suite's params" if overrides else ""))
-    return merged
+    built = build_params(method_cls, merged, where=f"preset {preset!r}" + (" with the suite's params" if overrides
+                                                                          else ""))
+    return {f.name: _as_yaml(getattr(built, f.name)) for f in dataclasses.fields(built)}
+
+
+def _as_yaml(value: Any) -> Any:
+    return [_as_yaml(v) for v in value] if isinstance(value, (tuple, list)) else value

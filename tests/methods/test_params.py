@@ -1,6 +1,7 @@
 """Typed method specs and parameters: what is checked when a method is defined, when it is
 constructed and when a suite resolves its presets; which keys are training keys; and that a
 checkpoint is reused when only inference keys change."""
+import dataclasses
 from dataclasses import replace
 from typing import Literal
 
@@ -150,13 +151,16 @@ def test_a_parameters_class_is_checked_when_defined():
 # ----- presets -------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("name", sorted(BUILTIN_METHODS))
-def test_every_shipped_preset_validates_and_resolves_to_its_explicit_keys(name):
+def test_every_shipped_preset_validates_and_resolves_to_all_its_values(name):
     cls = get_method(name)
     assert cls.spec.presets
     for preset, values in cls.spec.presets.items():
         resolved = resolve_params(cls, preset, {})
-        assert resolved == values  # explicit keys only: the cell keys of unchanged presets stay the same
         params = build_params(cls, values)
+        # every declared key, the defaults included: a changed default is a new cell
+        assert set(resolved) == {f.name for f in dataclasses.fields(params)}
+        assert all(resolved[k] == v for k, v in values.items())  # the preset's own values as given
+        assert build_params(cls, resolved) == params
         for key, value in values.items():  # no value changes on the way in (lists become tuples)
             assert getattr(params, key) == (tuple(value) if isinstance(value, list) else value)
             assert type(getattr(params, key)) is (tuple if isinstance(value, list) else type(value))
@@ -165,8 +169,9 @@ def test_every_shipped_preset_validates_and_resolves_to_its_explicit_keys(name):
 def test_resolve_params_merges_the_suites_overrides_and_names_bad_ones():
     lvd = get_method("lvd")
     smoke = lvd.spec.presets["smoke"]
-    assert resolve_params(lvd, "smoke", {"width": 64}) == {**smoke, "width": 64}
-    assert "fit_target_weight" not in resolve_params(lvd, "smoke", {})  # defaults are not filled in
+    assert resolve_params(lvd, "smoke", {"width": 64}) == {**resolve_params(lvd, "smoke", {}), "width": 64}
+    assert {k: v for k, v in resolve_params(lvd, "smoke", {}).items() if k in smoke} == smoke
+    assert resolve_params(lvd, "smoke", {})["fit_target_weight"] == 0.0  # defaults are filled in
     with pytest.raises(ParameterError, match="method 'lvd' has no preset 'smok'; presets: paper, cpu, smoke"):
         resolve_params(lvd, "smok", {})
     with pytest.raises(ParameterError, match=r"lvd \(preset 'smoke' with the suite's params\): unknown parameter\(s\) "
@@ -190,7 +195,7 @@ def test_parameter_values_and_defaults_of_the_families():
     assert (paper.activation, paper.geometric_init, paper.skinning_body_prior) == ("relu", False, False)
     assert get_method("siren")(**get_method("siren").spec.presets["paper"]).params.first_layer_fan_in == "all"
     lvd = get_method("lvd")(**get_method("lvd").spec.presets["cpu"]).params
-    assert lvd.fit_target_weight == 1.0 and lvd.encoder_channels == (16, 32, 64, 64) and lvd.fit == "body+d"
+    assert lvd.fit_target_weight == 0.0 and lvd.encoder_channels == (16, 32, 64, 64) and lvd.fit == "body+d"
     with pytest.raises(ParameterError, match="siren: unknown parameter"):  # SIREN has no activation to set
         get_method("siren")(**{**get_method("siren").spec.presets["smoke"], "activation": "relu"})
     with pytest.raises(ParameterError, match="lvd-image: fit must be one of 'none', 'body', got 'body\\+d'"):

@@ -4,6 +4,10 @@ One head per layer of the target SIREN, each ``code -> [Linear, LayerNorm, ReLU]
 emitting that layer's weights and bias; the last Linear of every head is zero-initialised and
 its output is added to the given base weights (the meta-learned static SDF, frozen), so at
 initialisation the hypernetwork reproduces the base network exactly.
+
+`weight_norm_penalty` is MetaAvatar's regulariser on the hypernetwork's output: the L2 norm of
+a frame's predicted weight matrices (base plus residual, biases excluded) over their number,
+averaged over the frames.
 """
 from __future__ import annotations
 
@@ -13,7 +17,7 @@ from torch import nn
 from avatarbench.methods.nn.mlp import MLP
 from avatarbench.methods.nn.siren import LayerWeights
 
-__all__ = ["HyperNetwork", "PoseHyperSiren"]
+__all__ = ["HyperNetwork", "PoseHyperSiren", "weight_norm_penalty"]
 
 
 class HyperNetwork(nn.Module):
@@ -67,3 +71,12 @@ class PoseHyperSiren(nn.Module):
     def weights(self, pose: torch.Tensor, rest_joints: torch.Tensor) -> LayerWeights:
         """Per-sample SIREN weights for poses (B, 24, 3) and rest joints (B, 24, 3)."""
         return self.hyper(self.pose_encoder(pose, rest_joints))
+
+
+def weight_norm_penalty(weights: LayerWeights) -> torch.Tensor:
+    """mean_b ||theta_b||_2 / n for batched weights [(W (B, out, in), b (B, out)), ...]: theta_b
+    is frame b's weight matrices, flattened and concatenated (the biases are not counted), n
+    their number of entries. The norm is not squared. MetaAvatar adds 1e2 times this to the
+    loss of every inner step of Alg. 2 and of every fine-tuning step."""
+    theta = torch.cat([w.reshape(w.shape[0], -1) for w, _ in weights], dim=1)
+    return theta.norm(dim=-1).mean() / theta.shape[-1]

@@ -3,12 +3,14 @@
 `reptile_step` is Alg. 1 of the MetaAvatar supplementary: from the meta-parameters phi, each of
 M tasks runs m inner Adam steps to phi_m^(j); the outer update moves phi by
 beta * mean_j (phi_m^(j) - phi). `modified_reptile_step` is Alg. 2: one task (a subject/cloth
-type with a random number of its frames), m inner steps on the mean loss over those frames,
-outer update beta * (psi_m - psi_0).
+type with a random number of its frames), m inner steps on losses over those frames (the
+caller's ``loss(k)`` picks step k's mini-batch), outer update beta * (psi_m - psi_0).
 
 The outer update is applied by an optimiser whose gradient is set to -(mean difference): with
 ``torch.optim.SGD(lr=beta)`` that is exactly the formula; MetaAvatar uses Adam for the outer
-loop too (SGD did not converge for them), which the adapters follow.
+loop too (SGD did not converge for them), which the adapters follow. The outer optimiser is the
+caller's, with its own parameter groups and rates (MetaAvatar's pose encoder keeps its rate
+there); the inner optimiser is built from ``params``, groups and rates included.
 """
 from __future__ import annotations
 

@@ -6,7 +6,7 @@
 # for 500 epochs and 500 more with linear decay, targets clipped at 18% of the scan's vertical
 # size. The MLP width, the number of training points per scan and their near-surface spread are
 # not in the paper (512, 5000, half of them within sigma 0.05 of the surface here).
-# `cpu`: the default registration suite on a 2-core CPU in about an hour (48^3 grid, narrower
+# `cpu`: the default registration suite on a 2-core CPU in about 3 hours (48^3 grid, narrower
 # encoder and MLP, 256 points per scan, 40 + 20 epochs). `smoke`: the smoke suite (32^3, 20 + 10
 # epochs, under a minute of training): a check that the pipeline learns, not a reproduction.
 #
@@ -20,7 +20,13 @@
 #   init, tolerance_m, max_iterations               inference: start (origin | random | rest), stop
 #   fit                                             none | body | body+d (stages after the forward pass)
 #   fit_vertices_steps, fit_scan_steps, fit_scan_points, displacement_steps   body fit (L-BFGS) and +D (Adam)
-#   fit_target_weight                               optional (default 1): weight of the converged vertices in the scan fit
+#   fit_target_weight                               optional, default 0 (not set in any preset): weight of a pull
+#                                                   towards LVD's converged vertices in the Chamfer stage (that weight
+#                                                   x their mean squared distance, added to the Chamfer loss). 0 is
+#                                                   the paper's procedure (Sec. 5.3): the converged vertices only
+#                                                   initialise the body fit, which then fits the scan alone, so LVD
+#                                                   is compared with `chamfer-fit` as an initialisation. > 0 uses
+#                                                   them as soft correspondences throughout, more than the paper does.
 #   uncertainty_samples, uncertainty_sigma_m        Eq. 3: perturbed restarts around the result
 #   spread_inits                                    random initialisations for the spread analysis
 

@@ -3,10 +3,12 @@
 # `paper`: the values of the MetaAvatar supplementary (Sec. 1, 2 and 4) and, where it is silent,
 # of the official code (taconite/MetaAvatar-release): SIREN 5 x 256 static SDF; hypernetwork heads
 # of two 256-wide LayerNorm layers; 6 features per joint in the pose encoder (144 in all);
-# fine-tuning 12 frames per step with the pose encoder at 1e-4. The official skinning networks use
-# 200k Adam iterations of 12 frames; the grid is 256^3.
+# fine-tuning 12 frames per step with the pose encoder at 1e-4, in Alg. 2's inner and outer Adam
+# too; Alg. 2's inner loop 24 passes over the M drawn frames in batches of 12; the regulariser
+# 1e2 x ||theta|| / n on the hypernetwork's predicted weights in Alg. 2 and in fine-tuning. The
+# official skinning networks use 200k Adam iterations of 12 frames; the grid is 256^3.
 #
-# `smoke`: sized for a 2-core CPU (the whole smoke suite, LVD included, in about 8
+# `smoke`: sized for a 2-core CPU (the whole smoke suite, LVD included, in about 12
 # minutes): narrower networks, far fewer iterations, skinning networks that correct the nearest
 # body point's weights (`skinning_body_prior`), and learning rates raised so that so few steps
 # move the weights at all (MetaAvatar's Alg. 2 only to 1e-5, a tenth of the ablations': the
@@ -19,13 +21,21 @@
 #                               body_prior (learn corrections of the nearest body point's weights)
 #   n_surface, n_off            depth / surface points and uniform off-surface points per frame
 #   meta_epochs, inner_steps, inner_lr, outer_lr   Alg. 2 (modified Reptile), Adam inner and outer
+#   inner_unit                  what inner_steps counts: passes (over the M drawn frames, in batches
+#                               of meta_batch, each pass in a new order: inner_steps x ceil(M /
+#                               meta_batch) Adam steps; the official code) or steps (Adam steps in
+#                               all, cycling over the batches)
 #   meta_batch                  frames per inner step of Alg. 2 (default: finetune_batch)
 #   finetune_epochs, finetune_batch, finetune_lr    per-subject fine-tuning (Adam)
 #   reprojection_threshold_m    drop depth points whose canonicalisation re-projects farther
 #   resolution, coarse          extraction grid over the normalised canonical cube, coarse-to-fine factor
 # MetaAvatar only:
 #   static_iterations, static_batch, static_inner_steps, static_inner_lr, static_outer_lr   Alg. 1
-#   hyper_hidden, hyper_layers, pose_features, pose_lr    hypernetwork and pose encoder
+#   hyper_hidden, hyper_layers, pose_features, pose_lr    hypernetwork and pose encoder (pose_lr: the
+#                               pose encoder's rate in Alg. 2's inner and outer Adam and in fine-tuning)
+#   hyper_reg                   weight of the regulariser mean_frames ||theta||_2 / n added to every
+#                               inner step of Alg. 2 and every fine-tuning step; theta: a frame's
+#                               predicted SIREN weight matrices (biases excluded), n their count
 #
 # finetune_epochs, finetune_lr, reprojection_threshold_m, resolution and coarse are inference keys:
 # changing only them reuses the prepared checkpoint (`canonical_sdf.CanonicalSDFParameters`).
@@ -41,6 +51,7 @@ common:
     n_surface: 5000
     n_off: 5000
     inner_steps: 24
+    inner_unit: passes
     finetune_epochs: 256
     finetune_batch: 12
     reprojection_threshold_m: 0.02
@@ -55,7 +66,6 @@ common:
     skinning_body_prior: true
     n_surface: 1500
     n_off: 1500
-    inner_steps: 4
     finetune_epochs: 24
     finetune_batch: 12
     reprojection_threshold_m: 0.02
@@ -79,6 +89,7 @@ metaavatar:
     hyper_layers: 2
     pose_features: 6
     pose_lr: 1.0e-4
+    hyper_reg: 100.0
     finetune_lr: 1.0e-6
   smoke:
     <<: *common_smoke
@@ -90,12 +101,15 @@ metaavatar:
     static_inner_lr: 1.0e-4
     static_outer_lr: 1.0e-3
     meta_epochs: 10        # with inner / outer lr 1e-5: enough Alg. 2 steps to move the hypernetwork
+    inner_steps: 2         # passes over M (1-40) frames in batches of 12: 4.4 Adam steps per iteration on average
+    inner_unit: passes     # as paper
     inner_lr: 1.0e-5
     outer_lr: 1.0e-5
     hyper_hidden: 32
     hyper_layers: 2
     pose_features: 6
     pose_lr: 1.0e-4
+    hyper_reg: 100.0       # as paper
     finetune_epochs: 48
     finetune_lr: 1.0e-5
 
@@ -127,6 +141,7 @@ mlp:
     meta_epochs: 100       # the paper's count for the ablations; from scratch, the hands and feet need it
     meta_batch: 3
     inner_steps: 6
+    inner_unit: steps      # 6 Adam steps in all: a pass over M (1-40) frames in batches of 3 is 7.2 steps on average
     inner_lr: 1.0e-4
     outer_lr: 2.0e-3
     finetune_epochs: 72
@@ -143,6 +158,7 @@ posenc:
     meta_epochs: 20
     meta_batch: 3
     inner_steps: 6
+    inner_unit: steps      # 6 Adam steps in all: a pass over M (1-40) frames in batches of 3 is 7.2 steps on average
     inner_lr: 1.0e-4
     outer_lr: 2.0e-3
     finetune_epochs: 48
@@ -157,8 +173,9 @@ siren:
     meta_epochs: 100
     meta_batch: 2
     inner_steps: 3
+    inner_unit: steps      # 3 Adam steps in all: a pass over M (1-40) frames in batches of 2 is 10.5 steps on average
     inner_lr: 5.0e-5
     outer_lr: 2.0e-4
     finetune_epochs: 48
     finetune_lr: 5.0e-5
-    first_layer_fan_in: point   # deviation: the point's columns as in a 3-input SIREN (see README)
+    first_layer_fan_in: point   # deviation: the point's columns as in a 3-input SIREN (docs/methods/metaavatar.md)
