@@ -191,5 +191,5 @@ def test_the_regulariser_follows_the_pose_dependent_output():
     assert not torch.equal(per_frame[0], per_frame[1])
     by_hand = 100.0 * (per_frame[0].norm() + per_frame[1].norm()) / 2 / per_frame[0].numel()
     _, penalty = method.field_and_regulariser(pose, joints)
-    assert float(penalty) == pytest.approx(float(by_hand), rel=1e-5)
+    assert penalty.item() == pytest.approx(by_hand.item(), rel=1e-5)
     assert _method(hyper_reg=0.0).field_and_regulariser(pose, joints)[1] is None
