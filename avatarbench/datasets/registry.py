@@ -7,6 +7,7 @@ worker process or for rescoring (`reopen_dataset`).
 from __future__ import annotations
 
 import os
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -84,21 +85,33 @@ def reopen_dataset(locator: dict, *, expect_version: str | None = None) -> Datas
     """The dataset a `Dataset.locator` describes (paths in it are absolute). With
     ``expect_version``, data that changed since (another version) are an error, so nothing is
     scored against other ground truth under an old cell key."""
+    import json
+
     name = locator.get("name")
-    if name == "synthetic-cape":
-        from avatarbench.datasets.synthetic import SyntheticCape
-
-        dataset = SyntheticCape(locator["path"])
-    elif name == "cape":
-        from avatarbench.datasets.cape import CapeDataset
-
-        dataset = CapeDataset(**{k: v for k, v in locator.items() if k != "name"})
-    else:
-        raise DatasetError(f"unknown dataset {name!r} in a stored locator; datasets: {', '.join(DATASET_OPTIONS)}")
+    dataset = _opened(json.dumps(locator, sort_keys=True))
     if expect_version is not None and dataset.version != expect_version:
         raise DatasetError(f"{name} at {locator.get('path', locator.get('root'))}: version {dataset.version}, "
                            f"expected {expect_version}: the data changed since the cell was made")
     return dataset
+
+
+@lru_cache(maxsize=4)
+def _opened(locator_json: str) -> Dataset:
+    """One open dataset per locator and process: the cells of a run, a rescore and the site's
+    thumbnails share it (a CAPE version hash reads the model and lists every frame file)."""
+    import json
+
+    locator = json.loads(locator_json)
+    name = locator.get("name")
+    if name == "synthetic-cape":
+        from avatarbench.datasets.synthetic import SyntheticCape
+
+        return SyntheticCape(locator["path"])
+    if name == "cape":
+        from avatarbench.datasets.cape import CapeDataset
+
+        return CapeDataset(**{k: v for k, v in locator.items() if k != "name"})
+    raise DatasetError(f"unknown dataset {name!r} in a stored locator; datasets: {', '.join(DATASET_OPTIONS)}")
 
 
 def dataset_of_run(run) -> Dataset:
