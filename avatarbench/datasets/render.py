@@ -24,7 +24,7 @@ from avatarbench.geometry import Mesh
 
 __all__ = ["Camera", "DepthImage", "raycast", "rasterize", "render_depth", "depth_to_points", "depth_frame",
            "normal_image", "shaded_image", "metaavatar_camera",
-           "frame_with_depth"]
+           "frame_with_depth", "DepthHits", "depth_frame_hits", "barycentric_coordinates"]
 
 
 @dataclass(frozen=True)
@@ -215,16 +215,40 @@ def depth_to_points(image: DepthImage) -> tuple[np.ndarray, np.ndarray]:
     return cam[pixels] @ m[:3, :3].T + m[:3, 3], pixels
 
 
-def depth_frame(
-    mesh: Mesh, camera: Camera, *, n_points: int = 5000, seed: int = 0, renderer: str = "raster"
-) -> tuple[np.ndarray, np.ndarray]:
-    """A MetaAvatar-style depth input: exactly ``n_points`` world points (n, 3) from the
-    rendered depth, with the unit normals (n, 3) of the triangles they lie on.
+@dataclass(frozen=True)
+class DepthHits:
+    """A depth input with where each point lies on the rendered mesh: ``points`` (n, 3),
+    the unit ``normals`` (n, 3) of their triangles, the triangle index ``faces`` (n,) and the
+    ``barycentric`` coordinates (n, 3) of each point in it (rows sum to 1)."""
 
-    With more hit pixels than ``n_points`` they are subsampled without replacement; with
-    fewer, duplicated (all pixels once, the rest drawn with replacement). Raises if the body
-    is not in view. ``renderer``: see `render_depth`.
-    """
+    points: np.ndarray
+    normals: np.ndarray
+    faces: np.ndarray
+    barycentric: np.ndarray
+
+
+def barycentric_coordinates(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Barycentric coordinates (n, 3) of points (n, 3) in triangles (n, 3, 3), by the normal
+    equations of ``p - a = u (b - a) + v (c - a)``; a point off the plane gets those of its
+    projection onto it (degenerate triangles give the first corner)."""
+    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    e1, e2, d = b - a, c - a, points - a
+    d11, d12, d22 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
+    d1, d2 = (d * e1).sum(1), (d * e2).sum(1)
+    det = d11 * d22 - d12 * d12
+    ok = det > 0
+    det = np.where(ok, det, 1.0)
+    v = np.where(ok, (d22 * d1 - d12 * d2) / det, 0.0)
+    w = np.where(ok, (d11 * d2 - d12 * d1) / det, 0.0)
+    return np.stack([1.0 - v - w, v, w], axis=1)
+
+
+def depth_frame_hits(
+    mesh: Mesh, camera: Camera, *, n_points: int = 5000, seed: int = 0, renderer: str = "raster"
+) -> DepthHits:
+    """`depth_frame`'s points and normals (the same values), with the triangle each point hit
+    and its barycentric coordinates there: the correspondence a registered mesh carries to
+    its other poses (the same barycentrics on the same face)."""
     image = render_depth(mesh, camera, renderer)
     points, pixels = depth_to_points(image)
     if len(points) == 0:
@@ -234,10 +258,27 @@ def depth_frame(
         pick = np.sort(rng.choice(len(points), n_points, replace=False))
     else:
         pick = np.concatenate([np.arange(len(points)), rng.choice(len(points), n_points - len(points))])
-    tri = mesh.vertices[mesh.faces[image.face.reshape(-1)[pixels[pick]]]]
+    faces = image.face.reshape(-1)[pixels[pick]]
+    tri = mesh.vertices[mesh.faces[faces]]
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # only the hit faces' normals
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
-    return points[pick], normals
+    points = points[pick]
+    return DepthHits(points, normals, faces, barycentric_coordinates(points, tri))
+
+
+def depth_frame(
+    mesh: Mesh, camera: Camera, *, n_points: int = 5000, seed: int = 0, renderer: str = "raster"
+) -> tuple[np.ndarray, np.ndarray]:
+    """A MetaAvatar-style depth input: exactly ``n_points`` world points (n, 3) from the
+    rendered depth, with the unit normals (n, 3) of the triangles they lie on.
+
+    With more hit pixels than ``n_points`` they are subsampled without replacement; with
+    fewer, duplicated (all pixels once, the rest drawn with replacement). Raises if the body
+    is not in view. ``renderer``: see `render_depth`. `depth_frame_hits` also gives each
+    point's triangle and barycentric coordinates.
+    """
+    hits = depth_frame_hits(mesh, camera, n_points=n_points, seed=seed, renderer=renderer)
+    return hits.points, hits.normals
 
 
 def metaavatar_camera(mesh: Mesh, *, view_index: int | None = None, seed: int | None = None) -> Camera:

@@ -21,7 +21,13 @@ import numpy as np
 
 from avatarbench.geometry import Mesh, NormalisingCube, sample_surface
 
-__all__ = ["ScanSpec", "ScanBox", "scan_points", "distance_grid", "frame_with_scan", "check_scan", "subsample_points"]
+__all__ = ["ScanSpec", "ScanBox", "scan_points", "distance_grid", "squared_distance_channels", "frame_with_scan",
+           "check_scan", "subsample_points", "SQUARED_DISTANCE_CLAMPS"]
+
+# LVD's official voxel input (test_LVD_3Dscans.py:84-91, models/LVD_voxels_SMPL.py:77-84): the
+# squared distance d clamped at each value and scaled by its factor, six bands that resolve the
+# surface's neighbourhood at several widths, then d itself: 7 channels.
+SQUARED_DISTANCE_CLAMPS = ((0.01, 100.0), (0.02, 50.0), (0.05, 20.0), (0.1, 20.0), (0.15, 15.0), (0.2, 10.0))
 
 
 @dataclass(frozen=True)
@@ -54,6 +60,18 @@ class ScanBox(NormalisingCube):
         points); the fixed ``half_size`` (metres) keeps body size, which fitting must recover."""
         lo, hi = np.percentile(points, [1, 99], axis=0)
         return cls(0.5 * (lo + hi), float(half_size))
+
+    @classmethod
+    def of_height(cls, points: np.ndarray, height: float = 1.5) -> "ScanBox":
+        """LVD's official normalisation (test_LVD_3Dscans.py:39-44): the scan scaled so that its
+        vertical (y) extent is ``height`` and centred on the middle of its bounding box. Body
+        size then comes from the scan's height alone, which the network never sees."""
+        points = np.asarray(points, dtype=np.float64)
+        lo, hi = points.min(axis=0), points.max(axis=0)
+        extent = float(hi[1] - lo[1])
+        if not extent > 0:
+            raise ValueError(f"scan has no vertical extent ({extent} m): cannot scale it to a height")
+        return cls(0.5 * (lo + hi), extent / float(height))
 
 
 def scan_points(
@@ -107,6 +125,12 @@ def distance_grid(points: np.ndarray, box: ScanBox, resolution: int, truncation:
     value at normalised point (x, y, z)."""
     from scipy.spatial import cKDTree
 
+    points = _check_grid_args(points, resolution)
+    dist, _ = cKDTree(box.normalise(points)).query(_voxel_centres(resolution, 1.0), distance_upper_bound=truncation)
+    return np.minimum(dist, truncation).reshape(resolution, resolution, resolution).astype(np.float32)
+
+
+def _check_grid_args(points: np.ndarray, resolution: int) -> np.ndarray:
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
         raise ValueError(f"scan points must be a non-empty (N, 3) array, got shape {points.shape}")
@@ -114,11 +138,53 @@ def distance_grid(points: np.ndarray, box: ScanBox, resolution: int, truncation:
         raise ValueError("scan points contain NaN or inf")
     if resolution < 2:
         raise ValueError(f"resolution must be >= 2, got {resolution}")
-    axis = np.linspace(-1.0, 1.0, resolution)
+    return points
+
+
+def _voxel_centres(resolution: int, extent: float) -> np.ndarray:
+    """(R^3, 3) voxel centres (x, y, z) at ``linspace(-extent, extent, R)``, in [z, y, x] order."""
+    axis = np.linspace(-extent, extent, resolution)
     z, y, x = np.meshgrid(axis, axis, axis, indexing="ij")
-    centres = np.stack([x, y, z], axis=-1).reshape(-1, 3)
-    dist, _ = cKDTree(box.normalise(points)).query(centres, distance_upper_bound=truncation)
-    return np.minimum(dist, truncation).reshape(resolution, resolution, resolution).astype(np.float32)
+    return np.stack([x, y, z], axis=-1).reshape(-1, 3)
+
+
+def squared_distance_channels(points: np.ndarray, box: ScanBox, resolution: int, extent: float = 0.8, *,
+                              device: str | None = None) -> np.ndarray:
+    """(7, R, R, R) float32: LVD's official voxel input. Voxel centres at ``linspace(-extent,
+    extent, R)`` of the box's normalised units (official: ``ScanBox.of_height``, extent 0.8),
+    each holding the squared distance d to the nearest of ``points`` (N, 3) metres, normalised,
+    encoded as ``min(d, c) * s`` for each (c, s) of `SQUARED_DISTANCE_CLAMPS`, then d itself.
+    Indexed [z, y, x] like `distance_grid`; sample it at p / extent.
+
+    ``device``: a torch device for brute-force nearest distances (a 128^3 grid of a 20,000-point
+    scan takes about 2 s on CPU through a k-d tree, a small fraction of that on a GPU); None
+    (the default): the k-d tree (scipy)."""
+    points = _check_grid_args(points, resolution)
+    if not extent > 0:
+        raise ValueError(f"extent must be positive, got {extent}")
+    centres = _voxel_centres(resolution, extent)
+    if device is None:
+        from scipy.spatial import cKDTree
+
+        dist, _ = cKDTree(box.normalise(points)).query(centres)
+        d = dist ** 2
+    else:
+        d = _nearest_squared_distance_torch(box.normalise(points), centres, device)
+    d = d.reshape(resolution, resolution, resolution)
+    bands = [np.minimum(d, c) * s for c, s in SQUARED_DISTANCE_CLAMPS]
+    return np.stack(bands + [d]).astype(np.float32)
+
+
+def _nearest_squared_distance_torch(points: np.ndarray, queries: np.ndarray, device: str,
+                                    chunk: int = 8192) -> np.ndarray:
+    """(Q,) squared distance from each query to its nearest point, in float64 arithmetic on
+    ``device`` (chunks of queries keep the Q x N distance block at chunk x N)."""
+    import torch
+
+    pts = torch.as_tensor(points, dtype=torch.float64, device=device)
+    out = [torch.cdist(torch.as_tensor(queries[s:s + chunk], dtype=torch.float64, device=device), pts).amin(1)
+           for s in range(0, len(queries), chunk)]
+    return (torch.cat(out) ** 2).cpu().numpy()
 
 
 def frame_with_scan(frame, spec: ScanSpec = ScanSpec(), seed: int = 0):

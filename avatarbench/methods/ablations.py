@@ -11,7 +11,8 @@ The MLPs use ReLU (``activation: softplus`` gives IGR's softplus with beta 100: 
 gradients, at 1.7x the cost of a ReLU step on CPU once denormals are flushed, see
 `avatarbench.benchmarks.denormals`) and may start from IGR's geometric (sphere)
 initialisation (``geometric_init``; the smoke preset uses it, as so few steps cannot grow a
-surface from PyTorch's default init). Their depth and width are not in the paper.
+surface from a random init); without it every layer's weights are He-normal, as the official
+code initialises its ReLU and softplus networks. Their depth and width are not in the paper.
 """
 from __future__ import annotations
 
@@ -64,7 +65,9 @@ class _PoseConditioned(CanonicalSDFAvatar):
         from avatarbench.methods.nn.mlp import MLP
 
         activation = {"relu": nn.ReLU, "softplus": partial(nn.Softplus, beta=100.0)}[self.params.activation]
-        net = MLP(in_features, self.params.sdf_width, self.params.sdf_hidden + 1, 1, activation=activation)
+        # He-normal weights, as the official ReLU / softplus FCBlock (siren_modules.py:54, 58, 86-87, 460-463)
+        net = MLP(in_features, self.params.sdf_width, self.params.sdf_hidden + 1, 1, activation=activation,
+                  init="he_normal")
         if self.params.geometric_init:
             geometric_init(net, xyz_features=3)
         return net

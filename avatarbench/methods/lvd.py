@@ -4,7 +4,11 @@
   ground-truth body vertices in the scan's normalised cube; an IF-Net-style encoder and a
   weight-normalised 3-layer MLP learn, at query points uniform in the cube and near the
   surface, the clipped displacement from the point to every body vertex (L1, Adam, constant
-  then linearly decaying learning rate, as the supplementary).
+  then linearly decaying learning rate, as the supplementary). Augmentation (training keys,
+  off by default): ``augment_variants`` pose / shape variants of every training frame
+  (`datasets.augmentation`, the supplementary's Sec. 2), scanned again, and yaws in steps of
+  ``augment_yaw_step_deg`` (the official loader's 60 degrees); each epoch every training scan
+  is seen in one drawn variant and yaw, its ground-truth vertices turned with it.
 * ``predict``: every vertex starts at one point (``init``: the cube's centre, a random point,
   or the default body at rest) and moves by its own predicted displacement until the mean
   update falls below ``tolerance_m`` (`nn.vertex_descent`). Then, by ``fit``, the body model's
@@ -22,7 +26,7 @@ The image variant, with the training loop and the descent shared from here, is
 from __future__ import annotations
 
 import time
-from typing import Any, Literal, get_args
+from typing import Any, Callable, Literal, get_args
 
 import numpy as np
 
@@ -41,6 +45,9 @@ CITATION = ("Corona, Pons-Moll, Alenyà, Moreno-Noguer. Learned Vertex Descent: 
             "Model Fitting. ECCV 2022")
 Init = Literal["origin", "random", "rest"]
 Fit = Literal["none", "body", "body+d"]
+NearPoints = Literal["scan", "body"]
+VoxelInput = Literal["truncated-distance", "squared-distance"]
+Network = Literal["ifnet", "official"]
 INITS, FITS = get_args(Init), get_args(Fit)
 
 
@@ -67,6 +74,26 @@ class VertexDescentParameters:
     uncertainty_samples: int = inference()
     uncertainty_sigma_m: float = inference()
     spread_inits: int = inference()
+    # training-data augmentation (`datasets.augmentation`); the defaults mean none
+    augment_variants: int = training(0)
+    augment_pose_noise_rad: float = training(0.0)
+    # where the near training points lie and how far the uniform ones spread (`training_points`),
+    # and Adam's beta1: the defaults are the paper's text, "body", 0.8 and 0.5 the official code's
+    near_points_around: NearPoints = training("scan")
+    uniform_extent: float = training(1.0)
+    adam_beta1: float = training(0.9)
+
+    def __post_init__(self):
+        from avatarbench.datasets.augmentation import check_augmentation
+
+        check_augmentation(self.augment_variants, self.augment_pose_noise_rad)
+        self._check_training_points()
+
+    def _check_training_points(self) -> None:
+        if not 0.0 < self.uniform_extent <= 1.0:
+            raise ValueError(f"uniform_extent must be in (0, 1] (normalised units), got {self.uniform_extent}")
+        if not 0.0 <= self.adam_beta1 < 1.0:
+            raise ValueError(f"adam_beta1 must be in [0, 1), got {self.adam_beta1}")
 
 
 @parameters
@@ -74,7 +101,10 @@ class LVDParameters(VertexDescentParameters):
     """`VertexDescentParameters` plus the scan's distance grid and the IF-Net encoder
     (training keys) and the fit to the scan (inference keys). ``fit_target_weight``: weight of
     the mean squared distance to the converged vertices in the Chamfer stage; 0 (the default,
-    as the paper): none, the converged vertices only initialise it."""
+    as the paper): none, the converged vertices only initialise it. ``augment_yaw_step_deg``:
+    each epoch every training scan is turned, with its ground-truth vertices, by a random
+    multiple of this step about the vertical axis (the official loader's 60); 0 (the
+    default): never."""
 
     grid_resolution: int = training()
     truncation: float = training()
@@ -85,34 +115,152 @@ class LVDParameters(VertexDescentParameters):
     fit_scan_points: int = inference()
     displacement_steps: int = inference()
     fit_target_weight: float = inference(0.0)
+    augment_yaw_step_deg: float = training(0.0)
+    # the voxel input and the network: the paper's text (IF-Net over a truncated distance grid of
+    # a fixed cube) or the official code's (`scan_box`, `scan_grid`, `LVD._build`)
+    voxel_input: VoxelInput = training("truncated-distance")
+    scan_height: float = training(1.5)
+    grid_extent: float = training(0.8)
+    network: Network = training("ifnet")
 
     def __post_init__(self):
+        from avatarbench.datasets.augmentation import check_augmentation
+
+        check_augmentation(self.augment_variants, self.augment_pose_noise_rad, self.augment_yaw_step_deg)
+        self._check_training_points()
+        if not self.scan_height > 0 or not 0.0 < self.grid_extent <= 1.0:
+            raise ValueError(f"scan_height must be > 0 and grid_extent in (0, 1], got {self.scan_height}, "
+                             f"{self.grid_extent}")
         if not self.fit_target_weight >= 0.0:  # also rejects NaN
             raise ValueError(f"fit_target_weight must be >= 0, got {self.fit_target_weight}")
 
 
+def scan_box(scan: np.ndarray, p: LVDParameters):
+    """The cube a scan is normalised to: ``truncated-distance`` (the paper's text, Sec. 4 of the
+    supplementary: IF-Net's input) a fixed cube of half size ``scan_half_size_m`` on the scan,
+    so body size stays in the input; ``squared-distance`` (the official code) the scan scaled
+    to a height of ``scan_height`` (the paper's "normalised between -0.75 and 0.75")."""
+    from avatarbench.datasets.scan import ScanBox
+
+    if p.voxel_input == "squared-distance":
+        return ScanBox.of_height(scan, p.scan_height)
+    return ScanBox.of_points(scan, p.scan_half_size_m)
+
+
+def scan_grid(scan: np.ndarray, box, p: LVDParameters, device: str = "cpu") -> np.ndarray:
+    """(C, R, R, R) float32 network input of a scan in its box: the truncated distance
+    (C = 1, voxel centres over [-1, 1]) or the official 7 squared-distance channels over
+    [-grid_extent, grid_extent] (`datasets.scan`), computed on ``device`` when it is a GPU."""
+    from avatarbench.datasets.scan import distance_grid, squared_distance_channels
+
+    if p.voxel_input == "squared-distance":
+        return squared_distance_channels(scan, box, p.grid_resolution, p.grid_extent,
+                                         device=None if device == "cpu" else device)
+    return distance_grid(scan, box, p.grid_resolution, p.truncation)[None]
+
+
+def grid_channels(p: LVDParameters) -> int:
+    """The channels of `scan_grid`'s output."""
+    return 7 if p.voxel_input == "squared-distance" else 1
+
+
 class ScanExample:
-    """One training scan as the network sees it: grid (R, R, R), normalised surface points
-    (N, 3), normalised ground-truth body vertices (V, 3) and the clipping threshold."""
+    """One training scan as the network sees it: grid (C, R, R, R), normalised surface points
+    (N, 3), normalised ground-truth body vertices (V, 3) and the clipping threshold.
 
-    def __init__(self, scan: np.ndarray, body_vertices: np.ndarray, p: LVDParameters):
-        from avatarbench.datasets.scan import ScanBox, distance_grid
+    ``yaw_deg`` (augmentation): the scan and its body vertices are first turned together by
+    that angle about the vertical axis through the scan box's centre; the box is then placed
+    on the turned scan. ``grid``: None computes the distance grid now; a function
+    ``grid(scan_m, box)`` defers it to each read of ``grid`` (a cache, `_ScanDraws`)."""
 
-        box = ScanBox.of_points(scan, p.scan_half_size_m)
-        self.grid = distance_grid(scan, box, p.grid_resolution, p.truncation)
+    def __init__(self, scan: np.ndarray, body_vertices: np.ndarray, p: LVDParameters, *, yaw_deg: float = 0.0,
+                 grid: Callable[[np.ndarray, Any], np.ndarray] | None = None, device: str = "cpu"):
+        box = scan_box(scan, p)
+        if yaw_deg % 360.0:
+            from avatarbench.datasets.augmentation import rotate_yaw
+
+            scan = rotate_yaw(scan, yaw_deg, box.centre)
+            body_vertices = rotate_yaw(body_vertices, yaw_deg, box.centre)
+            box = scan_box(scan, p)
+        if grid is None:
+            self._grid = scan_grid(scan, box, p, device)
+        else:
+            self._grid = lambda: grid(scan, box)
         self.surface = box.normalise(scan).astype(np.float32)
         self.vertices = box.normalise(body_vertices).astype(np.float32)
         lo, hi = np.percentile(self.surface[:, 1], [1, 99])
         self.clip = float(p.clip_share * (hi - lo))  # 18% of the scan's vertical size
 
+    @property
+    def grid(self) -> np.ndarray:
+        """(C, R, R, R) float32 input grid of the (turned) scan (`scan_grid`)."""
+        return self._grid() if callable(self._grid) else self._grid
 
-def training_points(surface: np.ndarray, n: int, near_share: float, sigma: float, rng: np.random.Generator
-                    ) -> np.ndarray:
-    """(n, 3) training query points in the normalised cube: ``near_share`` of them scan points
-    displaced by N(0, sigma), the rest uniform in [-1, 1]^3."""
+
+# Upper bound of the memory `_ScanDraws` spends on cached distance grids (4 GiB): past it,
+# grids are computed again whenever drawn (48^3: ~0.09 s each, 128^3: ~1.7 s).
+GRID_CACHE_BYTES = 4 * 2**30
+
+
+class _ScanDraws:
+    """The augmented training scans of `LVD.prepare`: per source scan, its variants (0 the
+    original) as (scan points, body vertices) in metres, and the yaws (multiples of
+    ``augment_yaw_step_deg``). `draw` gives an epoch's examples: every source in one variant
+    and one yaw, drawn uniformly. Distance grids are computed when first read and cached per
+    (source, variant, yaw) while the cache stays within `GRID_CACHE_BYTES`; with more possible
+    keys than that holds (the cache's upper bound: sources x min(keys per source, epochs) x
+    grid bytes), the grids past the cap are computed on the fly each time (deterministic
+    either way)."""
+
+    def __init__(self, sources: list[list[tuple[np.ndarray, np.ndarray]]], p: LVDParameters, device: str = "cpu"):
+        self.sources, self.p, self.device = sources, p, device
+        step = p.augment_yaw_step_deg
+        self.yaws = (0.0,) if step == 0 else tuple(k * step for k in range(int(round(360.0 / step))))
+        keys_per_source = len(sources[0]) * len(self.yaws)
+        grid_bytes = 4 * grid_channels(p) * p.grid_resolution ** 3
+        self.upper_bound_bytes = len(sources) * min(keys_per_source, p.epochs + p.decay_epochs) * grid_bytes
+        self.cache: dict[tuple[int, int, int], np.ndarray] = {}
+        self.cached_bytes = 0
+
+    def _grid(self, key: tuple[int, int, int], scan: np.ndarray, box) -> np.ndarray:
+        grid = self.cache.get(key)
+        if grid is None:
+            grid = scan_grid(scan, box, self.p, self.device)
+            if self.cached_bytes + grid.nbytes <= GRID_CACHE_BYTES:
+                self.cache[key] = grid
+                self.cached_bytes += grid.nbytes
+        return grid
+
+    def example(self, source: int, variant: int, yaw_index: int) -> ScanExample:
+        """Variant ``variant`` of source scan ``source`` turned by ``yaws[yaw_index]``."""
+        scan, vertices = self.sources[source][variant]
+        key = (source, variant, yaw_index)
+        return ScanExample(scan, vertices, self.p, yaw_deg=self.yaws[yaw_index],
+                           grid=lambda s, b: self._grid(key, s, b))
+
+    def draw(self, rng: np.random.Generator) -> list[ScanExample]:
+        """One epoch's examples: each source scan in a variant and a yaw drawn from ``rng``."""
+        n = len(self.sources)
+        variants = rng.integers(len(self.sources[0]), size=n)
+        yaws = rng.integers(len(self.yaws), size=n)
+        return [self.example(i, int(variants[i]), int(yaws[i])) for i in range(n)]
+
+
+def training_points(centres: np.ndarray, n: int, near_share: float, sigma: float, rng: np.random.Generator, *,
+                    extent: float = 1.0, distinct: bool = False) -> np.ndarray:
+    """(n, 3) training query points in the normalised cube: ``near_share`` of them ``centres``
+    (scan points, or the ground-truth body vertices as the official loader) displaced by
+    N(0, sigma), the rest uniform in [-extent, extent]^3. ``distinct``: the centres drawn
+    without replacement (the official loader's shuffled vertex indices), cycling through
+    fresh permutations when more are needed than there are centres; else with replacement."""
     n_near = int(round(near_share * n))
-    near = surface[rng.integers(len(surface), size=n_near)] + rng.normal(0.0, sigma, (n_near, 3))
-    return np.concatenate([near, rng.uniform(-1.0, 1.0, (n - n_near, 3))]).astype(np.float32)
+    if distinct:
+        picks = [rng.permutation(len(centres)) for _ in range(-(-n_near // len(centres)))]
+        idx = np.concatenate(picks)[:n_near] if picks else np.zeros(0, dtype=int)
+    else:
+        idx = rng.integers(len(centres), size=n_near)
+    near = centres[idx] + rng.normal(0.0, sigma, (n_near, 3))
+    return np.concatenate([near, rng.uniform(-extent, extent, (n - n_near, 3))]).astype(np.float32)
 
 
 class VertexDescentMethod(Method):
@@ -135,29 +283,43 @@ class VertexDescentMethod(Method):
         self.faces: np.ndarray | None = None
         self.losses: list[float] = []
 
-    def _train_field(self, examples: list, features) -> None:
+    def _train_field(self, examples: list | Callable[[np.random.Generator], list], features) -> None:
         """Adam with a constant then linearly decaying learning rate, L1 on clipped
         displacement targets at ``points_per_scan`` points per example; ``features(chosen,
-        points)`` gives the (B, M, F) features of a batch of examples at points (B, M, 3)."""
+        points)`` gives the (B, M, F) features of a batch of examples at points (B, M, 3).
+
+        ``examples``: the examples of every epoch, or (augmentation) a function giving an
+        epoch's examples (one drawn variant of each source), called at the start of every
+        epoch with a generator of its own (`datasets.augmentation.augmentation_rng`, stream
+        ``"epochs"``), so the draws of the training points keep their sequence."""
         import torch
 
         from avatarbench.methods.nn.schedule import constant_then_linear_decay
         from avatarbench.methods.nn.vertex_descent import displacement_targets
 
+        draw = examples if callable(examples) else None
+        if draw is not None:
+            from avatarbench.datasets.augmentation import augmentation_rng
+
+            draw_rng = augmentation_rng(self.seed, "epochs")
         rng = np.random.default_rng(self.seed)
         params = list(self.encoder.parameters()) + list(self.field.parameters())
-        opt = torch.optim.Adam(params, lr=self.params.lr, betas=(0.9, 0.999))
+        opt = torch.optim.Adam(params, lr=self.params.lr, betas=(self.params.adam_beta1, 0.999))
         const, decay = self.params.epochs, self.params.decay_epochs
         sched = constant_then_linear_decay(opt, const, decay)
-        batch, dev = self.params.batch, self.torch_device
+        batch, dev, p = self.params.batch, self.torch_device, self.params
+        around_body = p.near_points_around == "body"
         self.losses = []
         for _ in progress(range(const + decay), f"{self.spec.name}: epochs"):
+            if draw is not None:
+                examples = draw(draw_rng)
             order = rng.permutation(len(examples))
             for s in range(0, len(order), batch):
                 chosen = [examples[i] for i in order[s:s + batch]]
                 pts = torch.as_tensor(np.stack([
-                    training_points(e.surface, self.params.points_per_scan, self.params.near_surface_share,
-                                    self.params.near_surface_sigma, rng) for e in chosen]), device=dev)
+                    training_points(e.vertices if around_body else e.surface, p.points_per_scan,
+                                    p.near_surface_share, p.near_surface_sigma, rng, extent=p.uniform_extent,
+                                    distinct=around_body) for e in chosen]), device=dev)
                 verts = torch.as_tensor(np.stack([e.vertices for e in chosen]), device=dev)
                 target = torch.cat([displacement_targets(pts[i:i + 1], verts[i:i + 1], float(np.float32(e.clip)))
                                     for i, e in enumerate(chosen)])
@@ -251,12 +413,21 @@ class LVD(VertexDescentMethod):
     params: LVDParameters
 
     def _build(self, n_vertices: int) -> None:
+        """``network: ifnet``: IF-Net's blocks and the 3-layer MLP (the paper's text);
+        ``official``: the official code's 7 weight-normalised blocks and 6-layer head."""
         from avatarbench.methods.nn.vertex_descent import DisplacementField
-        from avatarbench.methods.nn.voxel_encoder import IFNetEncoder
+        from avatarbench.methods.nn.voxel_encoder import IFNetEncoder, LVDVoxelEncoder
 
-        self.encoder = IFNetEncoder(self.params.encoder_channels, displacement=self.params.displacement
-                                    ).to(self.torch_device)
-        self.field = DisplacementField(self.encoder.feature_size, n_vertices, self.params.width).to(self.torch_device)
+        p = self.params
+        extent = p.grid_extent if p.voxel_input == "squared-distance" else 1.0
+        if p.network == "official":
+            self.encoder = LVDVoxelEncoder(p.encoder_channels, grid_channels(p), extent=extent)
+            hidden = DisplacementField.official_widths(p.width)
+        else:
+            self.encoder = IFNetEncoder(p.encoder_channels, grid_channels(p), displacement=p.displacement, extent=extent)
+            hidden = None
+        self.encoder.to(self.torch_device)
+        self.field = DisplacementField(self.encoder.feature_size, n_vertices, p.width, hidden=hidden).to(self.torch_device)
 
     def prepare(self, train: TrainData) -> None:
         import torch
@@ -268,38 +439,57 @@ class LVD(VertexDescentMethod):
         if any(f.scan_points is None for f in frames):
             raise ValueError("lvd trains on scans: frames without scan_points were given")
         self.faces = np.asarray(train.subjects[0].faces)
-        examples = [ScanExample(f.scan_points, f.body.vertices, self.params)
-                    for f in progress(frames, "lvd: distance grids")]
-        self._build(examples[0].vertices.shape[0])
+        p = self.params
+        if p.augment_variants == 0 and p.augment_yaw_step_deg == 0:
+            examples = [ScanExample(f.scan_points, f.body.vertices, p, device=self.device)
+                        for f in progress(frames, "lvd: distance grids")]
+            n_vertices = examples[0].vertices.shape[0]
+        else:
+            examples = self._augmented_scans(train, frames).draw
+            n_vertices = len(frames[0].body.vertices)
+        self._build(n_vertices)
         dev = self.torch_device
 
         def features(chosen, pts):
-            grids = torch.as_tensor(np.stack([e.grid for e in chosen])[:, None], device=dev)
+            grids = torch.as_tensor(np.stack([e.grid for e in chosen]), device=dev)
             return self.encoder.features(self.encoder(grids), pts)
 
         self._train_field(examples, features)
 
+    def _augmented_scans(self, train: TrainData, frames: list) -> _ScanDraws:
+        """Every training scan with ``augment_variants`` pose / shape variants
+        (`datasets.augmentation.training_variants`), each scanned again as the harness scans
+        a training frame (`observations.observe`, its own seed from the variant's action)."""
+        from avatarbench.datasets.augmentation import training_variants
+        from avatarbench.methods.observations import observe
+
+        p = self.params
+        sources = [[(f.scan_points, f.body.vertices)] for f in frames]
+        variants = training_variants(train.subjects, p.augment_variants, p.augment_pose_noise_rad, self.seed)
+        for i, _, variant in progress(variants, "lvd: pose / shape variants", total=len(frames) * p.augment_variants):
+            scanned = observe(variant, self.spec, self.seed, test=False)
+            # float32 halves the memory of the variants' scans (20,000 points each)
+            sources[i].append((scanned.scan_points.astype(np.float32), variant.body.vertices.astype(np.float32)))
+        return _ScanDraws(sources, p, self.device)
+
     def predict(self, query: ScanQuery) -> Registration:
         import torch
-
-        from avatarbench.datasets.scan import ScanBox, distance_grid
 
         if self.encoder is None:
             raise RuntimeError("lvd: predict before prepare")
         scan = check_scan(query.scan_points)
         rng = np.random.default_rng(self.seed)
         started = time.perf_counter()
-        box = ScanBox.of_points(scan, self.params.scan_half_size_m)
+        box = scan_box(scan, self.params)
         with torch.no_grad():
-            grid = torch.as_tensor(distance_grid(scan, box, self.params.grid_resolution, self.params.truncation),
-                                   device=self.torch_device)
-            volumes = self.encoder(grid[None, None])
+            grid = torch.as_tensor(scan_grid(scan, box, self.params, self.device), device=self.torch_device)
+            volumes = self.encoder(grid[None])
 
         def step(v):  # (B, V, 3) -> (B, V, 3): each vertex's displacement at its own position
             vols = [x.expand(len(v), *x.shape[1:]) for x in volumes]
             return self.field.diagonal(self.encoder.features(vols, v), v)
 
-        v, trace, uncertainty, init_spread = self._descend(step, query.body, rng, self.params.scan_half_size_m, started)
+        v, trace, uncertainty, init_spread = self._descend(step, query.body, rng, box.half_size, started)
         trace.vertices = [box.denormalise(x) for x in trace.vertices]
         forward = box.denormalise(v)
         stages = {"forward": Mesh(forward, self.faces, name="lvd forward")}

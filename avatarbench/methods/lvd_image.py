@@ -6,7 +6,11 @@
   weight-normalised 3-layer MLP, given those features and the point's coordinates (its depth
   included), predicts the clipped displacement to every body vertex. Points and vertices live
   in the view's normalised camera frame, so the network never needs the camera's yaw. Training
-  is `lvd.VertexDescentMethod`'s loop, shared with the voxel variant.
+  is `lvd.VertexDescentMethod`'s loop, shared with the voxel variant. Augmentation:
+  ``augment_variants`` pose / shape variants of every training frame (`datasets.augmentation`),
+  rendered from the same number of yaws; each epoch every training frame contributes the views
+  of one drawn variant. The yaw augmentation of the voxel variant is here the several views
+  of every frame (training views are drawn from all sides).
 * ``predict``: the descent from one point (the image centre at the crop's depth), as the voxel
   variant, then optionally (``fit: body``) the body model fitted to the converged vertices.
   The per-vertex uncertainty of Eq. 3 and the spread over random initialisations come with it.
@@ -32,7 +36,9 @@ __all__ = ["LVDImage", "LVDImageParameters", "ViewExample", "image_tensor", "che
 @parameters
 class LVDImageParameters(VertexDescentParameters):
     """`VertexDescentParameters` plus the input size and the stacked hourglass (training
-    keys); the only fit is the body model's to the converged vertices."""
+    keys); the only fit is the body model's to the converged vertices. Of the augmentation
+    keys only ``augment_variants`` and ``augment_pose_noise_rad`` exist here: the yaw
+    augmentation is the several training views of every frame (and of every variant)."""
 
     image_size: int = training()
     channels: int = training()
@@ -41,6 +47,7 @@ class LVDImageParameters(VertexDescentParameters):
     fit: Literal["none", "body"] = inference()
 
     def __post_init__(self):
+        super().__post_init__()  # the augmentation keys
         levels = 2 ** (self.depth + 1)
         if self.image_size % levels:
             raise ValueError(f"image_size {self.image_size} must be divisible by 2^(depth + 1) = {levels}")
@@ -123,8 +130,13 @@ class LVDImage(VertexDescentMethod):
         if any(not f.views for f in frames):
             raise ValueError("lvd-image trains on images: frames without views were given")
         self.faces = np.asarray(train.subjects[0].faces)
-        examples = [ViewExample(f, v, self.params) for f in progress(frames, "lvd-image: views")
-                    for v in f.views.values()]
+        if not self.params.augment_variants:
+            per_source = None
+            examples = [ViewExample(f, v, self.params) for f in progress(frames, "lvd-image: views")
+                        for v in f.views.values()]
+        else:
+            per_source = self._variant_views(train, frames)
+            examples = [e for views in per_source for variant in views for e in variant]
         if len({e.projection for e in examples}) != 1:
             raise ValueError("lvd-image: training views must share one camera model")
         projection = examples[0].projection
@@ -135,7 +147,30 @@ class LVDImage(VertexDescentMethod):
             images = torch.as_tensor(np.stack([e.image for e in chosen]), device=dev)
             return self._pixel_features(self.encoder(images), pts, projection)
 
-        self._train_field(examples, features)
+        if per_source is None:
+            self._train_field(examples, features)
+        else:
+            def draw(rng):  # an epoch: every source frame's views in one drawn variant (0: the frame)
+                chosen = rng.integers(self.params.augment_variants + 1, size=len(per_source))
+                return [e for views, c in zip(per_source, chosen) for e in views[c]]
+
+            self._train_field(draw, features)
+
+    def _variant_views(self, train: TrainData, frames: list) -> list[list[list[ViewExample]]]:
+        """Per training frame, per variant (0: the frame; then its ``augment_variants`` pose /
+        shape variants, `datasets.augmentation.training_variants`, rendered as the harness
+        renders a training frame by `observations.observe`): its views as examples."""
+        from avatarbench.datasets.augmentation import training_variants
+        from avatarbench.methods.observations import observe
+
+        p = self.params
+        out = [[[ViewExample(f, v, p) for v in f.views.values()]] for f in frames]
+        variants = training_variants(train.subjects, p.augment_variants, p.augment_pose_noise_rad, self.seed)
+        for i, _, variant in progress(variants, "lvd-image: pose / shape variants",
+                                      total=len(frames) * p.augment_variants):
+            seen = observe(variant, self.spec, self.seed, test=False)
+            out[i].append([ViewExample(seen, v, p) for v in seen.views.values()])
+        return out
 
     def predict(self, query: ImageQuery) -> Registration:
         import torch

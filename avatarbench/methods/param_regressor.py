@@ -9,6 +9,8 @@ relative to the camera (as for LVD, the network never sees the yaw), so the pose
 turned into the view's normalised camera frame by the frontal camera's axes; the loss is the
 mean Euclidean distance to the ground-truth body vertices there (the L2 norm of each vertex's
 error, not squared, averaged over vertices and views), through `BodyModel.pose`.
+Augmentation as lvd-image's: ``augment_variants`` pose / shape variants of every training frame,
+each epoch one drawn variant's views per frame; the yaws are the several views per frame.
 """
 from __future__ import annotations
 
@@ -43,7 +45,9 @@ def rotation_6d_to_matrix(x):
 @parameters
 class ParamRegressorParameters:
     """The input size, the ResNet and its training: all read by `prepare` (nothing is tuned at
-    inference)."""
+    inference). ``augment_variants`` pose / shape variants of every training frame (noise
+    ``augment_pose_noise_rad`` on the drawn poses; `datasets.augmentation`), as lvd-image's;
+    0 (the default): none. The yaw augmentation is the several training views per frame."""
 
     image_size: int = training()
     channels: tuple[int, ...] = training()
@@ -52,6 +56,13 @@ class ParamRegressorParameters:
     decay_epochs: int = training()
     batch: int = training()
     lr: float = training()
+    augment_variants: int = training(0)
+    augment_pose_noise_rad: float = training(0.0)
+
+    def __post_init__(self):
+        from avatarbench.datasets.augmentation import check_augmentation
+
+        check_augmentation(self.augment_variants, self.augment_pose_noise_rad)
 
 
 class ParamRegressor(Method):
@@ -123,21 +134,36 @@ class ParamRegressor(Method):
         frames = [f for s in train.subjects for f in s.frames]
         if not frames or any(not f.views for f in frames):
             raise ValueError("param-regressor trains on images: no frames, or frames without views")
-        views = [(f, v) for f in frames for v in f.views.values()]
-        half = views[0][1].half_size_m
-        images = np.stack([image_tensor(v, self.params.image_size)
-                           for _, v in progress(views, "param-regressor: views")])
-        targets = np.stack([v.to_view(f.body.vertices) for f, v in views])
+        groups = None  # augmentation: groups[i][k] are the rows of variant k (0: the frame) of frame i
+        if not self.params.augment_variants:
+            views = [(f, v) for f in frames for v in f.views.values()]
+            half = views[0][1].half_size_m
+            images = np.stack([image_tensor(v, self.params.image_size)
+                               for _, v in progress(views, "param-regressor: views")])
+            targets = np.stack([v.to_view(f.body.vertices) for f, v in views])
+        else:
+            half, images, targets, groups = self._variant_views(train, frames)
+        n_views = len(images)
         self._build(train.subjects[0].body)
         opt = torch.optim.Adam(self.net.parameters(), lr=self.params.lr)
         const, decay = self.params.epochs, self.params.decay_epochs
         sched = constant_then_linear_decay(opt, const, decay)
         dev = self.torch_device
         self.losses = []
+        if groups is not None:
+            from avatarbench.datasets.augmentation import augmentation_rng
+
+            draw_rng = augmentation_rng(self.seed, "epochs")
+        rows = None
         for _ in progress(range(const + decay), "param-regressor: epochs"):
-            order = rng.permutation(len(views))
+            if groups is not None:  # every source frame's views in one drawn variant
+                chosen = draw_rng.integers(self.params.augment_variants + 1, size=len(groups))
+                rows = np.concatenate([g[c] for g, c in zip(groups, chosen)])
+            order = rng.permutation(n_views if rows is None else len(rows))
             for s in range(0, len(order), self.params.batch):
                 idx = order[s:s + self.params.batch]
+                if rows is not None:
+                    idx = rows[idx]
                 pred = self._vertices(torch.as_tensor(images[idx], device=dev), half)
                 loss = (pred - torch.as_tensor(targets[idx], device=dev)).norm(dim=-1).mean()
                 opt.zero_grad(set_to_none=True)
@@ -146,6 +172,33 @@ class ParamRegressor(Method):
                 self.losses.append(float(loss.detach()))
             sched.step()
         self.net.eval()
+
+    def _variant_views(self, train: TrainData, frames: list) -> tuple[float, np.ndarray, np.ndarray, list]:
+        """The crop's half size, the images and target vertices of the views of the training
+        frames and of their ``augment_variants`` pose / shape variants
+        (`datasets.augmentation.training_variants`, rendered by `observations.observe` as a
+        training frame is), and per source frame, per variant, the indices of its rows."""
+        from avatarbench.datasets.augmentation import training_variants
+        from avatarbench.methods.observations import observe
+
+        p = self.params
+        images: list[np.ndarray] = []
+        targets: list[np.ndarray] = []
+
+        def add(frame) -> np.ndarray:  # the frame's views as rows; the frame itself is not kept
+            start = len(images)
+            for v in frame.views.values():
+                images.append(image_tensor(v, p.image_size))
+                targets.append(v.to_view(frame.body.vertices))
+            return np.arange(start, len(images))
+
+        groups = [[add(f)] for f in progress(frames, "param-regressor: views")]
+        variants = training_variants(train.subjects, p.augment_variants, p.augment_pose_noise_rad, self.seed)
+        for i, _, variant in progress(variants, "param-regressor: pose / shape variants",
+                                      total=len(frames) * p.augment_variants):
+            groups[i].append(add(observe(variant, self.spec, self.seed, test=False)))
+        half = next(iter(frames[0].views.values())).half_size_m
+        return half, np.stack(images), np.stack(targets), groups
 
     def prepared_state(self) -> dict:
         return {"net": self.net.state_dict(), "losses": self.losses}

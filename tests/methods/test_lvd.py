@@ -151,7 +151,7 @@ def test_scan_example_clips_at_18_percent_of_the_scans_height():
     ex = ScanExample(scan, scan[:10], LVD(**LVD.spec.presets["smoke"]).params)
     height_normalised = np.ptp(np.percentile(scan[:, 1], [1, 99])) / 1.2
     assert ex.clip == pytest.approx(0.18 * height_normalised, rel=1e-6)
-    assert ex.grid.shape == (32, 32, 32) and ex.grid.min() == pytest.approx(0.0, abs=0.05)
+    assert ex.grid.shape == (1, 32, 32, 32) and ex.grid.min() == pytest.approx(0.0, abs=0.05)
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ from avatarbench.methods.metaavatar import MetaAvatar
 from avatarbench.methods.nn.hypernetwork import weight_norm_penalty
 
 TINY = {"sdf_width": 8, "sdf_hidden": 1, "hyper_hidden": 8, "hyper_layers": 1, "pose_features": 2,
-        "n_surface": 16, "n_off": 16}
+        "n_surface": 16, "n_off": 16, "meta_points": "surface"}  # these frames carry no depth points
 
 
 class Recording(MetaAvatar):
@@ -28,9 +28,9 @@ class Recording(MetaAvatar):
         self.outer_optimizers.append(opt)
         return opt
 
-    def ground_truth_loss(self, frames, rng, field=None):
+    def ground_truth_loss(self, frames, rng, field=None, samples=None):
         self.loss_frames.append([fr.pose[1, 0] for fr in frames])  # each test frame's id is in its pose
-        return super().ground_truth_loss(frames, rng, field=field)
+        return super().ground_truth_loss(frames, rng, field=field, samples=samples)
 
 
 def _method(cls=MetaAvatar, **changes):
@@ -108,7 +108,7 @@ def _inner_steps_per_iteration(method, frames, epochs, monkeypatch):
 
 
 def test_alg2_inner_loop_makes_passes_over_the_drawn_frames_in_batches(monkeypatch):
-    passes, batch = 2, 3
+    passes, batch = 2, 2
     method = _method(Recording, inner_steps=passes, inner_unit="passes", meta_batch=batch)
     iterations = _inner_steps_per_iteration(method, _frames(8), epochs=4, monkeypatch=monkeypatch)
     assert max(len(drawn) for drawn, _, _ in iterations) > 2 * batch  # some M needs 3 batches per pass

@@ -172,7 +172,7 @@ def test_resolve_params_merges_the_suites_overrides_and_names_bad_ones():
     assert resolve_params(lvd, "smoke", {"width": 64}) == {**resolve_params(lvd, "smoke", {}), "width": 64}
     assert {k: v for k, v in resolve_params(lvd, "smoke", {}).items() if k in smoke} == smoke
     assert resolve_params(lvd, "smoke", {})["fit_target_weight"] == 0.0  # defaults are filled in
-    with pytest.raises(ParameterError, match="method 'lvd' has no preset 'smok'; presets: paper, cpu, smoke"):
+    with pytest.raises(ParameterError, match="method 'lvd' has no preset 'smok'; presets: paper, official, cpu, smoke"):
         resolve_params(lvd, "smok", {})
     with pytest.raises(ParameterError, match=r"lvd \(preset 'smoke' with the suite's params\): unknown parameter\(s\) "
                                              r"'epoch' \(did you mean 'epochs'\?\)"):
@@ -204,7 +204,10 @@ def test_parameter_values_and_defaults_of_the_families():
 
 # ----- training and inference keys ----------------------------------------------------------
 
-CANONICAL_INFERENCE = {"finetune_epochs", "finetune_lr", "reprojection_threshold_m", "resolution", "coarse"}
+CANONICAL_INFERENCE = {"finetune_epochs", "finetune_lr", "reprojection_threshold_m", "resolution", "coarse",
+                       "filtered_points", "extremity_transforms"}
+# training-data augmentation and the training points' and Adam's official-code options (issue 18)
+AUGMENTATION = {"augment_variants", "augment_pose_noise_rad", "near_points_around", "uniform_extent", "adam_beta1"}
 VERTEX_DESCENT_INFERENCE = {"init", "tolerance_m", "max_iterations", "fit", "fit_vertices_steps",
                             "uncertainty_samples", "uncertainty_sigma_m", "spread_inits"}
 
@@ -223,12 +226,13 @@ def test_training_keys_are_what_prepare_reads():
     # LVD's variants: the split their hand-written lists had
     assert set(get_method("lvd").prepare_keys) == {
         "grid_resolution", "truncation", "scan_half_size_m", "encoder_channels", "displacement", "width", "epochs",
-        "decay_epochs", "batch", "lr", "points_per_scan", "near_surface_share", "near_surface_sigma", "clip_share"}
+        "decay_epochs", "batch", "lr", "points_per_scan", "near_surface_share", "near_surface_sigma", "clip_share"
+    } | AUGMENTATION | {"augment_yaw_step_deg", "voxel_input", "scan_height", "grid_extent", "network"}
     assert set(inference_keys(get_method("lvd"))) == VERTEX_DESCENT_INFERENCE | {
         "fit_scan_steps", "fit_scan_points", "displacement_steps", "fit_target_weight"}
     assert set(get_method("lvd-image").prepare_keys) == {
         "image_size", "channels", "n_stacks", "depth", "width", "epochs", "decay_epochs", "batch", "lr",
-        "points_per_scan", "near_surface_share", "near_surface_sigma", "clip_share"}
+        "points_per_scan", "near_surface_share", "near_surface_sigma", "clip_share"} | AUGMENTATION
     assert set(inference_keys(get_method("lvd-image"))) == VERTEX_DESCENT_INFERENCE
     regressor = get_method("param-regressor")
     assert set(regressor.prepare_keys) == set(regressor.spec.presets["paper"]) and not inference_keys(regressor)

@@ -1,9 +1,11 @@
 """MetaAvatar's hypernetwork: pose code -> residual weights of a SIREN.
 
 One head per layer of the target SIREN, each ``code -> [Linear, LayerNorm, ReLU] x 2 -> Linear``
-emitting that layer's weights and bias; the last Linear of every head is zero-initialised and
-its output is added to the given base weights (the meta-learned static SDF, frozen), so at
-initialisation the hypernetwork reproduces the base network exactly.
+emitting that layer's weights and bias; the hidden Linears are He-normal initialised
+(N(0, 2 / fan_in), as the official code's pytorch_prototyping ``FCBlock.init_weights``), the
+last Linear of every head is zero-initialised and its output is added to the given base
+weights (the meta-learned static SDF, frozen), so at initialisation the hypernetwork
+reproduces the base network exactly.
 
 `weight_norm_penalty` is MetaAvatar's regulariser on the hypernetwork's output: the L2 norm of
 a frame's predicted weight matrices (base plus residual, biases excluded) over their number,
@@ -34,7 +36,8 @@ class HyperNetwork(nn.Module):
             self.register_buffer(f"base_w{i}", w.detach().clone())
             self.register_buffer(f"base_b{i}", b.detach().clone())
         self.heads = nn.ModuleList(
-            MLP(code_dim, hidden, n_hidden, o * i + o, layer_norm=True, zero_last=True) for o, i in self.shapes)
+            MLP(code_dim, hidden, n_hidden, o * i + o, layer_norm=True, zero_last=True, init="he_normal")
+            for o, i in self.shapes)
 
     def set_base(self, base: LayerWeights) -> None:
         """Replace the base weights (e.g. by a newly meta-learned static SDF)."""

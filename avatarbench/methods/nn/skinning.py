@@ -18,6 +18,10 @@ the forward network the canonical point's positional encoding, which is cheaper 
 Trained from scratch for 300 CPU steps, both this and a PointNet-conditioned variant still
 left about 7 cm mean canonicalisation error on held-out poses; learning corrections of the
 nearest body point's weights (``body_prior``) gives about 0.02 cm in the same steps.
+
+Layers keep PyTorch's default initialisation, as the official skinning decoders do (He-normal
+appears in the official code only outside them). `train_skinning` can select the state of
+lowest validation loss on held-out frames, as the official training keeps its best checkpoint.
 """
 from __future__ import annotations
 
@@ -33,7 +37,7 @@ from avatarbench.methods.nn.mlp import MLP
 from avatarbench.methods.nn.progress import progress as progress_bar
 
 __all__ = ["InverseSkinningNet", "ForwardSkinningNet", "SkinningModel", "SkinningSample", "BodyWeightsPrior", "unskin",
-           "train_skinning", "SKINNING_LOSS_WEIGHTS"]
+           "train_skinning", "SkinningRun", "validation_batches", "validation_loss", "SKINNING_LOSS_WEIGHTS"]
 
 SKINNING_LOSS_WEIGHTS = {"r": 1.0, "s": 1.0, "skin": 10.0}
 
@@ -206,37 +210,104 @@ def _batch_prior(priors: list[BodyWeightsPrior]):
     return prior
 
 
+@dataclass
+class SkinningRun:
+    """What `train_skinning` did: the training loss per step; with validation, the validation
+    curve as (steps taken, loss) pairs and the step count of the state it returned (the one of
+    lowest validation loss), else ``best_step`` None (the last state)."""
+
+    losses: list[float]
+    validation: list[tuple[int, float]]
+    best_step: int | None = None
+
+
+def _batch(samples: list[SkinningSample], pick, rng: np.random.Generator, n_points: int, body_prior: bool,
+           device: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+    pts, tw, tr = [], [], []
+    for i in pick:
+        s = samples[i]
+        idx = rng.choice(len(s.points), size=n_points, replace=len(s.points) < n_points)
+        pts.append(s.points[idx]), tw.append(s.target_weights[idx]), tr.append(s.transforms)
+    as_t = lambda a: torch.as_tensor(np.stack(a), dtype=torch.float32, device=device)  # noqa: E731
+    target = as_t(tw)
+    extra = {"prior": target, "canonical_prior": _batch_prior([samples[i].canonical_prior for i in pick])} \
+        if body_prior else {}
+    return as_t(pts), as_t(tr), target, extra
+
+
 def train_skinning(model: SkinningModel, samples: list[SkinningSample], *, steps: int, lr: float = 1e-4,
                    batch_frames: int = 12, n_points: int = 2048, seed: int = 0, device: str = "cpu",
-                   progress: bool | None = None) -> list[float]:
+                   progress: bool | None = None, validation: list[SkinningSample] | None = None,
+                   eval_every: int = 0) -> SkinningRun:
     """Adam on L = L_r + L_s + 10 L_skin over random mini-batches of frames and points
-    (the supplementary: lr 1e-4, 12 frames per batch). Returns the loss per step. With a
-    ``body_prior`` model the inverse prior of a training point is its target (the nearest
-    posed-body weights) and the forward prior comes from each sample's ``canonical_prior``.
-    ``progress``: show a bar (default: on an interactive terminal)."""
+    (the supplementary: lr 1e-4, 12 frames per batch). With a ``body_prior`` model the inverse
+    prior of a training point is its target (the nearest posed-body weights) and the forward
+    prior comes from each sample's ``canonical_prior``. ``progress``: show a bar (default: on
+    an interactive terminal).
+
+    ``validation`` (samples of held-out subjects) with ``eval_every`` > 0: model selection as
+    the official code's (it keeps the checkpoint of best validation metric): after every
+    ``eval_every`` steps and after the last, L on a fixed batch (``n_points`` points of every
+    validation sample, drawn once from a stream of its own, so the training batches are those
+    of a run without validation) and the model ends at the state of lowest validation loss
+    (the earliest on a tie). Returns a `SkinningRun`."""
     if not samples:
         raise ValueError("train_skinning: no training frames")
-    if model.body_prior and any(s.canonical_prior is None for s in samples):
+    if model.body_prior and any(s.canonical_prior is None for s in samples + list(validation or ())):
         raise ValueError("train_skinning: a body-prior model needs every sample's canonical_prior")
+    if validation is not None:
+        if not validation:
+            raise ValueError("train_skinning: validation is empty (no held-out frames)")
+        if eval_every < 1:
+            raise ValueError(f"train_skinning: eval_every must be >= 1 with validation, got {eval_every}")
     rng = np.random.default_rng(seed)
     model.to(device).train()
     opt = torch.optim.Adam(model.parameters(), lr=lr)
-    history = []
-    for _ in progress_bar(range(steps), "skinning networks", enabled=progress):
+    run = SkinningRun([], [])
+    fixed = None if validation is None else \
+        validation_batches(validation, n_points=n_points, batch_frames=batch_frames, seed=seed,
+                           body_prior=model.body_prior, device=device)
+    best_state = None
+    for step in progress_bar(range(steps), "skinning networks", enabled=progress):
         pick = rng.choice(len(samples), size=min(batch_frames, len(samples)), replace=False)
-        pts, tw, tr = [], [], []
-        for i in pick:
-            s = samples[i]
-            idx = rng.choice(len(s.points), size=n_points, replace=len(s.points) < n_points)
-            pts.append(s.points[idx]), tw.append(s.target_weights[idx]), tr.append(s.transforms)
-        as_t = lambda a: torch.as_tensor(np.stack(a), dtype=torch.float32, device=device)  # noqa: E731
-        target = as_t(tw)
-        extra = {"prior": target, "canonical_prior": _batch_prior([samples[i].canonical_prior for i in pick])} \
-            if model.body_prior else {}
-        loss = model.losses(as_t(pts), as_t(tr), target, **extra)["total"]
+        pts, tr, target, extra = _batch(samples, pick, rng, n_points, model.body_prior, device)
+        loss = model.losses(pts, tr, target, **extra)["total"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        history.append(float(loss.detach()))
+        run.losses.append(float(loss.detach()))
+        done = step + 1
+        if fixed is not None and (done % eval_every == 0 or done == steps):
+            value = validation_loss(model, fixed)
+            model.train()
+            run.validation.append((done, value))
+            if best_state is None or value < min(v for _, v in run.validation[:-1]):
+                run.best_step = done
+                best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    if best_state is not None:
+        model.load_state_dict(best_state)
     model.eval()
-    return history
+    return run
+
+
+def validation_batches(validation: list[SkinningSample], *, n_points: int, batch_frames: int, seed: int,
+                       body_prior: bool, device: str = "cpu") -> list[tuple]:
+    """The fixed validation batch of `train_skinning`: ``n_points`` points of every sample, in
+    chunks of ``batch_frames`` samples, drawn from a stream seeded by (``seed``, 1), apart from
+    the training stream, so that the training batches are those of a run without validation."""
+    rng = np.random.default_rng([seed, 1])
+    order = range(len(validation))
+    return [_batch(validation, order[s:s + batch_frames], rng, n_points, body_prior, device)
+            for s in range(0, len(validation), batch_frames)]
+
+
+def validation_loss(model: SkinningModel, batches: list[tuple]) -> float:
+    """L = L_r + L_s + 10 L_skin over ``batches`` (as `train_skinning` builds them: points,
+    transforms, target weights, prior arguments), weighted by their frame counts."""
+    model.eval()
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for pts, tr, target, extra in batches:
+            total += float(model.losses(pts, tr, target, **extra)["total"]) * len(pts)
+            count += len(pts)
+    return total / count

@@ -29,18 +29,33 @@ def displacement_targets(points: torch.Tensor, vertices: torch.Tensor, clip: flo
 
 
 class DisplacementField(nn.Module):
-    """LVD's 3-layer MLP with weight normalisation: [features, xyz] -> (N, 3) displacements.
+    """LVD's MLP with weight normalisation: [features, xyz] -> (N, 3) displacements.
 
-    ``forward`` gives every vertex's displacement at every point (training); `diagonal` gives
-    vertex i's displacement at point i only, without forming the N x N x 3 product."""
+    ``hidden``: the widths of the hidden layers (ReLU). The paper's text: 3 layers, (width,
+    width); the official code (networks/LVD_voxels.py:33-38): 6, (2048, 4096, 4096, 4096,
+    4096), `official_widths`. ``forward`` gives every vertex's displacement at every point
+    (training); `diagonal` gives vertex i's displacement at point i only, without forming the
+    N x N x 3 product."""
 
-    def __init__(self, in_features: int, n_vertices: int, width: int = 512):
+    def __init__(self, in_features: int, n_vertices: int, width: int = 512, hidden: tuple[int, ...] | None = None):
         super().__init__()
         wn = nn.utils.parametrizations.weight_norm
+        hidden = tuple(hidden) if hidden is not None else (width, width)
+        if not hidden or min(hidden) < 1:
+            raise ValueError(f"hidden widths must be positive, got {hidden}")
         self.n_vertices = n_vertices
-        self.hidden = nn.Sequential(wn(nn.Linear(in_features + 3, width)), nn.ReLU(inplace=True),
-                                    wn(nn.Linear(width, width)), nn.ReLU(inplace=True))
-        self.out = wn(nn.Linear(width, 3 * n_vertices))
+        layers, prev = [], in_features + 3
+        for w in hidden:
+            layers += [wn(nn.Linear(prev, w)), nn.ReLU(inplace=True)]
+            prev = w
+        self.hidden = nn.Sequential(*layers)
+        self.out = wn(nn.Linear(prev, 3 * n_vertices))
+
+    @staticmethod
+    def official_widths(width: int) -> tuple[int, ...]:
+        """The official head's hidden widths for its ``hidden_dim`` (2048): one layer of
+        ``width``, four of twice that."""
+        return (width,) + (2 * width,) * 4
 
     def forward(self, features: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         """(B, M, N, 3) for features (B, M, F) at points (B, M, 3)."""

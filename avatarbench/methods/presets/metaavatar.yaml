@@ -4,22 +4,50 @@
 # of the official code (taconite/MetaAvatar-release): SIREN 5 x 256 static SDF; hypernetwork heads
 # of two 256-wide LayerNorm layers; 6 features per joint in the pose encoder (144 in all);
 # fine-tuning 12 frames per step with the pose encoder at 1e-4, in Alg. 2's inner and outer Adam
-# too; Alg. 2's inner loop 24 passes over the M drawn frames in batches of 12; the regulariser
-# 1e2 x ||theta|| / n on the hypernetwork's predicted weights in Alg. 2 and in fine-tuning. The
-# official skinning networks use 200k Adam iterations of 12 frames; the grid is 256^3.
+# too; Alg. 1 and 2 on the training frames' depth points carried to the canonical surface, each
+# frame once per epoch; Alg. 2's inner loop 24 passes over the M drawn frames in batches of 12;
+# the regulariser 1e2 x ||theta|| / n on the hypernetwork's predicted weights in Alg. 2 and in
+# fine-tuning; the hands and feet posed with their parents' transforms. The
+# official skinning networks use 200k Adam iterations of 12 frames; the grid is 256^3. Alg. 1 runs
+# the text's 160k iterations and keeps the last state; the skinning networks keep their last state
+# too, and see every training frame, as the official code's.
+#
+# `official`: `paper` with the official code's model selection where its text and code differ
+# (configs/meta-avatar/*_stage0-separate-skinning_1gpus.yaml, *_stage1-*.yaml, train.py:206-220):
+# Alg. 1 for 20k iterations instead of 160k, validated every 10k, and the skinning networks
+# validated every 20k of their 200k steps, each keeping the state of lowest validation loss. The
+# official code validates on its test subjects; here a seeded 20 % of the training subjects is
+# held out instead (and not trained on by that stage). The ablations (no Alg. 1; not in the
+# official code) take only the skinning selection, so they share MetaAvatar's skinning networks.
+#
+# Which the suites use: `metaavatar` the `paper` presets, `smoke` the `smoke` presets; no suite
+# uses `official` (name it in a suite's methods to run it).
 #
 # `smoke`: sized for a 2-core CPU (the whole smoke suite, LVD included, in about 12
 # minutes): narrower networks, far fewer iterations, skinning networks that correct the nearest
 # body point's weights (`skinning_body_prior`), and learning rates raised so that so few steps
 # move the weights at all (MetaAvatar's Alg. 2 only to 1e-5, a tenth of the ablations': the
-# hypernetwork's many outputs per weight move together). Numbers from `smoke` are a check that
-# the pipeline learns, not a reproduction.
+# hypernetwork's many outputs per weight move together). MetaAvatar meta-learns on depth points,
+# as `paper`; the ablations, which start from nothing, on the whole canonical surface. Numbers
+# from `smoke` are a check that the pipeline learns, not a reproduction.
 #
 # Keys shared by all four methods:
 #   sdf_width, sdf_hidden       the SDF network (hidden width, number of hidden layers)
 #   skinning_*                  skinning networks: width, Adam steps, frames and points per step, lr,
 #                               body_prior (learn corrections of the nearest body point's weights)
+#   skinning_max_frames         training frames they sample (default 400; null: every frame)
+#   skinning_validation         none (default: the last state) or subjects (keep the state of lowest
+#                               validation loss, L_r + L_s + 10 L_skin on held-out training subjects);
+#                               with skinning_val_share (share of the training subjects held out,
+#                               default 0.2), skinning_eval_every (steps between validations, default
+#                               1000) and skinning_val_frames (held-out frames validated, default 48)
 #   n_surface, n_off            depth / surface points and uniform off-surface points per frame
+#   meta_points                 what Alg. 1 and Alg. 2 learn on: depth (default; the official code's:
+#                               each training frame's 5000 depth points carried to its canonical
+#                               mesh by the registration, with the canonical face normals, each
+#                               drawn frame's points fixed for its inner loop: the task fine-tuning
+#                               then solves) or surface (samples of the whole canonical mesh, new
+#                               ones at every inner step)
 #   meta_epochs, inner_steps, inner_lr, outer_lr   Alg. 2 (modified Reptile), Adam inner and outer
 #   inner_unit                  what inner_steps counts: passes (over the M drawn frames, in batches
 #                               of meta_batch, each pass in a new order: inner_steps x ceil(M /
@@ -28,17 +56,29 @@
 #   meta_batch                  frames per inner step of Alg. 2 (default: finetune_batch)
 #   finetune_epochs, finetune_batch, finetune_lr    per-subject fine-tuning (Adam)
 #   reprojection_threshold_m    drop depth points whose canonicalisation re-projects farther
+#   filtered_points             what the dropped points still enter in fine-tuning: off_surface
+#                               (default, the official loss: the off-surface and eikonal terms) or
+#                               dropped (no term)
+#   extremity_transforms        parent (default, the official code's: hands and feet posed with the
+#                               wrists' and ankles' transforms, as CAPE registers them poorly) or own
+#                               (every bone its own transform)
 #   resolution, coarse          extraction grid over the normalised canonical cube, coarse-to-fine factor
 # MetaAvatar only:
 #   static_iterations, static_batch, static_inner_steps, static_inner_lr, static_outer_lr   Alg. 1
+#   static_validation           none (default: the last phi) or subjects (keep the phi of lowest
+#                               validation loss: the last inner-loop loss of Alg. 1 on held-out
+#                               training subjects' frames, as the official code's); with
+#                               static_val_share (default 0.2), static_eval_every (iterations between
+#                               validations, default 1000), static_val_frames (default 12)
 #   hyper_hidden, hyper_layers, pose_features, pose_lr    hypernetwork and pose encoder (pose_lr: the
 #                               pose encoder's rate in Alg. 2's inner and outer Adam and in fine-tuning)
 #   hyper_reg                   weight of the regulariser mean_frames ||theta||_2 / n added to every
 #                               inner step of Alg. 2 and every fine-tuning step; theta: a frame's
 #                               predicted SIREN weight matrices (biases excluded), n their count
 #
-# finetune_epochs, finetune_lr, reprojection_threshold_m, resolution and coarse are inference keys:
-# changing only them reuses the prepared checkpoint (`canonical_sdf.CanonicalSDFParameters`).
+# finetune_epochs, finetune_lr, reprojection_threshold_m, filtered_points, extremity_transforms,
+# resolution and coarse are inference keys: changing only them reuses the prepared checkpoint
+# (`canonical_sdf.CanonicalSDFParameters`).
 
 common:
   paper: &common_paper
@@ -48,8 +88,10 @@ common:
     skinning_points: 2048
     skinning_lr: 1.0e-4
     skinning_body_prior: false
+    skinning_max_frames: null    # every training frame, as the official loader (data/cape_corr.py:160-170)
     n_surface: 5000
     n_off: 5000
+    meta_points: depth           # the official code's meta-learning data (data/cape_corr.py:474-583)
     inner_steps: 24
     inner_unit: passes
     finetune_epochs: 256
@@ -57,6 +99,9 @@ common:
     reprojection_threshold_m: 0.02
     resolution: 257
     coarse: 8
+  official_skinning: &official_skinning   # merged into the `official` presets below
+    skinning_validation: subjects
+    skinning_eval_every: 20000   # validate_every of *_stage0-separate-skinning_1gpus.yaml
   smoke: &common_smoke
     skinning_width: 128
     skinning_steps: 300
@@ -66,6 +111,7 @@ common:
     skinning_body_prior: true
     n_surface: 1500
     n_off: 1500
+    meta_points: depth   # as paper: the depth is rendered anyway; carrying it costs < 1 s a prepare
     finetune_epochs: 24
     finetune_batch: 12
     reprojection_threshold_m: 0.02
@@ -73,7 +119,7 @@ common:
     coarse: 8
 
 metaavatar:
-  paper:
+  paper: &metaavatar_paper
     <<: *common_paper
     sdf_width: 256
     sdf_hidden: 5
@@ -91,6 +137,11 @@ metaavatar:
     pose_lr: 1.0e-4
     hyper_reg: 100.0
     finetune_lr: 1.0e-6
+  official:
+    <<: [*official_skinning, *metaavatar_paper]
+    static_iterations: 20000     # max_iterations of *_stage1-inner-1e-4-outer-1e-5_1gpus.yaml
+    static_validation: subjects
+    static_eval_every: 10000     # its validate_every
   smoke:
     <<: *common_smoke
     sdf_width: 64
@@ -129,11 +180,15 @@ ablation_paper: &ablation_paper
   inner_lr: 1.0e-4
   outer_lr: 1.0e-5
   finetune_lr: 1.0e-4
+ablation_official: &ablation_official
+  <<: [*official_skinning, *ablation_paper]
 
 mlp:
   paper: *ablation_paper
+  official: *ablation_official
   smoke:
     <<: *common_smoke
+    meta_points: surface   # from phi* = 0 its few epochs keep what no view saw (docs/methods/metaavatar.md)
     sdf_width: 64
     sdf_hidden: 2
     activation: softplus
@@ -149,8 +204,10 @@ mlp:
 
 posenc:
   paper: *ablation_paper
+  official: *ablation_official
   smoke:
     <<: *common_smoke
+    meta_points: surface   # from phi* = 0 its few epochs keep what no view saw (docs/methods/metaavatar.md)
     sdf_width: 64
     sdf_hidden: 2
     activation: softplus
@@ -166,8 +223,10 @@ posenc:
 
 siren:
   paper: *ablation_paper
+  official: *ablation_official
   smoke:
     <<: *common_smoke
+    meta_points: surface   # from phi* = 0 its few epochs keep what no view saw (docs/methods/metaavatar.md)
     sdf_width: 64
     sdf_hidden: 2
     meta_epochs: 100
