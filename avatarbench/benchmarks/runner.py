@@ -46,7 +46,7 @@ class Cell:
     seed: int
     dataset_version: str
     protocol: str
-    frame_stride: int = 1  # every how-many-th frame a registration cell queries
+    frame_stride: int = 1  # every how-many-th frame a cell queries (registration) or scores (avatar)
 
     @property
     def key(self) -> str:

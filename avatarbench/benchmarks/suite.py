@@ -12,8 +12,8 @@ from avatarbench.leaderboard.table_spec import TableSpec, TableSpecError
 
 __all__ = ["Suite", "TableSpec", "load_suite", "load_suite_text", "list_suites", "stored_suite", "SuiteError"]
 
-_KNOWN_KEYS = {"name", "description", "dataset", "protocol", "methods", "budgets", "seeds", "eval_splits", "tables",
-               "registration"}
+_KNOWN_KEYS = {"name", "description", "dataset", "protocol", "methods", "budgets", "seeds", "eval_splits",
+               "eval_frame_stride", "tables", "registration"}
 # registration methods (LVD, chamfer-fit): their protocol and every how-many-th frame of each
 # test subject they register (fitting every frame of a long sequence adds little)
 _REGISTRATION_DEFAULTS = {"protocol": "lvd-registration-v1", "frame_stride": 1}
@@ -37,6 +37,9 @@ class Suite:
     tables: tuple[TableSpec, ...]
     source: str
     registration: dict = field(default_factory=lambda: dict(_REGISTRATION_DEFAULTS))
+    # avatar methods are scored on every how-many-th query frame of each split (1: all), so a
+    # CPU-sized suite spends its time on more subjects and budgets rather than neighbouring frames
+    eval_frame_stride: int = 1
     text: str = ""  # the YAML as read, stored with every run
 
     @property
@@ -150,6 +153,9 @@ def load_suite_text(text: str, source: str) -> Suite:
         raise SuiteError(f"{source}: registration protocol {registration['protocol']!r} does not score body fits")
     if not isinstance(registration["frame_stride"], int) or registration["frame_stride"] < 1:
         raise SuiteError(f"{source}: registration frame_stride must be a positive integer")
+    eval_stride = data.get("eval_frame_stride", 1)
+    if not isinstance(eval_stride, int) or isinstance(eval_stride, bool) or eval_stride < 1:
+        raise SuiteError(f"{source}: eval_frame_stride must be a positive integer, got {eval_stride!r}")
     methods = []
     for m in data["methods"]:
         m = {"name": m} if isinstance(m, str) else m
@@ -178,4 +184,5 @@ def load_suite_text(text: str, source: str) -> Suite:
                  protocol=data.get("protocol"), methods=tuple(methods), budgets=budgets,
                  seeds=tuple(int(s) for s in data.get("seeds", [0])),
                  eval_splits=tuple(data.get("eval_splits", ["interpolation", "extrapolation"])),
-                 tables=tuple(tables), source=source, registration=registration, text=text)
+                 tables=tuple(tables), source=source, registration=registration, eval_frame_stride=eval_stride,
+                 text=text)

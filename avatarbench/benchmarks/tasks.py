@@ -3,7 +3,8 @@ prediction and which score rows it writes.
 
 - `AvatarTask` (``task="avatar"``: MetaAvatar and its baselines): fit the method on a held-out
   subject's fine-tuning frames for the cell's data budget, query the pose of every frame of
-  the suite's evaluation splits, score each predicted clothed mesh under the suite's protocol.
+  the suite's evaluation splits (every ``eval_frame_stride``-th), score each predicted clothed
+  mesh under the suite's protocol.
 - `ScanRegistrationTask` (``task="registration"``: LVD, chamfer-fit): register the body model
   to the scan of every ``frame_stride``-th frame of the subject; score each stage of the
   result (forward / body / body+d) under the registration protocol, plus the descent trace
@@ -181,6 +182,9 @@ class AvatarTask(Task):
     def protocol_name(self, suite) -> str | None:
         return suite.protocol
 
+    def frame_stride(self, suite) -> int:
+        return int(suite.eval_frame_stride)
+
     def fit(self, method, ctx: CellContext, observe_frame) -> int:
         from avatarbench.methods.base import SubjectData
 
@@ -197,10 +201,10 @@ class AvatarTask(Task):
         cell = ctx.cell
         oracle = not ctx.method_cls.spec.ranked
         for split in ctx.eval_splits:
-            for ref in ctx.dataset.split_frames(cell.subject, split):
-                if ref.cloth_type == cell.cloth_type:
-                    frame = observe_frame(ref, test=True)
-                    yield Probe(split, -1, frame, AvatarQuery.of_frame(frame, oracle=oracle))
+            refs = [r for r in ctx.dataset.split_frames(cell.subject, split) if r.cloth_type == cell.cloth_type]
+            for ref in refs[::cell.frame_stride]:  # the suite's eval_frame_stride, per split
+                frame = observe_frame(ref, test=True)
+                yield Probe(split, -1, frame, AvatarQuery.of_frame(frame, oracle=oracle))
 
     def score(self, ctx: CellContext, method, probe: Probe, prediction, error: str | None) -> list[dict]:
         from avatarbench.geometry import Mesh

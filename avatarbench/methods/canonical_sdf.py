@@ -367,7 +367,7 @@ class CanonicalSDFAvatar(Method):
         (`skinning_config`), the data and the seed."""
         subjects = [(s.subject_id, s.cloth_type, len(s.frames)) for s in train.subjects]
         return hashlib.sha256(json.dumps({"config": skinning_config(self.params), "dataset": train.dataset_version,
-                                          "seed": self.seed, "subjects": subjects, "version": "1"},
+                                          "seed": self.seed, "subjects": subjects, "version": "2"},
                                          sort_keys=True).encode()).hexdigest()[:20]
 
     def skinning_split(self, train: TrainData) -> tuple[TrainData, TrainData | None]:
@@ -632,12 +632,8 @@ class CanonicalSDFAvatar(Method):
 
 def skinning_config(params: CanonicalSDFParameters) -> dict[str, Any]:
     """The skinning keys that decide the skinning networks (their cache key, `_skinning_for`).
-    ``skinning_max_frames: 400`` and ``skinning_validation: none`` train exactly what the keys
-    without them trained, so they are left out there and the networks stored under those keys
-    stay found; the validation keys enter only when validation is on, as only then are they read."""
+    The validation keys enter only when validation is on, as only then are they read."""
     config = {f.name: getattr(params, f.name) for f in fields(params) if f.name.startswith("skinning_")}
-    if config["skinning_max_frames"] == 400:
-        del config["skinning_max_frames"]
     if config["skinning_validation"] == "none":
         for k in ("skinning_validation", "skinning_val_share", "skinning_eval_every", "skinning_val_frames"):
             del config[k]

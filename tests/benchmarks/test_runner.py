@@ -164,7 +164,7 @@ def test_third_party_method_via_entry_point_and_a_failing_method(plugin_path, sm
 
 
 def test_bad_suites_and_methods_give_clear_errors(tmp_path):
-    with pytest.raises(SuiteError, match="unknown suite 'nope'; shipped: lvd-image, lvd-registration, metaavatar, smoke"):
+    with pytest.raises(SuiteError, match="unknown suite 'nope'; shipped: lvd-image, lvd-registration, metaavatar, metaavatar-cpu, smoke"):
         load_suite("nope")
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: x\nprotocol: occnet-v1\nmethods: [body-lbs]\ndataset: {name: synthetic-cape}\ncolour: red\n")
@@ -236,6 +236,33 @@ def test_expand_cells_keys_are_stable_and_distinct(smoke_run):
     assert len({c.key for c in a}) == len(a)
     with pytest.raises(ValueError, match="not in suite"):
         expand_cells(suite, data, ["shifted-body"])
+
+
+def test_eval_frame_stride_scores_every_kth_frame_of_each_split(smoke_run, tmp_path):
+    from avatarbench.datasets.synthetic import SyntheticCape, synthesize
+
+    _, root, _ = smoke_run
+    path = write_suite(tmp_path, ["body-lbs"])
+    path.write_text(path.read_text() + "eval_frame_stride: 2\n")
+    strided = load_suite(path)
+    run_suite(strided, results_dir=tmp_path / "res", data_dir=root / "data", progress=False)
+    ds = strided.dataset
+    data = SyntheticCape(synthesize(ds["preset"], seed=ds["seed"], data_dir=root / "data", overrides=ds["overrides"],
+                                    progress=False))
+    scores = ResultsStore(tmp_path / "res").read("scores")
+    subject = data.splits["test_subjects"][0]
+    for split in strided.eval_splits:
+        refs = list(data.split_frames(subject, split))
+        assert len(refs) >= 2
+        got = scores[(scores.split == split) & (scores.budget == "all") & (scores.metric == "chamfer_cm")]
+        assert sorted(zip(got.action, got.frame)) == sorted((r.action, r.index) for r in refs[::2])
+    # a strided cell is not the cell of every frame
+    (tmp_path / "whole").mkdir()
+    whole = load_suite(write_suite(tmp_path / "whole", ["body-lbs"]))
+    assert {c.key for c in expand_cells(strided, data)}.isdisjoint(c.key for c in expand_cells(whole, data))
+    path.write_text(path.read_text().replace("eval_frame_stride: 2", "eval_frame_stride: 0"))
+    with pytest.raises(SuiteError, match="eval_frame_stride must be a positive integer, got 0"):
+        load_suite(path)
 
 
 def test_rescore_recomputes_from_stored_meshes(smoke_run, tmp_path):
@@ -432,13 +459,21 @@ def test_timing_table_and_budget_plot_from_stored_runs(smoke_run, tmp_path):
 
 
 def test_shipped_suites_load_and_name_known_methods_and_presets():
-    for name in ("smoke", "metaavatar", "lvd-registration", "lvd-image"):
+    from avatarbench.benchmarks.suite import list_suites
+
+    for name in list_suites():
         suite = load_suite(name)
         for m in suite.methods:
             assert m["preset"] in get_method(m["name"]).spec.presets, (name, m)
     assert {m["name"] for m in load_suite("smoke").methods} >= {"metaavatar", "mlp", "posenc", "siren", "body-lbs"}
     assert load_suite("metaavatar").budgets == ("all", "every-2", "every-5", "every-10", "every-20", "one-per-sequence")
     assert [t.source for t in load_suite("metaavatar").tables][-1] == "timings"
+    # the CPU-scale comparison: every avatar method of the paper's at its `cpu` preset
+    cpu = load_suite("metaavatar-cpu")
+    assert {m["name"]: m["preset"] for m in cpu.methods if get_method(m["name"]).spec.ranked
+            and get_method(m["name"]).spec.status != "reference"} == dict.fromkeys(
+        ["metaavatar", "mlp", "posenc", "siren", "nasa", "leap", "scanimate"], "cpu")
+    assert cpu.eval_frame_stride == 3 and cpu.dataset == load_suite("metaavatar").dataset
     assert {m["name"] for m in load_suite("smoke").methods} >= {"lvd", "chamfer-fit"}
     reg = load_suite("lvd-registration")
     assert reg.dataset["preset"] == "fitting" and reg.registration["protocol"] == "lvd-registration-v1"

@@ -43,7 +43,7 @@ def test_learned_adapters_pass_the_contract_check(cls, overrides, data_dir):
 
 def test_presets_name_every_parameter_and_bad_params_are_named():
     for cls in (MetaAvatar, PoseMLP, PosEncMLP, PoseSiren):
-        assert set(cls.spec.presets) == {"smoke", "paper", "official"}
+        assert set(cls.spec.presets) == {"smoke", "cpu", "paper", "official"}
         for preset in cls.spec.presets.values():
             cls(**preset)  # constructs without error
     paper = MetaAvatar.spec.presets["paper"]  # the supplementary's values

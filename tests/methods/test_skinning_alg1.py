@@ -1,8 +1,6 @@
 """Model selection by validation on held-out training subjects (issue 18, item 5: Alg. 1 and the
 skinning networks, as the official code keeps its best checkpoint), the skinning networks' frame
-cap, and that presets without the new keys train and cache exactly as before."""
-import hashlib
-import json
+cap, and the key under which the networks are cached."""
 from types import SimpleNamespace
 
 import numpy as np
@@ -114,28 +112,20 @@ def _fake_train():
     return TrainData(subjects, dataset_version="v1")
 
 
-def _key_before(params: dict, train, seed=0):
-    """`_skinning_for`'s cache key as computed before the new keys existed."""
-    old = ("skinning_width", "skinning_steps", "skinning_batch", "skinning_points", "skinning_lr",
-           "skinning_body_prior")
-    subjects = [(s.subject_id, s.cloth_type, len(s.frames)) for s in train.subjects]
-    return hashlib.sha256(json.dumps({"config": {k: params[k] for k in old}, "dataset": train.dataset_version,
-                                      "seed": seed, "subjects": subjects, "version": "1"},
-                                     sort_keys=True).encode()).hexdigest()[:20]
-
-
-def test_skinning_cache_key_is_unchanged_for_smoke_and_changes_with_every_new_key():
+def test_skinning_cache_key_is_shared_by_the_family_and_changes_with_every_key_read():
     train = _fake_train()
-    for cls in (MetaAvatar, PoseSiren):
-        assert cls(**cls.spec.presets["smoke"]).skinning_cache_key(train) == _key_before(SMOKE, train)
+    # MetaAvatar and an ablation with the same skinning keys share the networks
+    assert MetaAvatar(**SMOKE).skinning_cache_key(train) == PoseSiren(**PoseSiren.spec.presets["smoke"]
+                                                                      ).skinning_cache_key(train)
+    assert MetaAvatar(**SMOKE).skinning_cache_key(train) != MetaAvatar(**SMOKE, seed=1).skinning_cache_key(train)
     base = MetaAvatar(**SMOKE).skinning_cache_key(train)
     on = {"skinning_validation": "subjects"}
     keys = {base}
-    for change in ({"skinning_max_frames": None}, {"skinning_max_frames": 200}, on,
+    for change in ({"skinning_max_frames": None}, {"skinning_max_frames": 200}, {"skinning_steps": 7}, on,
                    {**on, "skinning_val_share": 0.5}, {**on, "skinning_eval_every": 7},
                    {**on, "skinning_val_frames": 5}):
         keys.add(MetaAvatar(**{**SMOKE, **change}).skinning_cache_key(train))
-    assert len(keys) == 7
+    assert len(keys) == 8
     # without validation its keys are not read, so they do not retrain the networks
     assert MetaAvatar(**{**SMOKE, "skinning_val_share": 0.5}).skinning_cache_key(train) == base
     # MetaAvatar's and the ablations' `official` presets share their skinning networks

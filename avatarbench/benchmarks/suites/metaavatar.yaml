@@ -1,11 +1,12 @@
-# MetaAvatar's comparison with its ablations (main paper Sec. 5.2), its data-budget study and its
-# fine-tuning-time table (supplementary Table 1), on synthetic-cape (default preset: 10 training
-# and 4 test subjects, full Anny topology) with the `paper` presets. This is a GPU-scale run:
+# MetaAvatar's comparison with NASA, LEAP and SCANimate (main paper Sec. 5.1) and with its
+# ablations (Sec. 5.2), its data-budget study and its fine-tuning-time table (supplementary
+# Table 1), on synthetic-cape (default preset: 10 training and 4 test subjects, full Anny
+# topology) with the `paper` presets (`metaavatar-cpu`: the same at CPU scale). This is a GPU-scale run:
 # at the `paper` presets MetaAvatar's Alg. 1 alone is 160k iterations, then 50 epochs of Alg. 2.
 # The budgets are those of the paper's data-budget study: every fine-tuning frame, every k-th,
 # and one per sequence.
 name: metaavatar
-description: MetaAvatar vs its MLP / PosEnc / SIREN ablations and reference baselines, by data budget.
+description: MetaAvatar vs its MLP / PosEnc / SIREN ablations, NASA-, LEAP- and SCANimate-style baselines and reference baselines, by data budget.
 dataset: {name: synthetic-cape, preset: default, seed: 0}
 protocol: metaavatar-cape-v1
 methods:
@@ -13,6 +14,9 @@ methods:
   - {name: mlp, preset: paper}
   - {name: posenc, preset: paper}
   - {name: siren, preset: paper}
+  - {name: nasa, preset: paper}
+  - {name: leap, preset: paper}
+  - {name: scanimate, preset: paper}
   - {name: body-lbs, preset: paper}
   - {name: nearest-frame, preset: paper}
   - {name: gt-oracle, preset: paper}
@@ -41,6 +45,7 @@ tables:
     where: {split: extrapolation}
     plot: budget
   - name: timing
+    reported: metaavatar-finetune-hours
     title: Fine-tuning time (s) per subject/cloth-type combination, every frame (supplementary Table 1)
     source: timings
     rows: method

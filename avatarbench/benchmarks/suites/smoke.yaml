@@ -1,10 +1,13 @@
-# The smoke benchmark: reference baselines and MetaAvatar with its three ablations (smoke
-# presets: sized for two CPU cores) on the smoke synthetic-cape data, under MetaAvatar's CAPE
-# protocol; and body registration of simulated scans of the same frames (LVD's voxel variant
-# and Chamfer fitting without correspondences) under LVD's, every eighth frame of the held-out
-# subject. The learned avatar methods' shared skinning networks are trained once and cached.
+# The smoke benchmark: reference baselines, MetaAvatar with its three ablations and the NASA-,
+# LEAP- and SCANimate-style baselines (smoke presets: sized for two CPU cores) on the smoke
+# synthetic-cape data, under MetaAvatar's CAPE protocol; and body registration of simulated
+# scans of the same frames (LVD's voxel variant and Chamfer fitting without correspondences)
+# under LVD's, every eighth frame of the held-out subject. The MetaAvatar family's shared
+# skinning networks are trained once and cached. To stay under 10 minutes on two cores, smoke
+# fits on every fine-tuning frame only (the data-budget study is in `metaavatar-cpu`) and
+# scores every second query frame of each split.
 name: smoke
-description: Reference baselines, MetaAvatar and its MLP / PosEnc / SIREN ablations, and LVD registration vs Chamfer fitting, on synthetic-cape smoke.
+description: Reference baselines, MetaAvatar, its MLP / PosEnc / SIREN ablations, NASA, LEAP and SCANimate, and LVD registration vs Chamfer fitting, on synthetic-cape smoke.
 dataset: {name: synthetic-cape, preset: smoke, seed: 0}
 protocol: metaavatar-cape-v1
 methods:
@@ -15,12 +18,16 @@ methods:
   - {name: mlp, preset: smoke}
   - {name: posenc, preset: smoke}
   - {name: siren, preset: smoke}
+  - {name: nasa, preset: smoke}
+  - {name: leap, preset: smoke}
+  - {name: scanimate, preset: smoke}
   - {name: lvd, preset: smoke}
   - {name: chamfer-fit, preset: smoke}
 registration: {protocol: lvd-registration-v1, frame_stride: 8}
-budgets: [all, one-per-sequence]
+budgets: [all]
 seeds: [0]
 eval_splits: [interpolation, extrapolation]
+eval_frame_stride: 2
 tables:
   - name: main
     title: MetaAvatar protocol on synthetic-cape (smoke), fine-tuning on every frame
@@ -28,13 +35,6 @@ tables:
     columns: split
     metrics: [chamfer_cm, p2s_cm, normal_consistency, iou]
     where: {budget: all}
-  - name: budgets
-    title: Chamfer (cm) by data budget, interpolation frames
-    rows: method
-    columns: budget
-    metrics: [chamfer_cm]
-    where: {split: interpolation}
-    plot: budget
   - name: timing
     title: Fine-tuning time (s) per subject/cloth type, every frame
     source: timings

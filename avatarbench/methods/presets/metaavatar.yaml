@@ -20,8 +20,13 @@
 # held out instead (and not trained on by that stage). The ablations (no Alg. 1; not in the
 # official code) take only the skinning selection, so they share MetaAvatar's skinning networks.
 #
-# Which the suites use: `metaavatar` the `paper` presets, `smoke` the `smoke` presets; no suite
-# uses `official` (name it in a suite's methods to run it).
+# Which the suites use: `metaavatar` the `paper` presets, `metaavatar-cpu` the `cpu` presets,
+# `smoke` the `smoke` presets; no suite uses `official` (name it in a suite's methods to run it).
+#
+# `cpu`: `smoke`'s networks and rates on the `default` data (10 training subjects, 1,800 frames),
+# for the `metaavatar-cpu` suite on 2 CPU cores: Alg. 2 epochs cut so each method makes about as
+# many Alg. 2 iterations as in smoke (an epoch visits every training frame once), longer skinning
+# training, fewer fine-tuning epochs (each epoch is 9 steps on 108 frames, 2 in smoke).
 #
 # `smoke`: sized for a 2-core CPU (the whole smoke suite, LVD included, in about 12
 # minutes): narrower networks, far fewer iterations, skinning networks that correct the nearest
@@ -117,6 +122,10 @@ common:
     reprojection_threshold_m: 0.02
     resolution: 257      # as paper: Chamfer is vertex to vertex, so the grid's spacing adds to it
     coarse: 8
+  cpu: &common_cpu
+    <<: *common_smoke
+    skinning_steps: 2000   # 10 training subjects: more frames to cover than smoke's two
+    finetune_epochs: 16    # every frame of `default` is 108 fine-tuning frames: 9 steps an epoch
 
 metaavatar:
   paper: &metaavatar_paper
@@ -163,6 +172,26 @@ metaavatar:
     hyper_reg: 100.0       # as paper
     finetune_epochs: 48
     finetune_lr: 1.0e-5
+  cpu:
+    <<: *common_cpu
+    sdf_width: 64
+    sdf_hidden: 2
+    static_iterations: 300
+    static_batch: 3
+    static_inner_steps: 6
+    static_inner_lr: 1.0e-4
+    static_outer_lr: 1.0e-3
+    meta_epochs: 1         # 1,800 training frames: one epoch is about 2x smoke's 10 in Alg. 2 iterations
+    inner_steps: 2
+    inner_unit: passes
+    inner_lr: 1.0e-5
+    outer_lr: 1.0e-5
+    hyper_hidden: 32
+    hyper_layers: 2
+    pose_features: 6
+    pose_lr: 1.0e-4
+    hyper_reg: 100.0
+    finetune_lr: 1.0e-5
 
 # The ablations: Alg. 2 with phi* = 0 (no static initialisation), beta 1e-5, alpha 1e-4, 100 epochs.
 # Their depth and width are not given by the paper or the official code; the SDF's (5 x 256) is used.
@@ -193,13 +222,27 @@ mlp:
     sdf_hidden: 2
     activation: softplus
     geometric_init: true
-    meta_epochs: 100       # the paper's count for the ablations; from scratch, the hands and feet need it
+    meta_epochs: 50        # half the paper's count: the MLP's softplus epochs are the smoke suite's costliest
     meta_batch: 3
     inner_steps: 6
     inner_unit: steps      # 6 Adam steps in all: a pass over M (1-40) frames in batches of 3 is 7.2 steps on average
     inner_lr: 1.0e-4
     outer_lr: 2.0e-3
     finetune_epochs: 72
+    finetune_lr: 1.0e-4
+  cpu:
+    <<: *common_cpu
+    meta_points: surface   # as smoke
+    sdf_width: 64
+    sdf_hidden: 2
+    activation: softplus
+    geometric_init: true
+    meta_epochs: 5   # 1,800 training frames: about smoke's Alg. 2 iterations
+    meta_batch: 3
+    inner_steps: 6
+    inner_unit: steps
+    inner_lr: 1.0e-4
+    outer_lr: 2.0e-3
     finetune_lr: 1.0e-4
 
 posenc:
@@ -220,6 +263,20 @@ posenc:
     outer_lr: 2.0e-3
     finetune_epochs: 48
     finetune_lr: 3.0e-4
+  cpu:
+    <<: *common_cpu
+    meta_points: surface   # as smoke
+    sdf_width: 64
+    sdf_hidden: 2
+    activation: softplus
+    geometric_init: true
+    meta_epochs: 1   # 1,800 training frames: about smoke's Alg. 2 iterations
+    meta_batch: 3
+    inner_steps: 6
+    inner_unit: steps
+    inner_lr: 1.0e-4
+    outer_lr: 2.0e-3
+    finetune_lr: 3.0e-4
 
 siren:
   paper: *ablation_paper
@@ -236,5 +293,18 @@ siren:
     inner_lr: 5.0e-5
     outer_lr: 2.0e-4
     finetune_epochs: 48
+    finetune_lr: 5.0e-5
+    first_layer_fan_in: point   # deviation: the point's columns as in a 3-input SIREN (docs/methods/metaavatar.md)
+  cpu:
+    <<: *common_cpu
+    meta_points: surface   # as smoke
+    sdf_width: 64
+    sdf_hidden: 2
+    meta_epochs: 5   # 1,800 training frames: about smoke's Alg. 2 iterations
+    meta_batch: 2
+    inner_steps: 3
+    inner_unit: steps
+    inner_lr: 5.0e-5
+    outer_lr: 2.0e-4
     finetune_lr: 5.0e-5
     first_layer_fan_in: point   # deviation: the point's columns as in a 3-input SIREN (docs/methods/metaavatar.md)

@@ -1,0 +1,56 @@
+# MetaAvatar's comparison (main paper Sec. 5.1 and 5.2) at a scale two CPU cores finish in one
+# sitting: MetaAvatar, its MLP / PosEnc / SIREN ablations, the NASA-, LEAP- and SCANimate-style
+# baselines and the reference baselines, at their `cpu` presets, on synthetic-cape `default`
+# (10 training subjects, 4 held-out subjects in coat, baggy, shortshort and longlong). The `cpu`
+# presets are far smaller than the papers' schedules: this tests the ordering of the methods on
+# more than one subject, it is not a reproduction of the paper's numbers.
+# Budgets: every fine-tuning frame, every fifth and one per sequence (on this data `every-20` is
+# one per sequence: 20 frames per action). Every third query frame of each split is scored.
+name: metaavatar-cpu
+description: MetaAvatar vs its ablations, NASA-, LEAP- and SCANimate-style baselines and reference baselines at CPU scale, by data budget.
+dataset: {name: synthetic-cape, preset: default, seed: 0}
+protocol: metaavatar-cape-v1
+methods:
+  - {name: metaavatar, preset: cpu}
+  - {name: mlp, preset: cpu}
+  - {name: posenc, preset: cpu}
+  - {name: siren, preset: cpu}
+  - {name: nasa, preset: cpu}
+  - {name: leap, preset: cpu}
+  - {name: scanimate, preset: cpu}
+  - {name: body-lbs, preset: paper}
+  - {name: nearest-frame, preset: paper}
+  - {name: gt-oracle, preset: paper}
+budgets: [all, every-5, one-per-sequence]
+seeds: [0]
+eval_splits: [interpolation, extrapolation]
+eval_frame_stride: 3
+tables:
+  - name: comparison
+    title: Method comparison (fine-tuning on every frame), interpolation and extrapolation
+    rows: method
+    columns: split
+    metrics: [chamfer_cm, p2s_cm, normal_consistency, iou]
+    where: {budget: all}
+  - name: budgets-interpolation
+    title: Data budget (which fine-tuning frames are kept), interpolation
+    rows: method
+    columns: budget
+    metrics: [chamfer_cm, p2s_cm, normal_consistency]
+    where: {split: interpolation}
+    plot: budget
+  - name: budgets-extrapolation
+    title: Data budget (which fine-tuning frames are kept), extrapolation
+    rows: method
+    columns: budget
+    metrics: [chamfer_cm, p2s_cm, normal_consistency]
+    where: {split: extrapolation}
+    plot: budget
+  - name: timing
+    reported: metaavatar-finetune-hours
+    title: Fine-tuning time (s) per subject/cloth-type combination, every frame
+    source: timings
+    rows: method
+    columns: subject_cloth
+    metrics: [fit_s]
+    where: {budget: all}
