@@ -17,7 +17,7 @@
 #
 # `cpu`: the `metaavatar` suite on the default data (10 training subjects, 13,348-vertex meshes) on
 # a 2-core CPU, aiming at prepare about 10 minutes, fit under a minute, predict about 1 s a frame
-# (65^3 grid, coarse to fine). Narrower networks, 512 body vertices for the PointNets, 200
+# (113^3 grid, coarse to fine). Narrower networks, 512 body vertices for the PointNets, 200
 # training frames. Sized from step times measured on the smoke data (0.25 s a skinning or
 # occupancy step at these sizes, one thread on a loaded machine); not yet run on the default data.
 #
@@ -106,7 +106,7 @@ leap:
     fit_steps: 200
     fit_batch: 8
     fit_lr: 1.0e-3
-    resolution: 65
+    resolution: 113      # about 1.7 cm over the posed body's box, the spacing every `cpu` preset extracts at
     coarse: 4
     box_padding_m: 0.08
     threshold: 0.5

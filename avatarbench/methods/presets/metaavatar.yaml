@@ -28,7 +28,7 @@
 # many Alg. 2 iterations as in smoke (an epoch visits every training frame once), longer skinning
 # training, fewer fine-tuning epochs (each epoch is 9 steps on 108 frames, 2 in smoke).
 #
-# `smoke`: sized for a 2-core CPU (the whole smoke suite, LVD included, in about 12
+# `smoke`: sized for a 2-core CPU (the whole smoke suite, every method, in under 10
 # minutes): narrower networks, far fewer iterations, skinning networks that correct the nearest
 # body point's weights (`skinning_body_prior`), and learning rates raised so that so few steps
 # move the weights at all (MetaAvatar's Alg. 2 only to 1e-5, a tenth of the ablations': the
@@ -126,6 +126,7 @@ common:
     <<: *common_smoke
     skinning_steps: 2000   # 10 training subjects: more frames to cover than smoke's two
     finetune_epochs: 16    # every frame of `default` is 108 fine-tuning frames: 9 steps an epoch
+    resolution: 129        # about 1.7 cm over the canonical cube, the spacing every `cpu` preset extracts at
 
 metaavatar:
   paper: &metaavatar_paper

@@ -17,8 +17,8 @@
 # `cpu`: the `metaavatar` suite on the default data (13,348-vertex meshes) on 2 cores, aiming at
 # about 60 s of fitting per subject and about 1 s of prediction per frame: `smoke`'s step (its
 # cost does not depend on the mesh: about 0.09 s on one busy core) for 600 steps, 20k + 20k pooled
-# points per frame, the paper's-scale near-surface noise of 0.01 m, a 57^3 grid refined from
-# 15^3. Sized from the smoke measurements (docs/methods/nasa.md), not yet timed on the default data.
+# points per frame, the paper's-scale near-surface noise of 0.01 m, a 113^3 grid refined from
+# 29^3. Sized from the smoke measurements (docs/methods/nasa.md), not yet timed on the default data.
 # `smoke`: the smoke suite: 2 frames per step, 256 + 256 points and 256 part-term points, 400
 # steps at lr 5e-3 (50x the paper's, so that so few steps move the weights). Measured on the tiny
 # data's coat subject (extrapolation IoU; the unclothed body's is 0.82): 0.66-0.67 as set here,
@@ -89,7 +89,7 @@ nasa:
     label_points: vertices
     label_weight: 0.5
     minimal_weight: 0.05
-    resolution: 57
+    resolution: 113      # about 1.7 cm over the posed body's box, the spacing every `cpu` preset extracts at
     coarse: 4
     box_margin_m: 0.03
     threads: 1

@@ -13,7 +13,7 @@
 # official reconstruction grid 256^3 (octree there, coarse to fine here). Not run on CPU.
 # `cpu`: the `metaavatar` suite on the default data on 2 cores (fit <= 60 s a subject, predict
 # <= 1 s a frame): narrower fields, fewer points and steps (capped per stage by max_steps;
-# the skinning steps are cheap, the SDF's with their second derivatives are not), a 65^3 grid;
+# the skinning steps are cheap, the SDF's with their second derivatives are not), a 129^3 grid;
 # not yet run on the default data.
 # `smoke`: the smoke suite (fit about 15 s, predict about 0.1 s a frame on a 41^3 grid): a check
 # that the pipeline learns, not a reproduction.
@@ -99,7 +99,7 @@ scanimate:
     max_stretch: 2.0
     replace_hands_feet: true
     test_pose_filter: true
-    resolution: 65
+    resolution: 129      # about 1.7 cm over the canonical box, the spacing every `cpu` preset extracts at
     coarse: 4
   smoke:
     skin_width: 64
