@@ -41,16 +41,19 @@ def _stored_scores(store, key: str) -> pd.DataFrame | None:
 
 def _frames_from_dataset(run, dataset) -> pd.DataFrame:
     """The (split, action, frame) rows an avatar cell scored, from the dataset: every frame of
-    its evaluation splits, as the runner visits them. Every one had a mesh unless it failed."""
+    its evaluation splits (every ``frame_stride``-th of each), as the runner visits them. Every
+    one had a mesh unless it failed."""
     splits = json.loads(run["eval_splits"]) if isinstance(run.get("eval_splits"), str) else _DEFAULT_EVAL_SPLITS
+    stride = run.get("frame_stride")
+    stride = 1 if stride is None or pd.isna(stride) else int(stride)
     rows = []
     for split in splits:
-        for ref in dataset.split_frames(run["subject"], split):
-            if ref.cloth_type == run["cloth_type"]:
-                rows.append({"method": run["method"], "subject": run["subject"], "cloth_type": run["cloth_type"],
-                             "budget": str(run["budget"]), "seed": int(run["seed"]), "split": split, "stage": "",
-                             "iteration": -1, "view": -1, "action": ref.action, "frame": ref.index,
-                             "mesh_sha256": None})
+        refs = [r for r in dataset.split_frames(run["subject"], split) if r.cloth_type == run["cloth_type"]]
+        for ref in refs[::stride]:
+            rows.append({"method": run["method"], "subject": run["subject"], "cloth_type": run["cloth_type"],
+                         "budget": str(run["budget"]), "seed": int(run["seed"]), "split": split, "stage": "",
+                         "iteration": -1, "view": -1, "action": ref.action, "frame": ref.index,
+                         "mesh_sha256": None})
     return pd.DataFrame(rows)
 
 

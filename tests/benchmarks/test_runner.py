@@ -260,6 +260,16 @@ def test_eval_frame_stride_scores_every_kth_frame_of_each_split(smoke_run, tmp_p
     (tmp_path / "whole").mkdir()
     whole = load_suite(write_suite(tmp_path / "whole", ["body-lbs"]))
     assert {c.key for c in expand_cells(strided, data)}.isdisjoint(c.key for c in expand_cells(whole, data))
+    # a lost scores file of a strided cell is rebuilt from the same frames
+    from avatarbench.benchmarks.rescore import rescore
+
+    key = ["cell", "split", "action", "frame", "metric"]
+    before = scores.sort_values(key).reset_index(drop=True)
+    for lost in (tmp_path / "res" / "scores").glob("*.parquet"):
+        lost.unlink()
+    assert rescore(tmp_path / "res") == len(expand_cells(strided, data))  # every cell, both budgets
+    after = ResultsStore(tmp_path / "res").read("scores").sort_values(key).reset_index(drop=True)
+    pd.testing.assert_frame_equal(before[key + ["value", "mesh_sha256"]], after[key + ["value", "mesh_sha256"]])
     path.write_text(path.read_text().replace("eval_frame_stride: 2", "eval_frame_stride: 0"))
     with pytest.raises(SuiteError, match="eval_frame_stride must be a positive integer, got 0"):
         load_suite(path)
