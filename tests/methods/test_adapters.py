@@ -5,28 +5,17 @@ import torch
 
 from avatarbench.benchmarks.runner import training_data
 from avatarbench.datasets.anny_body import AnnyBody
-from avatarbench.datasets.synthetic import SyntheticCape, synthesize
 from avatarbench.methods.ablations import PosEncMLP, PoseMLP, PoseSiren
 from avatarbench.methods.canonical_sdf import _skinning_samples
 from avatarbench.methods.metaavatar import MetaAvatar
 from avatarbench.methods.nn.skinning import BodyWeightsPrior, SkinningModel, train_skinning
-from avatarbench.testing import TINY_DATASET, check_method
+from avatarbench.testing import check_method
 
 pytestmark = pytest.mark.slow  # runs real pipelines end to end; `pytest -m "not slow"` skips it
 
 # enough steps for a surface near the body, few enough for CI
 TINY_TRAINING = {"skinning_steps": 20, "static_iterations": 10, "meta_epochs": 2, "finetune_epochs": 2,
                  "n_surface": 400, "n_off": 400, "resolution": 49}
-
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("adapter-data")
-
-
-@pytest.fixture(scope="module")
-def tiny(data_dir):
-    return SyntheticCape(synthesize("smoke", seed=0, data_dir=data_dir, overrides=TINY_DATASET, progress=False))
 
 
 # the ablations learn from scratch: they keep their smoke meta-learning schedule

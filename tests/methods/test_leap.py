@@ -7,14 +7,13 @@ import torch
 from avatarbench.benchmarks.runner import training_data
 from avatarbench.datasets.lbs import skin
 from avatarbench.datasets.skeleton import SMPL_PARENTS
-from avatarbench.datasets.synthetic import SyntheticCape, synthesize
 from avatarbench.methods.base import SubjectData
 from avatarbench.methods.body_lbs import BodyLBS
 from avatarbench.methods.leap import LEAP, cloth_one_hot
 from avatarbench.methods.nn.leap_networks import StructureEncoder
 from avatarbench.methods.queries import AvatarQuery
 from avatarbench.metrics.volume import iou
-from avatarbench.testing import TINY_DATASET, check_method
+from avatarbench.testing import check_method
 
 
 def _descendants(part: int) -> set[int]:
@@ -61,16 +60,6 @@ def test_bad_inputs_are_named():
         LEAP(**LEAP.spec.presets["smoke"]).fit(None)
     with pytest.raises(ValueError, match="fit_steps must be >= 0"):
         LEAP(**{**LEAP.spec.presets["smoke"], "fit_steps": -1})
-
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("leap-data")
-
-
-@pytest.fixture(scope="module")
-def tiny(data_dir):
-    return SyntheticCape(synthesize("smoke", seed=0, data_dir=data_dir, overrides=TINY_DATASET, progress=False))
 
 
 def _subject(data, frames=True):

@@ -101,19 +101,6 @@ def test_bad_subjects_are_named():
 
 # ----- end to end (slow) -------------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("nasa-data")
-
-
-@pytest.fixture(scope="module")
-def tiny(data_dir):
-    from avatarbench.datasets.synthetic import SyntheticCape, synthesize
-    from avatarbench.testing import TINY_DATASET
-
-    return SyntheticCape(synthesize("smoke", seed=0, data_dir=data_dir, overrides=TINY_DATASET, progress=False))
-
-
 @pytest.mark.slow
 def test_nasa_passes_the_contract_check(data_dir, tiny):
     from avatarbench.testing import check_method

@@ -128,19 +128,6 @@ def one_torch_thread():
     torch.set_num_threads(threads)
 
 
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("scanimate-data")
-
-
-@pytest.fixture(scope="module")
-def tiny(data_dir):
-    from avatarbench.datasets.synthetic import SyntheticCape, synthesize
-    from avatarbench.testing import TINY_DATASET
-
-    return SyntheticCape(synthesize("smoke", seed=0, data_dir=data_dir, overrides=TINY_DATASET, progress=False))
-
-
 @pytest.mark.slow
 def test_scanimate_passes_the_contract_check(data_dir, tiny):
     from avatarbench.testing import check_method
