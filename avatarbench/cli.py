@@ -418,6 +418,132 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return bench.main(repeats=args.repeats, quick=args.quick)
 
 
+def cmd_gate(args: argparse.Namespace) -> int:
+    """Compare a run's tables with a baseline (exit 0 passed, 1 regression), or write one."""
+    from avatarbench.leaderboard.gate import GateError, compare, write_baseline
+
+    try:
+        if args.write_baseline:
+            path = write_baseline(args.results, args.write_baseline, suite=args.suite)
+            print(f"wrote the baseline {path}", file=sys.stderr)
+            return EXIT_OK
+        result = compare(args.results, args.baseline, suite=args.suite, allow_missing=args.allow_missing)
+    except GateError as exc:
+        raise CommandError(str(exc)) from None
+    summary = result.to_markdown()
+    print(summary)
+    if args.summary:
+        from avatarbench.geometry import atomic_write_bytes
+
+        atomic_write_bytes(args.summary, summary.encode())
+    return result.exit_code
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    """``avatarbench study build|export|import|serve|simulate|score``: MetaAvatar's perceptual
+    study (`avatarbench.study`)."""
+    from avatarbench.benchmarks.suite import SuiteError
+    from avatarbench.study.folder import StudyError, open_study
+
+    try:
+        if args.study_command == "build":
+            from avatarbench.study.build import build_study
+
+            methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
+            study = build_study(args.suite, args.results, args.out, reference=args.reference, methods=methods,
+                                raters_per_clip=args.raters, seed=args.seed, budget=args.budget,
+                                catch_method=None if args.catch_method == "none" else args.catch_method,
+                                catch_share=args.catch_share, max_sequences=args.max_sequences, fps=args.fps,
+                                size=args.size, progress=not args.quiet)
+            hits = study.hits()
+            print(f"study in {study.root}: {len(hits)} clips ({int((hits['kind'] == 'catch').sum())} catch trials), "
+                  f"{study.info().raters_per_clip} raters per clip; the key is {study.hits_path}")
+            return EXIT_OK
+        study = open_study(args.study)
+        if args.study_command == "export":
+            from avatarbench.study.crowd import export_batch
+
+            batch, template = export_batch(study, args.base_url)
+            print(f"upload {batch} as the batch and {template} as the question; publish {study.clips_dir} under "
+                  f"{args.base_url}")
+        elif args.study_command == "import":
+            from avatarbench.study.crowd import import_results
+
+            report = import_results(study, Path(args.file), name=args.name)
+            print(report.summary())
+        elif args.study_command == "serve":
+            from avatarbench.study.web import serve
+
+            serve(study.root, host=args.host, port=args.port)
+        elif args.study_command == "simulate":
+            from avatarbench.study.simulate import simulate_raters
+
+            given = {k: getattr(args, k) for k in ("noise", "not_playing", "metric", "floor")
+                     if getattr(args, k) is not None}  # the rest: the noise model's documented defaults
+            path = simulate_raters(study, raters=args.raters, seed=args.seed, **given)
+            print(f"simulated answers in {path} (labelled simulated; never mixed with human answers)")
+        else:  # score
+            from avatarbench.study.score import score_study, store_study_scores
+            from avatarbench.study.web import sync_answers
+
+            sync_answers(study.root)
+            scores = score_study(study, source=args.source, exclude_flagged=args.exclude_flagged)
+            stored = store_study_scores(study, scores)
+            print(scores.to_json() if args.json else scores.to_markdown())
+            print(f"stored for the suite's tables in {stored}", file=sys.stderr)
+    except (StudyError, SuiteError, FileNotFoundError) as exc:
+        raise CommandError(exc.args[0] if exc.args else str(exc)) from None
+    return EXIT_OK
+
+
+def _add_study_parser(sub) -> None:
+    s = sub.add_parser("study", help="MetaAvatar's perceptual study: clips, HITs, web study, import, scores")
+    ssub = s.add_subparsers(dest="study_command", metavar="STUDY_COMMAND")
+    ssub.required = True
+    b = ssub.add_parser("build", help="render side-by-side clips of stored predictions and write the HITs")
+    b.add_argument("suite", help="the suite whose stored results the clips show (name or YAML)")
+    b.add_argument("--results", default="avatarbench-results", help="results directory")
+    b.add_argument("--reference", default="metaavatar", help="the method every clip compares against")
+    b.add_argument("--out", required=True, help="the study folder to write")
+    b.add_argument("--methods", help="comma-separated methods to compare (default: the suite's avatar methods)")
+    b.add_argument("--raters", type=int, default=3, help="raters per clip (default 3, as MetaAvatar)")
+    b.add_argument("--seed", type=int, default=0, help="seed of the left/right draws and the catch trials")
+    b.add_argument("--budget", help="fitting budget whose cells are shown (default: the largest)")
+    b.add_argument("--max-sequences", type=int, help="at most this many test sequences (default: all)")
+    b.add_argument("--catch-method", default="body-lbs",
+                   help="shown against the ground truth in catch trials (default body-lbs; 'none': no catch trials)")
+    b.add_argument("--catch-share", type=float, default=0.1, help="share of sequences with a catch trial (0.1)")
+    b.add_argument("--fps", type=float, help="playback rate (default: real time, the data's recorded rate)")
+    b.add_argument("--size", type=int, default=256, help="clip height in pixels (default 256)")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    e = ssub.add_parser("export", help="write the crowd-sourcing batch (batch.csv) and question template")
+    e.add_argument("study", help="the study folder")
+    e.add_argument("--base-url", required=True, help="where the clips folder will be published")
+    i = ssub.add_parser("import", help="read a crowd-sourcing batch results file into the study")
+    i.add_argument("study", help="the study folder")
+    i.add_argument("file", help="the platform's batch results CSV")
+    i.add_argument("--name", help="answer-set name (default: the file's stem)")
+    w = ssub.add_parser("serve", help="run the local web study (answers in the study's SQLite database)")
+    w.add_argument("study", help="the study folder")
+    w.add_argument("--host", default="127.0.0.1")
+    w.add_argument("--port", type=int, default=8000)
+    m = ssub.add_parser("simulate", help="answer every HIT by simulated raters (for smoke and CI; labelled)")
+    m.add_argument("study", help="the study folder")
+    m.add_argument("--raters", type=int, default=3)
+    m.add_argument("--noise", type=float, help="log-normal sigma of a rater's error perception (default 0.3)")
+    m.add_argument("--not-playing", type=float, help="probability of a 'not playing' answer (default 0.02)")
+    m.add_argument("--metric", help="the per-frame error a simulated rater perceives (default chamfer_cm)")
+    m.add_argument("--floor", type=float, help="added to each side's error before the noise, in the metric's unit, "
+                                               "so the ground truth can lose (default 0.1)")
+    m.add_argument("--seed", type=int, default=0)
+    c = ssub.add_parser("score", help="perceptual score, Bradley-Terry strengths, agreement, catch trials")
+    c.add_argument("study", help="the study folder")
+    c.add_argument("--json", action="store_true", help="print JSON")
+    c.add_argument("--source", choices=["human", "simulated"], help="whose answers (default: human if any)")
+    c.add_argument("--exclude-flagged", action="store_true", help="drop raters flagged by the catch trials")
+    s.set_defaults(func=cmd_study)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from avatarbench import __version__
 
@@ -519,6 +645,19 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeats", type=int, default=5, help="timed repeats per case (median shown)")
     b.add_argument("--quick", action="store_true", help="smaller meshes and fewer points")
     b.set_defaults(func=cmd_bench)
+
+    g = sub.add_parser("gate", help="compare a run's tables with a stored baseline (exit 1 on a regression)")
+    g.add_argument("results", help="results directory of the run")
+    mode = g.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--baseline", help="the baseline JSON file to compare the run with")
+    mode.add_argument("--write-baseline", metavar="FILE", help="write the run's values and tolerances to FILE (JSON)")
+    g.add_argument("--suite", help="the suite to gate (name or YAML; default: the baseline's, else the store's only one)")
+    g.add_argument("--summary", metavar="OUT.md", help="also write the Markdown summary to this file")
+    g.add_argument("--allow-missing", action="store_true",
+                   help="values in the baseline but not in the run are listed but do not fail the gate")
+    g.set_defaults(func=cmd_gate)
+
+    _add_study_parser(sub)
     return parser
 
 

@@ -11,12 +11,13 @@ from __future__ import annotations
 import io
 import os
 from pathlib import Path
+from typing import Iterable, Sequence
 
 import numpy as np
 
 from avatarbench.datasets.render import Camera, shaded_image
 
-__all__ = ["preview_grid", "sequence_clip", "garment_colors", "GARMENT_MM"]
+__all__ = ["preview_grid", "sequence_clip", "sequence_camera", "write_mp4", "garment_colors", "GARMENT_MM"]
 
 GARMENT_MM = 2.0
 SKIN = np.array([0.86, 0.72, 0.62])
@@ -119,13 +120,81 @@ def preview_grid(dataset_dir: str | Path, out: str | Path, *, n_frames: int = 6,
     return _png(grid, out)
 
 
+# the clip view: yawed 30 degrees, so the body's depth (cloth swing) shows
+CLIP_YAW_DEG = 30.0
+# head room above and below the tallest frame (metres)
+CLIP_MARGIN_M = 0.25
+
+
+def sequence_camera(meshes: Sequence, size: int, *, yaw_deg: float = CLIP_YAW_DEG,
+                    margin: float = CLIP_MARGIN_M, fit_width: bool = True):
+    """The fixed camera of a sequence clip (a `avatarbench.datasets.render.Camera`), framed on
+    ``meshes`` (the sequence's ground-truth clothed meshes): aimed at the mean of their
+    bounding-box centres, the tallest of them plus ``margin`` filling the height; ``size`` px
+    high and two thirds as wide, both rounded down to multiples of 16 (H.264 macroblocks).
+    With ``fit_width`` the image widens (in steps of 16 px) until every mesh fits across it,
+    so raised arms or a kick are not cut off at the edges. Without ``fit_width`` it is `sequence_clip`'s framing."""
+    from avatarbench.datasets.errors import DatasetError
+
+    if not meshes:
+        raise DatasetError("a clip needs at least one frame to frame its camera on")
+    height = max(float(np.ptp(m.vertices[:, 1])) for m in meshes) + margin
+    tile_h = max(16, int(size) // 16 * 16)
+    tile_w = max(16, tile_h * 2 // 3 // 16 * 16)
+    centre = np.mean([m.bounds().mean(axis=0) for m in meshes], axis=0)
+    camera = Camera(width=tile_w, height=tile_h, focal=tile_h * 3.0 / height, yaw_deg=yaw_deg,
+                    target=tuple(float(c) for c in centre))
+    if fit_width:
+        m = camera.cam_to_world
+        points = np.concatenate([mesh.vertices for mesh in meshes]) - m[:3, 3]
+        cam = points @ m[:3, :3]  # world -> camera
+        half = float(np.max(np.abs(camera.focal * cam[:, 0] / np.maximum(cam[:, 2], 1e-6))))
+        needed = int(np.ceil((2 * half + 8) / 16)) * 16  # 4 px of air either side
+        if needed > tile_w:
+            camera = Camera(width=needed, height=tile_h, focal=camera.focal, yaw_deg=yaw_deg, target=camera.target)
+    return camera
+
+
+def write_mp4(out: str | Path, images: Iterable[np.ndarray], fps: float) -> Path:
+    """Write (H, W, 3) uint8 ``images`` as an H.264 MP4 (yuv420p; libx264 from imageio-ffmpeg)
+    at ``fps``, through a temporary file and a rename. Width and height must be even (yuv420p
+    halves the chroma planes); they are kept as they are, never rescaled."""
+    import imageio_ffmpeg
+
+    from avatarbench.datasets.errors import DatasetError
+
+    out = Path(out)
+    images = iter(images)
+    first = next(images, None)
+    if first is None:
+        raise DatasetError(f"{out}: a clip needs at least one frame")
+    h, w = first.shape[:2]
+    if h % 2 or w % 2:
+        raise DatasetError(f"{out}: frames are {w}x{h} px; H.264 yuv420p needs even sizes")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.with_name(f".{out.name}.partial-{os.getpid()}{out.suffix}")
+    writer = imageio_ffmpeg.write_frames(str(partial), (w, h), fps=float(fps), codec="libx264",
+                                         pix_fmt_out="yuv420p", macro_block_size=2, quality=7)
+    try:
+        writer.send(None)
+        for image in (first, *images):
+            if image.shape[:2] != (h, w):
+                raise DatasetError(f"{out}: frame of {image.shape[1]}x{image.shape[0]} px in a {w}x{h} clip")
+            writer.send(np.ascontiguousarray(image, dtype=np.uint8))
+        writer.close()
+        os.replace(partial, out)
+    except BaseException:
+        writer.close()
+        partial.unlink(missing_ok=True)
+        raise
+    return out
+
+
 def sequence_clip(dataset_dir: str | Path, out: str | Path, *, subject: str, action: str, cloth_type: str | None = None,
                   fps: float | None = None, size: int = 320) -> Path:
     """Write an MP4 (H.264, by the ffmpeg that imageio-ffmpeg ships) of one sequence: the body
-    and the clothed frame side by side, from a fixed camera, at the sequence's recorded frame
-    rate unless ``fps`` is given. Written to a temporary file and renamed."""
-    import imageio_ffmpeg
-
+    and the clothed frame side by side, from a fixed camera (`sequence_camera`), at the
+    sequence's recorded frame rate unless ``fps`` is given (`write_mp4`)."""
     from avatarbench.datasets.errors import DatasetError
     from avatarbench.datasets.synthetic import SyntheticCape
 
@@ -141,25 +210,5 @@ def sequence_clip(dataset_dir: str | Path, out: str | Path, *, subject: str, act
     recorded = dataset.manifest.get("sequences", {}).get(subject, {}).get(cloth, {}).get(action, {}).get("fps")
     rate = float(fps or recorded or 10.0)
     frames = [dataset.load(r) for r in refs]
-    height = max(float(np.ptp(f.clothed.vertices[:, 1])) for f in frames) + 0.25
-    tile_h = max(16, int(size) // 16 * 16)
-    tile = (tile_h * 2 // 3 // 16 * 16, tile_h)
-    centre = np.mean([f.clothed.bounds().mean(axis=0) for f in frames], axis=0)
-    cam = Camera(width=tile[0], height=tile[1], focal=tile[1] * 3.0 / height, yaw_deg=30.0, target=tuple(centre))
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    partial = out.with_name(f".{out.name}.partial-{os.getpid()}{out.suffix}")
-    writer = imageio_ffmpeg.write_frames(str(partial), (2 * tile[0], tile[1]), fps=rate, codec="libx264",
-                                         pix_fmt_out="yuv420p", macro_block_size=16, quality=7)
-    try:
-        writer.send(None)
-        for f in frames:
-            body, clothed = _pair(dataset, f, cam)
-            writer.send(np.ascontiguousarray(np.concatenate([body, clothed], axis=1)))
-        writer.close()
-        os.replace(partial, out)
-    except BaseException:
-        writer.close()
-        partial.unlink(missing_ok=True)
-        raise
-    return out
+    cam = sequence_camera([f.clothed for f in frames], size, fit_width=False)
+    return write_mp4(out, (np.concatenate(_pair(dataset, f, cam), axis=1) for f in frames), rate)

@@ -15,6 +15,10 @@ Ranking (which rows may be bold): a method the registry knows is ranked as its s
 (``ranked=False`` keeps the ground-truth oracle out). A method the registry does not know or
 cannot load (a third-party package uninstalled since the run, an import that fails) keeps its
 rows and is ranked, unless its stored runs record ``ranked`` false, and a note names it.
+
+Perceptual scores: a table with ``perceptual: true`` shows the PS of the suite's perceptual
+study stored in the store (`stored_perceptual`: ``perceptual/<suite>-<source>.json``, written
+by `avatarbench study score`), human raters' where stored, else simulated raters'; never both.
 """
 from __future__ import annotations
 
@@ -25,10 +29,14 @@ from typing import Callable, Protocol
 import pandas as pd
 
 from avatarbench.leaderboard.table_spec import TableSpec
-from avatarbench.leaderboard.tables import aggregate, render_table, table_rows
+from avatarbench.leaderboard.tables import aggregate, perceptual_column, render_table, table_rows
 
 __all__ = ["SuiteDefinition", "StoredResults", "ReportTable", "SuiteReport", "read_results", "suite_runs",
-           "current_revision_runs", "ranked_methods", "suite_report", "store_reports", "store_notes"]
+           "current_revision_runs", "ranked_methods", "suite_report", "store_reports", "store_notes",
+           "perceptual_path", "stored_perceptual", "PERCEPTUAL_SOURCES"]
+
+# the answer sources of a perceptual study, the one a table prefers first
+PERCEPTUAL_SOURCES = ("human", "simulated")
 
 
 class SuiteDefinition(Protocol):
@@ -86,11 +94,13 @@ class ReportTable:
     aggregated: pd.DataFrame
     ranked: frozenset[str]
     row_order: tuple[str, ...]
+    perceptual: dict | None = None
 
     def render(self, fmt: str = "md") -> str:
-        """The table in Markdown, LaTeX, HTML or CSV (`tables.FORMATS`)."""
+        """The table in Markdown, LaTeX, HTML or CSV (`tables.FORMATS`), with a ``ps`` column
+        when it has ``perceptual`` scores."""
         return render_table(self.aggregated, self.spec, fmt=fmt, ranked=set(self.ranked),
-                            row_order=list(self.row_order))
+                            row_order=list(self.row_order), perceptual=self.perceptual)
 
     def render_reported(self, fmt: str = "md") -> str | None:
         """The paper's own numbers printed beside this table (``reported``), or None."""
@@ -252,6 +262,34 @@ def _shown_spec(spec: TableSpec, suite: SuiteDefinition, runs: pd.DataFrame) -> 
     return replace(spec, title=title, column_order=spec.column_order or tuple(suite.order(spec.columns)))
 
 
+def perceptual_path(results_dir: str | Path, suite: str, source: str) -> Path:
+    """Where a suite's perceptual-study scores from one answer source lie in a results store."""
+    return Path(results_dir) / "perceptual" / f"{suite}-{source}.json"
+
+
+def stored_perceptual(results_dir: str | Path, suite: str) -> tuple[dict | None, list[str]]:
+    """The study scores a suite's ``perceptual: true`` tables show: human raters' where stored,
+    else simulated raters' (the other source is never shown beside them), or None; and a
+    note for a scores file that cannot be used (then none is shown, so a broken human file
+    never lets simulated numbers stand in for it)."""
+    import json
+
+    for source in PERCEPTUAL_SOURCES:
+        path = perceptual_path(results_dir, suite, source)
+        if not path.is_file():
+            continue
+        try:
+            scores = json.loads(path.read_text())
+            if scores["source"] != source or scores["study"]["suite"] != suite:
+                raise ValueError(f"it holds suite {scores['study']['suite']!r}, source {scores['source']!r}")
+            perceptual_column(scores)  # everything the column shows is there
+        except (OSError, ValueError, KeyError, TypeError, ZeroDivisionError) as exc:
+            return None, [f"perceptual scores {path} cannot be read ({type(exc).__name__}: {exc}) and are not shown; "
+                          "`avatarbench study score` writes them again"]
+        return scores, []
+    return None, []
+
+
 def suite_report(results: StoredResults, suite: SuiteDefinition, *, suite_note: str | None = None) -> SuiteReport:
     """``suite``'s tables from ``results``; ``suite_note`` says the suite file changed since
     its runs (`stored_suite`'s note) and leads the notes."""
@@ -262,12 +300,16 @@ def suite_report(results: StoredResults, suite: SuiteDefinition, *, suite_note: 
     cells = runs["cell"] if "cell" in runs.columns else pd.Series(dtype=str)
     scores = results.scores[results.scores["cell"].isin(cells)] if not results.scores.empty else results.scores
     timings = results.timings[results.timings["cell"].isin(cells)] if not results.timings.empty else results.timings
+    perceptual, perceptual_notes = (stored_perceptual(results.root, suite.name)
+                                    if any(spec.perceptual for spec in suite.tables) else (None, []))
     tables = []
     for spec in suite.tables:
         spec = _shown_spec(spec, suite, runs)
         rows = table_rows(spec, scores, runs, timings)
-        tables.append(ReportTable(spec, rows, runs, aggregate(rows, spec), ranked, tuple(suite.order(spec.rows))))
+        tables.append(ReportTable(spec, rows, runs, aggregate(rows, spec), ranked, tuple(suite.order(spec.rows)),
+                                  perceptual if spec.perceptual else None))
     notes = ([f"{suite_note}; the tables follow the file as it is now"] if suite_note else [])
+    notes += perceptual_notes
     notes += (_unlisted_note(results.runs, listed, suite) + _revision_notes(stale) + _budget_note(n_old_budgets)
               + unknown + _failed_note(runs))
     return SuiteReport(suite, runs, scores, timings, tuple(tables), tuple(notes))

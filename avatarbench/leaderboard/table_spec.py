@@ -15,7 +15,7 @@ __all__ = ["TableSpec", "TableSpecError", "TABLE_FIELDS", "TABLE_KEYS", "TABLE_S
 TABLE_FIELDS = ("method", "subject", "cloth_type", "budget", "seed", "split", "stage", "iteration", "view", "action",
                 "frame", "device", "subject_cloth")
 TABLE_KEYS = ("name", "title", "rows", "columns", "metrics", "where", "source", "plot", "average", "reported",
-              "column_order")
+              "column_order", "perceptual")
 TABLE_SOURCES = ("scores", "timings")
 PLOTS = ("budget", "convergence", "bars")
 
@@ -41,6 +41,11 @@ class TableSpec:
     names a table of `avatarbench.leaderboard.reported` printed beside this one (the paper's
     own numbers on its own data, labelled as such). ``column_order`` lists column values to
     show first, in that order (e.g. the registration stages); others follow as they appear.
+    ``perceptual: true`` (rows ``method`` only) adds a column ``ps``: each method's perceptual
+    score against the study's reference with its 95% interval, from the study scores stored
+    in the results store (``perceptual/<suite>-<source>.json``, `avatarbench study score`;
+    human raters' where stored, else simulated raters', never both), its header naming the
+    source and the numbers of clips and raters; without stored scores the table is as without.
 
     Making one checks it: a `TableSpecError` names an undeclared metric, an unknown field,
     source, plot or reported table.
@@ -57,6 +62,7 @@ class TableSpec:
     average: bool = False
     reported: str | None = None
     column_order: tuple[str, ...] = ()
+    perceptual: bool = False
 
     def __post_init__(self) -> None:
         for key in self.metrics:
@@ -79,6 +85,9 @@ class TableSpec:
             if self.reported not in reported_tables():
                 raise TableSpecError(f"table {self.name!r}: unknown reported table {self.reported!r}; "
                                      f"known: {', '.join(reported_tables())}")
+        if self.perceptual and (self.rows != "method" or self.source != "scores"):
+            raise TableSpecError(f"table {self.name!r}: perceptual: true needs rows: method on scores (the perceptual "
+                                 "score is a method's)")
 
     def _check_where_values(self) -> None:
         """A ``where`` on budget or split names a value score rows can hold (the names of
@@ -118,6 +127,7 @@ class TableSpec:
                        where={k: str(v) for k, v in (entry.get("where") or {}).items()},
                        source=entry.get("source", "scores"), plot=entry.get("plot"),
                        average=bool(entry.get("average", False)), reported=entry.get("reported"),
-                       column_order=tuple(str(c) for c in entry.get("column_order") or ()))
+                       column_order=tuple(str(c) for c in entry.get("column_order") or ()),
+                       perceptual=bool(entry.get("perceptual", False)))
         except (KeyError, TypeError) as exc:
             raise TableSpecError(f"{label}: {exc}") from exc

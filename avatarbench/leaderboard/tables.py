@@ -14,8 +14,8 @@ import pandas as pd
 from avatarbench.leaderboard.table_spec import TableSpec
 from avatarbench.metrics.declarations import metric_info, stage_metric
 
-__all__ = ["aggregate", "render_table", "bootstrap_interval", "stage_times", "table_rows", "FORMATS", "FAILED_MARK",
-           "FAILED_NOTE"]
+__all__ = ["aggregate", "render_table", "bootstrap_interval", "stage_times", "table_rows", "perceptual_column",
+           "FORMATS", "FAILED_MARK", "FAILED_NOTE"]
 
 FORMATS = ("md", "tex", "html", "csv")
 # how a declared aggregation reduces a subject's frames; a share is the mean of 0/1 flags
@@ -116,17 +116,62 @@ def _wide(agg: pd.DataFrame, spec: TableSpec, ranked: set[str], digits: int,
     return text, best
 
 
+def perceptual_column(scores: dict) -> tuple[str, dict[str, str], str]:
+    """A table's ``ps`` column from a study's stored scores (`avatarbench.study.score`'s JSON):
+    its header naming the raters (simulated or human) and the numbers of clips and of answers
+    (clips x raters where every clip has as many, ``answers_per_clip``), the
+    cell of each method in the study ("0.43 [0.31, 0.55]", the reference's "0.50"), and the note
+    saying what the numbers are."""
+    reference, simulated = scores["study"]["reference"], bool(scores.get("simulated"))
+    raters = "simulated raters" if simulated else "human raters"
+    ref = scores["ps"][reference]
+    clips, answers = int(ref["clips"]), int(ref["answers"])
+    spread = scores.get("answers_per_clip") or {}
+    if clips and spread.get("min") == spread.get("max") is not None:  # the same number of raters on every clip
+        per_clip = f"{clips} clips x {int(spread['max'])}"
+    else:
+        per_clip = f"{clips} clips, {answers} answers"
+    cells = {}
+    for method, entry in scores["ps"].items():
+        lo, hi = entry["ci95"]
+        if method == reference:
+            cells[method] = f"{entry['ps']:.2f}"
+        elif entry["ps"] is None:
+            cells[method] = "-"
+        else:
+            interval = f" [{lo:.2f}, {hi:.2f}]" if lo is not None and hi is not None else ""
+            cells[method] = f"{entry['ps']:.2f}{interval}"
+    note = (f"PS: perceptual score against {reference} from {raters} (MetaAvatar supp. Sec. 5, P / (A - N): the "
+            "share of answers choosing the method over the reference, 'not playing' left out); the reference's is "
+            "0.5 and below 0.5 the reference looked more realistic; 95% bootstrap interval over clips; '-': not in "
+            "the study")
+    if simulated:
+        note += ("; simulated raters: answers computed from the per-frame errors with noise (`avatarbench study "
+                 "simulate`), not people's judgements")
+    return f"PS ({raters}; {per_clip})", cells, note
+
+
 def render_table(agg: pd.DataFrame, spec: TableSpec, *, fmt: str = "md", ranked: set[str] | None = None,
-                 digits: int = 3, row_order: list | None = None) -> str:
+                 digits: int = 3, row_order: list | None = None, perceptual: dict | None = None) -> str:
     """Render an aggregated table; ``ranked`` names the rows that may be marked best;
-    ``row_order`` (e.g. the suite's method order) orders the rows it names first."""
+    ``row_order`` (e.g. the suite's method order) orders the rows it names first;
+    ``perceptual`` (a study's stored scores) adds the ``ps`` column (`perceptual_column`)."""
     if fmt not in FORMATS:
         raise ValueError(f"unknown table format {fmt!r}; use one of {', '.join(FORMATS)}")
     if agg.empty:
         return f"{spec.title}: no results yet\n"
     ranked = set(agg["row"]) if ranked is None else ranked
     text, best = _wide(agg, spec, ranked, digits, row_order)
-    headers = [f"{m} {metric_info(m).arrow} {c}".strip() if m != "n" else "n" for m, c in text.columns]
+    ps_header, notes = None, []
+    if perceptual is not None:  # before n; never bold, as the best-value marks are the metrics' own
+        ps_header, ps_cells, ps_note = perceptual_column(perceptual)
+        n_text = text.pop(("n", ""))
+        text[("ps", "")] = [ps_cells.get(str(r), "-") for r in text.index]
+        text[("n", "")] = n_text
+        best = best.reindex(columns=text.columns, fill_value=False)
+        notes.append(ps_note)
+    headers = [ps_header if m == "ps" else f"{m} {metric_info(m).arrow} {c}".strip() if m != "n" else "n"
+               for m, c in text.columns]
     if fmt == "csv":
         flat = text.copy()
         flat.columns = headers
@@ -137,20 +182,21 @@ def render_table(agg: pd.DataFrame, spec: TableSpec, *, fmt: str = "md", ranked:
         shown[col] = [bold.format(v) if b else v for v, b in zip(text[col], best[col])]
     shown.columns = headers
     shown = shown.rename_axis(spec.rows).reset_index()
-    any_failed = "failed" in agg.columns and bool((agg["failed"] > 0).any())
+    if "failed" in agg.columns and bool((agg["failed"] > 0).any()):
+        notes.insert(0, FAILED_NOTE)
     if fmt == "md":
         lines = ["| " + " | ".join(shown.columns) + " |", "|" + "---|" * len(shown.columns)]
         lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in shown.itertuples(index=False)]
-        note = f"\n{FAILED_NOTE}\n" if any_failed else ""
+        note = "".join(f"\n{n}\n" for n in notes)
         return f"**{spec.title}**\n\n" + "\n".join(lines) + "\n" + note
     if fmt == "tex":
         tex = shown.to_latex(index=False, escape=False, caption=spec.title, label=f"tab:{spec.name}")
-        return tex + (f"% {FAILED_NOTE}\n" if any_failed else "")
+        return tex + "".join(f"% {n}\n" for n in notes)
     import html
 
     table = shown.to_html(index=False, escape=False, border=0, classes="results")
     table = table.replace(">", f"><caption>{html.escape(spec.title)}</caption>", 1)
-    return table + (f"<p class='note'>{html.escape(FAILED_NOTE)}</p>" if any_failed else "")
+    return table + "".join(f"<p class='note'>{html.escape(n)}</p>" for n in notes)
 
 
 def stage_times(runs: pd.DataFrame, timings: pd.DataFrame) -> pd.DataFrame:

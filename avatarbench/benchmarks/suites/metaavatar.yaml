@@ -30,6 +30,7 @@ tables:
     columns: split
     metrics: [chamfer_cm, p2s_cm, normal_consistency, iou]
     where: {budget: all}
+    perceptual: true  # a PS column once `avatarbench study score` stored a study of this suite
   - name: budgets-interpolation
     title: Data budget (which fine-tuning frames are kept), interpolation
     rows: method

@@ -35,6 +35,7 @@ tables:
     columns: split
     metrics: [chamfer_cm, p2s_cm, normal_consistency, iou]
     where: {budget: all}
+    perceptual: true  # a PS column once `avatarbench study score` stored a study of this suite
   - name: timing
     title: Fine-tuning time (s) per subject/cloth type, every frame
     source: timings

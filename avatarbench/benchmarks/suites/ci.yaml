@@ -1,0 +1,40 @@
+# The CI regression-gate benchmark (`avatarbench run ci`, then `avatarbench gate`; docs/gate.md):
+# the reference baselines, one learned avatar method (SIREN, the MetaAvatar family's cheapest
+# member with its own meta-learning) and Chamfer fitting for registration, all at their `smoke`
+# presets on the smoke synthetic-cape data, under MetaAvatar's and LVD's protocols. Sized for
+# under 5 minutes cold on two CPU cores: by the smoke suite's per-cell times (docs/results/
+# smoke.md) about 2.5 minutes of cells (SIREN's, with the skinning networks it trains, about 2),
+# plus about a minute each for Anny's cache and the data; every fitting frame, every fourth
+# query frame of each split, every eighth frame registered. Deterministic: fixed data and method
+# seeds; two runs into fresh results directories gave bit-identical gate values.
+# Timing tables are left out on purpose: wall seconds vary from machine to machine and are no
+# thing to gate on.
+name: ci
+description: Reference baselines, SIREN and Chamfer fitting at their smoke presets on synthetic-cape smoke, for the CI regression gate.
+dataset: {name: synthetic-cape, preset: smoke, seed: 0}
+protocol: metaavatar-cape-v1
+methods:
+  - {name: gt-oracle, preset: smoke}
+  - {name: body-lbs, preset: smoke}
+  - {name: nearest-frame, preset: smoke}
+  - {name: siren, preset: smoke}
+  - {name: chamfer-fit, preset: smoke}
+registration: {protocol: lvd-registration-v1, frame_stride: 8}
+budgets: [all]
+seeds: [0]
+eval_splits: [interpolation, extrapolation]
+eval_frame_stride: 4
+tables:
+  - name: main
+    title: MetaAvatar protocol on synthetic-cape (smoke), fine-tuning on every frame, every fourth query frame
+    rows: method
+    columns: split
+    metrics: [chamfer_cm, p2s_cm, normal_consistency, iou]
+    where: {budget: all}
+  - name: registration
+    title: Body registration of simulated scans (LVD Table 2 layout), every eighth frame
+    rows: method
+    columns: stage
+    column_order: [body, body+d]
+    metrics: [joint_error_cm, vertex_error_cm, v2s_recon_to_scan_mm, v2s_scan_to_recon_mm]
+    where: {split: test}

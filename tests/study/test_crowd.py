@@ -1,0 +1,138 @@
+"""Crowd-sourcing: the upload batch and question template, and importing a batch's results."""
+from html.parser import HTMLParser
+
+import pandas as pd
+import pytest
+
+from avatarbench.study.crowd import export_batch, import_results
+from avatarbench.study.folder import ANSWER_COLUMNS, StudyError
+
+
+class _Inputs(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.inputs, self.tags = [], []
+
+    def handle_starttag(self, tag, attrs):
+        self.tags.append(tag)
+        if tag == "input":
+            self.inputs.append(dict(attrs))
+
+
+def test_export_lists_every_clip_with_its_url_and_a_template_with_three_choices(built_study):
+    hits = built_study.hits()
+    assert (hits["kind"] == "catch").any()
+    for base in ("https://example.org/s1", "https://example.org/s1/"):
+        batch_path, question_path = export_batch(built_study, base)
+        batch = pd.read_csv(batch_path, dtype=str)
+        assert list(batch.columns) == ["clip_id", "video_url"]
+        assert sorted(batch["clip_id"]) == sorted(hits["clip_id"])  # catch trials too
+        assert all(url == f"https://example.org/s1/clips/{c}.mp4" for c, url in zip(batch["clip_id"],
+                                                                                      batch["video_url"]))
+    assert batch_path == built_study.root / "crowd" / "batch.csv"
+    page = question_path.read_text()
+    parser = _Inputs()
+    parser.feed(page)
+    radios = [i for i in parser.inputs if i.get("type") == "radio"]
+    assert [(r["name"], r["value"]) for r in radios] == [("choice", "left"), ("choice", "right"),
+                                                          ("choice", "not_playing")]
+    hidden = [i for i in parser.inputs if i.get("type") == "hidden"]
+    assert hidden == [{"type": "hidden", "name": "clip_id", "value": "${clip_id}"}]
+    assert "video" in parser.tags and 'src="${video_url}"' in page
+    assert "Cloth-deformation Evaluation" in page and "Not playing" in page and "more realistic" in page
+    assert 'form-action="submit"' in page
+    for name in ("body-lbs", "nearest-frame", "ground-truth"):
+        assert name not in page and name not in batch_path.read_text()  # nothing says which side is which
+
+
+def test_export_refuses_a_relative_base_url(built_study):
+    with pytest.raises(StudyError, match="not an absolute URL"):
+        export_batch(built_study, "clips")
+
+
+def _results(rows: list[tuple], extra: bool = True) -> pd.DataFrame:
+    """A batch results file as a crowd platform writes it (with columns the import ignores)."""
+    frame = pd.DataFrame(rows, columns=["HITId", "AssignmentId", "WorkerId", "Input.clip_id", "Answer.choice",
+                                        "SubmitTime"])
+    if extra:
+        frame.insert(0, "Title", "Cloth-deformation Evaluation")
+        frame["Input.video_url"] = "https://example.org/x.mp4"
+        frame["Reward"] = "$0.05"
+    return frame
+
+
+@pytest.fixture
+def answered(built_study, tmp_path):
+    """A hand-made results file: 3 good answers, a duplicate, an unknown clip and a bad choice."""
+    hits = built_study.hits().set_index("clip_id")
+    a, b = list(hits.index[:2])
+    rows = [
+        ("H1", "A1", "W1", a, "left", "Wed Dec 16 06:40:00 PST 2026"),     # line 2
+        ("H2", "A2", "W1", b, "right", "Wed Dec 16 06:30:10 PST 2026"),    # line 3: W1's first answer
+        ("H1", "A3", "W2", a, "not_playing", "Wed Dec 16 07:00:00 PST 2026"),  # line 4
+        ("H1", "A4", "W2", a, "right", "Wed Dec 16 07:05:00 PST 2026"),    # line 5: W2 answers clip a again
+        ("H9", "A5", "W3", "0000000000", "left", ""),                      # line 6: no such clip
+        ("H2", "A6", "W3", b, "maybe", ""),                                # line 7: not a choice
+    ]
+    path = tmp_path / "batch1.csv"
+    _results(rows).to_csv(path, index=False)
+    return built_study, path, hits, a, b
+
+
+def test_import_accepts_good_answers_and_reports_the_rest(answered):
+    study, path, hits, a, b = answered
+    report = import_results(study, path)
+    assert (len(report.accepted), len(report.duplicates), len(report.unknown_clips), len(report.invalid)) == \
+        (3, 1, 1, 1)
+    assert [r.line for r in report.duplicates] == [5] and report.duplicates[0].worker_id == "W2"
+    assert [r.line for r in report.unknown_clips] == [6] and report.unknown_clips[0].clip_id == "0000000000"
+    assert [r.line for r in report.invalid] == [7] and report.invalid[0].choice == "maybe"
+    assert report.path == study.root / "answers" / "crowd-batch1.csv" and report.name == "crowd-batch1"
+    stored = pd.read_csv(report.path, dtype=str, keep_default_na=False)
+    assert list(stored.columns) == list(ANSWER_COLUMNS)
+    got = {(r.worker_id, r.clip_id): r for r in stored.itertuples()}
+    assert set(got) == {("W1", a), ("W1", b), ("W2", a)}
+    assert got[("W1", a)].choice == "left" and got[("W1", a)].chosen_method == hits.loc[a, "left_method"]
+    assert got[("W1", b)].choice == "right" and got[("W1", b)].chosen_method == hits.loc[b, "right_method"]
+    assert got[("W2", a)].choice == "not_playing" and got[("W2", a)].chosen_method == ""
+    assert hits.loc[a, "left_method"] != hits.loc[a, "right_method"]
+    assert {r.source for r in got.values()} == {"human"} and {r.origin for r in got.values()} == {"crowd"}
+    assert got[("W1", b)].answered_at == "2026-12-16T14:30:10+00:00"  # PST is UTC-8
+    assert (got[("W1", b)].position, got[("W1", a)].position, got[("W2", a)].position) == ("1", "2", "1")
+    assert got[("W2", a)].assignment_id == "A3"  # the first of W2's two answers is kept
+    assert len(study.answers(source="human")) == 3
+    text = report.summary()
+    assert "accepted 3" in text and "1 duplicate" in text and "1 unknown clip" in text and "1 invalid" in text
+    assert "line 5" in text and "line 6" in text and "line 7" in text
+
+
+def test_reimport_replaces_its_set_and_other_sets_duplicates_are_rejected(answered):
+    study, path, _, a, b = answered
+    first = pd.read_csv(import_results(study, path).path, dtype=str)
+    again = import_results(study, path)
+    assert len(again.accepted) == 3 and not any(r.reason.startswith("this worker's answer") for r in again.duplicates)
+    pd.testing.assert_frame_equal(pd.read_csv(again.path, dtype=str), first)
+    assert [p.name for p in study.answer_files()] == ["crowd-batch1.csv"]
+    other = import_results(study, path, name="second")
+    assert other.path.name == "crowd-second.csv" and len(other.accepted) == 0
+    assert sorted(r.line for r in other.duplicates) == [2, 3, 4, 5]
+    assert all("answer set 'crowd-batch1'" in r.reason for r in other.duplicates)  # W2 answered clip a there
+    assert len(study.answers(source="human")) == 3
+
+
+def test_a_results_file_missing_a_column_is_refused(answered, tmp_path):
+    study, path, *_ = answered
+    frame = pd.read_csv(path, dtype=str).drop(columns=["Answer.choice"])
+    bad = tmp_path / "bad.csv"
+    frame.to_csv(bad, index=False)
+    with pytest.raises(StudyError, match=r"bad.csv: missing required column\(s\) Answer.choice"):
+        import_results(study, bad)
+    assert study.answer_files() == []
+
+
+def test_a_results_file_of_another_study_is_refused(built_study, tmp_path):
+    path = tmp_path / "foreign.csv"
+    _results([("H1", "A1", "W1", "aaaaaaaaaa", "left", ""), ("H2", "A2", "W1", "bbbbbbbbbb", "right", "")],
+             extra=False).to_csv(path, index=False)
+    with pytest.raises(StudyError, match="none of its 2 answers' clips"):
+        import_results(built_study, path)
