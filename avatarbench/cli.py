@@ -264,6 +264,7 @@ def print_dataset_stats(stats: dict, *, as_json: bool = False) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from avatarbench.benchmarks.executors import ExecutorError, make_executor, slurm_options
     from avatarbench.benchmarks.runner import run_suite
     from avatarbench.metrics.volume import FALLBACK_POINTS
     from avatarbench.benchmarks.suite import SuiteError, load_suite
@@ -273,11 +274,22 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         suite = load_suite(args.suite)
         methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
+        if args.dry_run and args.executor != "slurm":
+            raise CommandError("--dry-run prints the sbatch scripts of --executor slurm; it needs that executor")
+        slurm = (slurm_options(args.slurm_profile, partition=args.slurm_partition, time=args.slurm_time,
+                               gpus=args.slurm_gpus, cpus=args.slurm_cpus, mem=args.slurm_mem)
+                 if args.executor == "slurm" else None)
+        executor = make_executor(args.executor, jobs=args.jobs, device=args.device, results_dir=args.results,
+                                 ray_address=args.ray_address, slurm=slurm, dry_run=args.dry_run)
         summary = run_suite(suite, results_dir=args.results, data_dir=args.data_dir, methods=methods,
                             overwrite=args.overwrite, jobs=args.jobs, device=args.device,
-                            progress=not args.quiet)
-    except (SuiteError, DatasetError, MethodNotFound, ValueError) as exc:
+                            progress=not args.quiet, executor=executor)
+    except (SuiteError, DatasetError, MethodNotFound, ExecutorError, ValueError) as exc:
         raise CommandError(exc.args[0] if exc.args else str(exc)) from None
+    if args.dry_run:
+        print(f"{suite.name}: {summary.total - summary.skipped} cells would be submitted; nothing submitted "
+              "(--dry-run)", file=sys.stderr)
+        return EXIT_OK
     repaired = f", {len(summary.repaired)} of them damaged and re-run" if summary.repaired else ""
     print(f"{suite.name}: {summary.total} cells, {summary.ran} run{repaired}, {summary.skipped} already stored, "
           f"{summary.failed} failed; results in {args.results}", file=sys.stderr)
@@ -576,6 +588,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--overwrite", action="store_true", help="re-run cells that are already stored")
     r.add_argument("--jobs", type=int, default=1, help="parallel worker processes (same results as 1)")
     r.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch device for methods")
+    r.add_argument("--executor", default="local", choices=["local", "ray", "slurm"],
+                   help="where cells run: local processes, a Ray cluster, a Slurm job array (docs/scale-out.md)")
+    r.add_argument("--ray-address", help="a running Ray cluster (host:port, ray://host:10001, auto); default: a local one")
+    r.add_argument("--slurm-partition", help="Slurm partition")
+    r.add_argument("--slurm-time", help="time limit per cell: minutes or h:m:s")
+    r.add_argument("--slurm-gpus", type=int, help="GPUs per cell")
+    r.add_argument("--slurm-cpus", type=int, help="CPUs (and torch threads) per cell")
+    r.add_argument("--slurm-mem", help="memory per cell: GiB or e.g. 16G")
+    r.add_argument("--slurm-profile", metavar="FILE", help="a YAML of the Slurm options; the flags override it")
+    r.add_argument("--dry-run", action="store_true", help="with --executor slurm: print the sbatch scripts, submit nothing")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     r.set_defaults(func=cmd_run)
 

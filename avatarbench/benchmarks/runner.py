@@ -27,7 +27,10 @@ import pandas as pd
 from avatarbench.benchmarks.denormals import flush_denormals
 from avatarbench.benchmarks.suite import Suite
 
-__all__ = ["Cell", "expand_cells", "run_suite", "RunSummary"]
+__all__ = ["Cell", "expand_cells", "run_cell", "run_suite", "store_failed_cell", "RunSummary"]
+
+# a cell's timings table: one row per harness stage
+TIMING_COLUMNS = ["stage", "wall_s", "cpu_s", "peak_memory_mb"]
 
 
 @dataclass(frozen=True)
@@ -193,7 +196,7 @@ def run_cell(cell: Cell, dataset_locator: dict, results_dir: str, suite_name: st
 
     from avatarbench.benchmarks.tasks import SCORE_COLUMNS, CellContext, task_for, timed_predict
     from avatarbench.datasets.registry import reopen_dataset
-    from avatarbench.leaderboard.store import ResultsStore, provenance
+    from avatarbench.leaderboard.store import ResultsStore
     from avatarbench.methods.observations import observe
     from avatarbench.methods.registry import get_method
     from avatarbench.metrics.protocols import get_protocol
@@ -232,7 +235,21 @@ def run_cell(cell: Cell, dataset_locator: dict, results_dir: str, suite_name: st
         timings.append(clock)
     except Exception as exc:
         status, error = "failed", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"
-    run = {
+    run = _run_row(cell, dataset_locator, suite_name, eval_splits, device, suite_source, suite_text, status=status,
+                   error=error, method_version=method_version, ranked=ranked, n_fit_frames=n_fit_frames,
+                   started=started, duration_s=time.perf_counter() - t0)
+    scores = pd.DataFrame(rows, columns=SCORE_COLUMNS)
+    store.write_cell(cell.key, run, scores, pd.DataFrame(timings, columns=TIMING_COLUMNS))
+    return status
+
+
+def _run_row(cell: Cell, dataset_locator: dict, suite_name: str, eval_splits: tuple[str, ...], device: str,
+             suite_source: str, suite_text: str, *, status: str, error: str | None, method_version, ranked,
+             n_fit_frames, started: datetime, duration_s: float) -> dict:
+    """A cell's runs row: identity, config, the suite, status and provenance."""
+    from avatarbench.leaderboard.store import provenance
+
+    return {
         "method": cell.method, "method_version": method_version, "ranked": ranked, "preset": cell.preset,
         "method_config": dict(cell.params),
         "subject": cell.subject, "cloth_type": cell.cloth_type, "budget": str(cell.budget), "seed": cell.seed,
@@ -245,22 +262,47 @@ def run_cell(cell: Cell, dataset_locator: dict, results_dir: str, suite_name: st
         "eval_splits": list(eval_splits), "dataset_path": dataset_locator.get("path", dataset_locator.get("root")),
         "status": status, "error": error, "started": started.isoformat(), "device": device,
         "n_fit_frames": n_fit_frames,
-        "duration_s": time.perf_counter() - t0, **provenance(),
+        "duration_s": duration_s, **provenance(),
     }
-    scores = pd.DataFrame(rows, columns=SCORE_COLUMNS)
-    store.write_cell(cell.key, run, scores, pd.DataFrame(timings, columns=["stage", "wall_s", "cpu_s", "peak_memory_mb"]))
-    return status
+
+
+def store_failed_cell(cell: Cell, dataset_locator: dict, results_dir: str, suite_name: str,
+                      eval_splits: tuple[str, ...], device: str = "cpu", suite_source: str = "",
+                      suite_text: str = "", *, error: str) -> None:
+    """Store ``cell`` as failed with ``error`` (same arguments as `run_cell`): for a worker that
+    died before `run_cell` could store the cell itself (killed by its scheduler, out of memory),
+    so the cell is listed as failed and the next run runs it again."""
+    from avatarbench.benchmarks.tasks import SCORE_COLUMNS
+    from avatarbench.leaderboard.store import ResultsStore
+
+    method_version = ranked = None
+    try:
+        from avatarbench.methods.registry import get_method
+
+        spec = get_method(cell.method).spec
+        method_version, ranked = spec.version, spec.ranked
+    except Exception:  # the run row is still worth writing without them
+        pass
+    run = _run_row(cell, dataset_locator, suite_name, eval_splits, device, suite_source, suite_text, status="failed",
+                   error=error, method_version=method_version, ranked=ranked, n_fit_frames=None,
+                   started=datetime.now(timezone.utc), duration_s=0.0)
+    ResultsStore(results_dir).write_cell(cell.key, run, pd.DataFrame(columns=SCORE_COLUMNS),
+                                         pd.DataFrame(columns=TIMING_COLUMNS))
 
 
 def run_suite(suite: Suite, *, results_dir: str | Path, data_dir: str | Path | None = None,
               methods: list[str] | None = None, overwrite: bool = False, jobs: int = 1,
-              device: str = "cpu", progress: bool = True) -> RunSummary:
+              device: str = "cpu", progress: bool = True, executor=None) -> RunSummary:
     """Run every cell of ``suite`` that is not stored yet (all with ``overwrite``).
 
     ``device`` is handed to each method (``cpu`` or ``cuda``); it is not part of the cell key.
+    ``executor`` (an `avatarbench.benchmarks.executors.Executor`: local processes, Ray,
+    Slurm) runs the cells; by default ``jobs`` local processes. Whichever runs them, one cell
+    per method that trains across subjects runs first, so the others load its checkpoint.
     """
     from tqdm import tqdm
 
+    from avatarbench.benchmarks.executors import LocalExecutor
     from avatarbench.datasets.registry import open_dataset
     from avatarbench.leaderboard.store import ResultsStore
 
@@ -297,33 +339,28 @@ def run_suite(suite: Suite, *, results_dir: str | Path, data_dir: str | Path | N
             summary.failures.append((cell.method, cell.label(), cell.key, _last_error_line(error)))
         bar.update(1)
 
-    if jobs <= 1:
-        for cell in todo:
-            bar.set_postfix_str(cell.label())
-            done(cell, run_cell(cell, *args))
-    else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
+    def started(cell: Cell) -> None:
+        bar.set_postfix_str(cell.label())
 
-        from avatarbench.methods.registry import get_method
+    executor = executor if executor is not None else LocalExecutor(jobs)
+    try:
+        if executor.prepare_first:
+            from avatarbench.methods.registry import get_method
 
-        # One cell per method that trains across subjects runs first, here, so the workers
-        # load its checkpoint instead of all training it at once.
-        first_of = {}
-        for cell in todo:
-            if cell.method not in first_of and get_method(cell.method).needs_prepare():
-                first_of[cell.method] = cell
-        for cell in first_of.values():
-            bar.set_postfix_str(cell.label())
-            done(cell, run_cell(cell, *args))
-        todo = [c for c in todo if c not in first_of.values()]
-
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-            futures = {pool.submit(run_cell, cell, *args): cell for cell in todo}
-            for fut in as_completed(futures):
-                bar.set_postfix_str(futures[fut].label())
-                done(futures[fut], fut.result())
-    bar.close()
+            # One cell per method that trains across subjects runs first, so the workers
+            # load its checkpoint instead of all training it at once.
+            first_of = {}
+            for cell in todo:
+                if cell.method not in first_of and get_method(cell.method).needs_prepare():
+                    first_of[cell.method] = cell
+            for cell, status in executor.run_prepare_wave(list(first_of.values()), args, started):
+                done(cell, status)
+            todo = [c for c in todo if c not in first_of.values()]
+        for cell, status in executor.run(todo, args, started):
+            done(cell, status)
+    finally:
+        executor.close()
+        bar.close()
     return summary
 
 
