@@ -466,7 +466,7 @@ def cmd_study(args: argparse.Namespace) -> int:
                                 raters_per_clip=args.raters, seed=args.seed, budget=args.budget,
                                 catch_method=None if args.catch_method == "none" else args.catch_method,
                                 catch_share=args.catch_share, max_sequences=args.max_sequences, fps=args.fps,
-                                size=args.size, progress=not args.quiet)
+                                size=args.size, progress=not args.quiet, sequence_videos=args.sequence_videos)
             hits = study.hits()
             print(f"study in {study.root}: {len(hits)} clips ({int((hits['kind'] == 'catch').sum())} catch trials), "
                   f"{study.info().raters_per_clip} raters per clip; the key is {study.hits_path}")
@@ -527,6 +527,8 @@ def _add_study_parser(sub) -> None:
     b.add_argument("--catch-share", type=float, default=0.1, help="share of sequences with a catch trial (0.1)")
     b.add_argument("--fps", type=float, help="playback rate (default: real time, the data's recorded rate)")
     b.add_argument("--size", type=int, default=256, help="clip height in pixels (default 256)")
+    b.add_argument("--sequence-videos", action="store_true",
+                   help="also write each method's own video of every sequence under S/videos/<method>/")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     e = ssub.add_parser("export", help="write the crowd-sourcing batch (batch.csv) and question template")
     e.add_argument("study", help="the study folder")

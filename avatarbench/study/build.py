@@ -351,7 +351,7 @@ def build_study(suite: str | Path, results_dir: str | Path, out_dir: str | Path,
                 methods: Sequence[str] | None = None, raters_per_clip: int = 3, seed: int = 0,
                 budget: str | None = None, catch_method: str | None = "body-lbs", catch_share: float = 0.1,
                 max_sequences: int | None = None, fps: float | None = None, size: int = 256,
-                progress: bool = True, cell_seed: int | None = None) -> Study:
+                progress: bool = True, cell_seed: int | None = None, sequence_videos: bool = False) -> Study:
     """Render a perceptual study of ``suite``'s stored predictions in ``results_dir`` into
     ``out_dir`` and return it.
 
@@ -364,7 +364,9 @@ def build_study(suite: str | Path, results_dir: str | Path, out_dir: str | Path,
     drawn from ``seed``; ``catch_share`` of the sequences (at least one) get a catch trial,
     the ground truth against ``catch_method`` (None: none; a catch method without cells is
     skipped with a warning). Clips are ``size`` px high per side and play at ``fps`` (default:
-    real time, the dataset's recorded rate over the step between the frames shown).
+    real time, the dataset's recorded rate over the step between the frames shown). With
+    ``sequence_videos`` every method shown also gets a video of its own per sequence,
+    ``videos/<method>/<split>-<subject>-<cloth type>-<action>.mp4`` (one side, same camera).
 
     Raises `StudyError` for an unknown reference or method, a reference without stored ok
     cells, a method lacking a cell a sequence needs, a missing predicted mesh, or an
@@ -372,7 +374,8 @@ def build_study(suite: str | Path, results_dir: str | Path, out_dir: str | Path,
     reuses the clips already rendered)."""
     from tqdm import tqdm
 
-    from avatarbench.study.clips import ClipSide, sequence_camera, shade_meshes, side_by_side, side_meshes, write_mp4
+    from avatarbench.datasets.preview import sequence_camera, write_mp4
+    from avatarbench.study.clips import ClipSide, shade_meshes, side_by_side, side_meshes
 
     plan = plan_study(suite, results_dir, reference=reference, methods=methods, raters_per_clip=raters_per_clip,
                       seed=seed, budget=budget, catch_method=catch_method, catch_share=catch_share,
@@ -385,7 +388,13 @@ def build_study(suite: str | Path, results_dir: str | Path, out_dir: str | Path,
     study.write_info(info)  # first: it marks the folder as this study's
     study.clips_dir.mkdir(parents=True, exist_ok=True)
     results = Path(info.results)
-    todo = plan.hits[[not (out_dir / v).is_file() for v in plan.hits["video"]]]
+    def own_video(method: str, sequence: str) -> Path:
+        return out_dir / "videos" / method / f"{sequence.replace('/', '-')}.mp4"
+
+    todo = plan.hits[[not (out_dir / h["video"]).is_file()
+                      or (sequence_videos and any(not own_video(m, h["sequence"]).is_file()
+                                                  for m in (h["left_method"], h["right_method"]) if m != GROUND_TRUTH))
+                      for _, h in plan.hits.iterrows()]]
     bar = tqdm(total=len(todo), desc="study clips", unit="clip", disable=not progress, file=sys.stderr)
     try:
         for _, group in todo.groupby("sequence", sort=False):
@@ -408,6 +417,9 @@ def build_study(suite: str | Path, results_dir: str | Path, out_dir: str | Path,
                 left, right = images(h["left_method"], h["left_cell"]), images(h["right_method"], h["right_cell"])
                 write_mp4(out_dir / h["video"], (side_by_side(a, b) for a, b in zip(left, right)),
                           plan.clip_fps[h["clip_id"]])
+                for method, cell in ((h["left_method"], h["left_cell"]), (h["right_method"], h["right_cell"])):
+                    if sequence_videos and method != GROUND_TRUTH and not own_video(method, h["sequence"]).is_file():
+                        write_mp4(own_video(method, h["sequence"]), images(method, cell), plan.clip_fps[h["clip_id"]])
                 bar.update(1)
     finally:
         bar.close()

@@ -278,3 +278,25 @@ def test_write_mp4_round_trips_frames_and_refuses_odd_sizes(tmp_path):
     with pytest.raises(DatasetError, match="even sizes"):
         write_mp4(tmp_path / "odd.mp4", [np.zeros((31, 16, 3), np.uint8)], fps=5)
     assert not (tmp_path / "odd.mp4").exists()
+
+
+def test_sequence_videos_show_each_method_alone(study_suite, study_store, tmp_path):
+    """``sequence_videos``: one video per method and sequence; gt-oracle predicts the ground
+    truth, so its own video matches a render of the ground-truth meshes from the clip camera."""
+    from avatarbench.datasets.dataset import FrameRef
+    from avatarbench.datasets.synthetic import SyntheticCape
+
+    study = build_study(study_suite, study_store, tmp_path / "s", reference=REFERENCE, methods=["gt-oracle"],
+                        catch_method=None, size=SIZE, progress=False, sequence_videos=True)
+    hits = study.hits()
+    dataset = SyntheticCape(pd.read_parquet(next((study_store / "runs").glob("*.parquet")))["dataset_path"].iloc[0])
+    for _, h in hits.iterrows():
+        name = h["sequence"].replace("/", "-") + ".mp4"
+        frames = [int(f) for f in h["frames"].split()]
+        for method in (REFERENCE, "gt-oracle"):
+            assert len(_decode(study.root / "videos" / method / name)) == len(frames)
+        truth = [dataset.load(FrameRef(h["subject"], h["cloth_type"], h["action"], f)).clothed for f in frames]
+        expected = shade_meshes(truth, sequence_camera(truth, SIZE))
+        decoded = _decode(study.root / "videos" / "gt-oracle" / name)
+        assert decoded[0].shape == expected[0].shape
+        assert np.mean([np.abs(d.astype(float) - e).mean() for d, e in zip(decoded, expected)]) < 6
