@@ -98,6 +98,13 @@ class StudyInfo:
         return json.dumps(data, indent=2, sort_keys=True) + "\n"
 
 
+def _require_columns(frame: pd.DataFrame, columns: tuple[str, ...], where: str) -> None:
+    """A `StudyError` naming ``where`` and the columns of ``columns`` that ``frame`` lacks."""
+    missing = [c for c in columns if c not in frame.columns]
+    if missing:
+        raise StudyError(f"{where}: missing column(s) {', '.join(missing)}")
+
+
 def _write_csv(path: Path, frame: pd.DataFrame) -> None:
     buf = io.StringIO()
     frame.to_csv(buf, index=False)
@@ -146,18 +153,14 @@ class Study:
         if not self.hits_path.is_file():
             raise StudyError(f"{self.root}: no hits.csv")
         hits = pd.read_csv(self.hits_path, dtype=str, keep_default_na=False)
-        missing = [c for c in HIT_COLUMNS if c not in hits.columns]
-        if missing:
-            raise StudyError(f"{self.hits_path}: missing column(s) {', '.join(missing)}")
+        _require_columns(hits, HIT_COLUMNS, str(self.hits_path))
         dup = hits["clip_id"][hits["clip_id"].duplicated()]
         if len(dup):
             raise StudyError(f"{self.hits_path}: clip id(s) {', '.join(sorted(set(dup)))} appear more than once")
         return hits
 
     def write_hits(self, hits: pd.DataFrame) -> None:
-        missing = [c for c in HIT_COLUMNS if c not in hits.columns]
-        if missing:
-            raise StudyError(f"hits are missing column(s) {', '.join(missing)}")
+        _require_columns(hits, HIT_COLUMNS, "hits")
         _write_csv(self.hits_path, hits[list(HIT_COLUMNS)])
 
     def answer_files(self) -> list[Path]:
@@ -170,9 +173,7 @@ class Study:
         frames = []
         for path in self.answer_files():
             df = pd.read_csv(path, dtype=str, keep_default_na=False)
-            missing = [c for c in ANSWER_COLUMNS if c not in df.columns]
-            if missing:
-                raise StudyError(f"{path}: missing column(s) {', '.join(missing)}")
+            _require_columns(df, ANSWER_COLUMNS, str(path))
             frames.append(df[list(ANSWER_COLUMNS)].assign(answer_set=path.stem))
         if not frames:
             return pd.DataFrame(columns=[*ANSWER_COLUMNS, "answer_set"])
@@ -183,9 +184,7 @@ class Study:
     def write_answers(self, name: str, answers: pd.DataFrame) -> Path:
         """Store an answer set as ``answers/<name>.csv`` (atomically; an existing set of that
         name is replaced). Every row must have a known choice and source."""
-        missing = [c for c in ANSWER_COLUMNS if c not in answers.columns]
-        if missing:
-            raise StudyError(f"answers are missing column(s) {', '.join(missing)}")
+        _require_columns(answers, ANSWER_COLUMNS, "answers")
         bad = sorted(set(answers["choice"]) - set(CHOICES)) + sorted(set(answers["source"]) - set(SOURCES))
         if bad:
             raise StudyError(f"answers hold unknown choice(s) or source(s): {', '.join(map(str, bad))}")
