@@ -259,6 +259,19 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         raise
 
 
+def remove_stale_temporaries(folder: str | os.PathLike, name: str = "*") -> list[Path]:
+    """Delete the temporary files that `atomic_write_bytes` left in ``folder`` for targets
+    matching the glob ``name`` when its process was killed mid-write (a SIGKILL skips the
+    cleanup). Only call this for files no live process is writing. Returns the deleted paths."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    stale = sorted(folder.glob(f".{name}.*.tmp"))
+    for tmp in stale:
+        tmp.unlink(missing_ok=True)
+    return stale
+
+
 def load_mesh(path: str | os.PathLike, *, validate: bool = True, allow_no_faces: bool = False) -> Mesh:
     """Read a triangle mesh from PLY, OBJ (through trimesh, unprocessed) or NPZ.
 

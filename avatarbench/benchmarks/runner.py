@@ -203,6 +203,7 @@ def run_cell(cell: Cell, dataset_locator: dict, results_dir: str, suite_name: st
 
     flush_denormals()  # a worker process: before its first torch operation
     store = ResultsStore(results_dir)
+    store.remove_stale_temporaries(cell.key)  # left by an earlier worker of this cell that was killed
     started = datetime.now(timezone.utc)
     t0 = time.perf_counter()
     timings: list[dict] = []

@@ -27,7 +27,7 @@ from typing import Callable
 
 import pandas as pd
 
-from avatarbench.geometry import atomic_write_bytes
+from avatarbench.geometry import atomic_write_bytes, remove_stale_temporaries
 
 __all__ = ["ResultsStore", "StoreError", "CellCheck", "SCHEMA_VERSION", "provenance", "prediction_name",
            "DAMAGED_REMEDY"]
@@ -166,6 +166,15 @@ class ResultsStore:
         row = {k: (json.dumps(v, sort_keys=True) if isinstance(v, (dict, list)) else v) for k, v in run.items()}
         row.update(n_score_rows=len(scores), n_timing_rows=len(timings))
         self._write("runs", key, pd.DataFrame([{**row, "cell": key}]))
+
+    def remove_stale_temporaries(self, key: str) -> list[Path]:
+        """Delete what a killed writer of cell ``key`` left half-written: temporary files of its
+        parquet files and of its predicted meshes. Call it when the cell starts again; a cell
+        runs in one worker at a time, so no live writer owns these files."""
+        stale = remove_stale_temporaries(self.root / "meshes" / key)
+        for table in _COUNT_COLUMNS.keys() | {"runs"}:
+            stale += remove_stale_temporaries(self.root / table, f"{key}.parquet")
+        return stale
 
     def check(self, key: str) -> CellCheck | None:
         """The state of one cell, or None if it has no runs row (never finished)."""

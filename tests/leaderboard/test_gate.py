@@ -219,12 +219,16 @@ def test_bad_input_is_a_clear_error(store, baseline, tmp_path):
 
 
 def test_the_ci_suite_is_small_and_gates_only_scores():
+    from avatarbench.methods.canonical_sdf import load_presets
     from avatarbench.methods.registry import get_method
 
     suite = load_suite("ci")
     assert suite.dataset == load_suite("smoke").dataset == {"name": "synthetic-cape", "preset": "smoke", "seed": 0}
     assert {m["name"] for m in suite.methods} >= {"gt-oracle", "body-lbs", "nearest-frame"}
-    assert all(m["preset"] == "smoke" and not m["params"] for m in suite.methods)
+    assert all(m["preset"] == "smoke" for m in suite.methods)
+    for m in suite.methods:  # an override may only shorten a smoke preset's training
+        preset = load_presets(m["name"])["smoke"] if m["params"] else {}
+        assert all(isinstance(v, int) and 0 < v < preset[k] for k, v in m["params"].items()), m
     learned = [m["name"] for m in suite.methods if get_method(m["name"]).spec.status != "reference"]
     assert learned and suite.seeds == (0,) and suite.budgets == ("all",)
     assert {t.source for t in suite.tables} == {"scores"}  # wall seconds vary by machine: never gated

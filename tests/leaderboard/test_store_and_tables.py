@@ -89,6 +89,28 @@ def test_a_cell_that_never_wrote_its_runs_row_is_ignored(tmp_path):
     assert store.read("scores").cell.unique().tolist() == ["good"] and not messages
 
 
+def test_restarting_a_cell_removes_only_its_own_half_written_files(tmp_path):
+    import os
+    import tempfile
+
+    store, _ = _store_with_cell(tmp_path)
+
+    def leftover(folder, target):  # what a writer killed inside atomic_write_bytes leaves behind
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(prefix=f".{target}.", suffix=".tmp", dir=folder)
+        os.close(fd)
+        return name
+
+    mine = [leftover(tmp_path / "meshes" / "killed", "test-walk-0001.npz"),
+            leftover(tmp_path / "scores", "killed.parquet"), leftover(tmp_path / "runs", "killed.parquet")]
+    others = [leftover(tmp_path / "meshes" / "good", "test-walk-0001.npz"),
+              leftover(tmp_path / "scores", "killed2.parquet")]
+    removed = store.remove_stale_temporaries("killed")
+    assert sorted(map(str, removed)) == sorted(mine)
+    assert all(os.path.exists(p) for p in others) and not any(os.path.exists(p) for p in mine)
+    assert store.finished("good") and store.remove_stale_temporaries("never-ran") == []
+
+
 def test_results_files_get_the_users_umask(tmp_path):
     import os
 
