@@ -111,11 +111,14 @@ def test_actions_stay_within_joint_limits(rest):
 
 
 def test_generation_is_deterministic_across_processes_and_reused(dataset, tmp_path):
-    code = ("import sys; from avatarbench.datasets.synthetic import synthesize; "
-            f"print(synthesize('smoke', seed=0, data_dir=sys.argv[1], overrides={TINY!r}, progress=False))")
-    r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=600)
+    """`data synth` in a new process (with `--set` overrides) writes the module's data bit for
+    bit; a second call reuses it; `data info`, `preview`, `stats` and `clip` read it."""
+    sets = [arg for k, v in TINY.items() for arg in ("--set", f"{k}={json.dumps(v)}")]
+    r = subprocess.run([sys.executable, "-m", "avatarbench.cli", "data", "synth", "--data-dir", str(tmp_path), "--quiet",
+                        *sets], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
-    again = SyntheticCape(r.stdout.strip().splitlines()[-1])
+    folder = r.stdout.strip().splitlines()[-1]
+    again = SyntheticCape(folder)
     assert again.manifest["content_sha256"] == dataset.manifest["content_sha256"]
     ref = next(dataset.frame_refs())
     np.testing.assert_array_equal(again.load(ref).clothed.vertices, dataset.load(ref).clothed.vertices)
@@ -127,6 +130,9 @@ def test_generation_is_deterministic_across_processes_and_reused(dataset, tmp_pa
     assert len({again.path, layered, other}) == 3
     assert SyntheticCape(other).manifest["content_sha256"] != SyntheticCape(layered).manifest["content_sha256"]
     assert not list((tmp_path / "synthetic-cape").glob(".*partial*"))
+    _check_info_and_preview(folder, tmp_path)
+    _check_stats_against_a_direct_computation(again, folder)
+    _check_clip(again, folder, tmp_path)
 
 
 def test_a_dataset_of_another_version_is_not_overwritten(tmp_path):
@@ -217,11 +223,7 @@ def test_bad_dataset_folders_give_clear_errors(tmp_path, dataset):
         synthesize("smoke", data_dir=tmp_path, overrides={"n_subjects": 3})
 
 
-def test_cli_synth_info_preview_stats_and_clip_on_smoke(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "avatarbench.cli", "data", "synth", "--data-dir", str(tmp_path), "--quiet"],
-                       capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr
-    folder = r.stdout.strip().splitlines()[-1]
+def _check_info_and_preview(folder, tmp_path):
     info = subprocess.run([sys.executable, "-m", "avatarbench.cli", "data", "info", folder], capture_output=True, text=True)
     assert info.returncode == 0 and "synthetic-cape smoke" in info.stdout and "subject02 (test)" in info.stdout
     out = tmp_path / "grid.png"
@@ -233,8 +235,6 @@ def test_cli_synth_info_preview_stats_and_clip_on_smoke(tmp_path):
     img = np.asarray(Image.open(out))
     assert img.shape == (2 * 240 + 8 + 240, 6 * 160, 3)  # 3 columns above, a strip of 6 frames below
     assert (img < 250).any(axis=2).mean() > 0.05  # bodies were drawn, not a blank image
-    _check_stats_against_a_direct_computation(SyntheticCape(folder), folder)
-    _check_clip(SyntheticCape(folder), folder, tmp_path)
 
 
 def _check_stats_against_a_direct_computation(data, folder):
