@@ -183,7 +183,7 @@ def cmd_data(args: argparse.Namespace) -> int:
         elif args.data_command == "info":
             from avatarbench.datasets.synthetic import SyntheticCape
 
-            print_dataset_info(SyntheticCape(args.dir))
+            print_dataset_info(SyntheticCape(args.dir), verify=args.verify)
         elif args.data_command == "preview":
             from avatarbench.datasets.preview import preview_grid
 
@@ -223,7 +223,7 @@ def _parse_overrides(items: list[str] | None) -> dict:
     return out
 
 
-def print_dataset_info(dataset) -> None:
+def print_dataset_info(dataset, *, verify: bool = False) -> None:
     from avatarbench.datasets.dataset import BUDGETS
 
     m = dataset.manifest
@@ -243,6 +243,20 @@ def print_dataset_info(dataset) -> None:
     print(f"  interpolation: frames t % {sp['interpolation']['every']} == {sp['interpolation']['offset']}; "
           f"budgets: {', '.join(BUDGETS)}")
     print(f"  content sha256: {m['content_sha256']}")
+    made = m.get("made_with") or {}
+    if made:
+        packages = ", ".join(f"{k} {v}" for k, v in made.get("packages", {}).items())
+        print(f"  made with: {packages}; Python {made.get('python')}, on {made.get('cpu')}")
+    else:
+        print("  made with: not recorded (generated before versions were recorded)")
+    if verify:
+        from avatarbench.datasets.synthetic import frames_content_sha256
+
+        files = frames_content_sha256(dataset)
+        verdict = "the files match it" if files == m["content_sha256"] else f"the files hash to {files}: CHANGED"
+        print(f"  verified: {verdict}")
+        if files != m["content_sha256"]:
+            raise CommandError(f"{dataset.path}: frame files differ from the manifest's content sha256")
 
 
 _STATS_COLUMNS = ("cloth_type", "split", "frames", "offset_mean_mm", "offset_p95_mm", "pose_dependent_share",
@@ -431,15 +445,22 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_gate(args: argparse.Namespace) -> int:
-    """Compare a run's tables with a baseline (exit 0 passed, 1 regression), or write one."""
+    """Compare a run's tables with a baseline (exit 0 passed, 1 regression, 3 the run's data or
+    environment are not the baseline's), or write one."""
     from avatarbench.leaderboard.gate import GateError, compare, write_baseline
 
     try:
         if args.write_baseline:
-            path = write_baseline(args.results, args.write_baseline, suite=args.suite)
+            tolerances = None
+            if args.keep_tolerances:  # the tolerances of the file being refreshed, as edited
+                from avatarbench.leaderboard.gate import read_baseline
+
+                tolerances = read_baseline(args.write_baseline).tolerances
+            path = write_baseline(args.results, args.write_baseline, suite=args.suite, tolerances=tolerances)
             print(f"wrote the baseline {path}", file=sys.stderr)
             return EXIT_OK
-        result = compare(args.results, args.baseline, suite=args.suite, allow_missing=args.allow_missing)
+        result = compare(args.results, args.baseline, suite=args.suite, allow_missing=args.allow_missing,
+                         allow_input_change=args.allow_input_change)
     except GateError as exc:
         raise CommandError(str(exc)) from None
     summary = result.to_markdown()
@@ -640,6 +661,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="override a preset field, e.g. --set frames_per_action=5 (repeatable; JSON values)")
     info = dsub.add_parser("info", help="describe a generated dataset")
     info.add_argument("dir", help="the dataset folder that `data synth` printed")
+    info.add_argument("--verify", action="store_true",
+                      help="hash every frame file again and check it against the manifest (exit 2 if changed)")
     prev = dsub.add_parser("preview", help="render a PNG grid of frames (body vs clothed)")
     prev.add_argument("dir", help="the dataset folder")
     prev.add_argument("--out", required=True, help="PNG file to write")
@@ -670,7 +693,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="smaller meshes and fewer points")
     b.set_defaults(func=cmd_bench)
 
-    g = sub.add_parser("gate", help="compare a run's tables with a stored baseline (exit 1 on a regression)")
+    g = sub.add_parser("gate", help="compare a run's tables with a stored baseline (exit 1 on a regression, "
+                                             "3 on other data or package versions)")
     g.add_argument("results", help="results directory of the run")
     mode = g.add_mutually_exclusive_group(required=True)
     mode.add_argument("--baseline", help="the baseline JSON file to compare the run with")
@@ -679,6 +703,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--summary", metavar="OUT.md", help="also write the Markdown summary to this file")
     g.add_argument("--allow-missing", action="store_true",
                    help="values in the baseline but not in the run are listed but do not fail the gate")
+    g.add_argument("--keep-tolerances", action="store_true",
+                   help="with --write-baseline: keep the tolerances of the baseline file being overwritten")
+    g.add_argument("--allow-input-change", action="store_true",
+                   help="compare the values even where the run's data or package versions differ from the "
+                        "baseline's (otherwise the gate names the differences and exits 3)")
     g.set_defaults(func=cmd_gate)
 
     _add_study_parser(sub)

@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
 EXAMPLE_METHOD = ROOT / "examples" / "grown-body" / "grown_body" / "method.py"
 SETUP_COMMANDS = (
-    "python3 -m venv .venv && .venv/bin/pip install -e . && .venv/bin/avatarbench run smoke",
+    "python3 -m venv .venv && .venv/bin/pip install -c requirements.lock -e . && .venv/bin/avatarbench run smoke",
     "bash .ci/run",
 )
 
@@ -132,6 +132,27 @@ def test_readme_keeps_the_two_setup_commands():
     for command in SETUP_COMMANDS:
         assert f"```bash\n{command}\n```" in readme, f"the README lost its set-up command {command!r}"
     assert (ROOT / ".ci" / "run").is_file()
+
+
+def test_the_setup_commands_install_the_locked_versions():
+    """The README's command and .ci/run install with requirements.lock, which pins every
+    package that can move a number; this environment has exactly those versions."""
+    from importlib.metadata import version
+
+    from avatarbench.environment import SCORE_DEPENDENCIES
+
+    assert "-c requirements.lock" in SETUP_COMMANDS[0]
+    assert "pip install -q -c requirements.lock -e '.[test]'" in (ROOT / ".ci" / "run").read_text()
+    from packaging.markers import Marker
+
+    lock = (ROOT / "requirements.lock").read_text()
+    pins = {name: pin for name, pin, marker in re.findall(r"^([A-Za-z0-9._-]+)==([^\s;]+)(?: ; (.*))?$", lock, re.M)
+            if not marker or Marker(marker).evaluate()}  # this platform's and Python's pin of each
+    assert "--exclude-newer" in lock.splitlines()[1]  # the header records the resolution's cut-off
+    for name in SCORE_DEPENDENCIES:
+        assert name in pins, f"requirements.lock does not pin {name}"
+        assert version(name) == pins[name], (f"{name} {version(name)} is installed, the lock pins {pins[name]}: "
+                                             "install with pip install -c requirements.lock")
 
 
 SUITES = [b for b in ALL_BLOCKS if b.language == "yaml" and re.search(r"^name:", b.code, re.M)

@@ -263,8 +263,22 @@ def _run_row(cell: Cell, dataset_locator: dict, suite_name: str, eval_splits: tu
         "eval_splits": list(eval_splits), "dataset_path": dataset_locator.get("path", dataset_locator.get("root")),
         "status": status, "error": error, "started": started.isoformat(), "device": device,
         "n_fit_frames": n_fit_frames,
-        "duration_s": duration_s, **provenance(),
+        "duration_s": duration_s, **_dataset_inputs(dataset_locator), **provenance(),
     }
+
+
+def _dataset_inputs(locator: dict) -> dict:
+    """The data a cell was scored on, beyond its version: the frames' content sha256 and the
+    package versions they were made with (what the gate checks a baseline's inputs against);
+    None where the dataset records neither or cannot be opened (a failed cell says why)."""
+    from avatarbench.datasets.errors import DatasetError
+    from avatarbench.datasets.registry import reopen_dataset
+
+    try:
+        dataset = reopen_dataset(locator)
+    except (DatasetError, OSError, KeyError, ValueError):
+        return {"dataset_content_sha256": None, "dataset_made_with": None}
+    return {"dataset_content_sha256": dataset.content_sha256, "dataset_made_with": dataset.made_with or None}
 
 
 def store_failed_cell(cell: Cell, dataset_locator: dict, results_dir: str, suite_name: str,

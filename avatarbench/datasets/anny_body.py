@@ -166,6 +166,8 @@ class AnnyBody(BodyModel):
 
 
 _MODELS: dict[str, object] = {}
+# the module of Anny's Warp skinning kernels (its default skinning where Warp is installed)
+ANNY_WARP_MODULE = "anny.skinning.warp_skinning"
 
 
 def _quiet_warp() -> None:
@@ -177,6 +179,11 @@ def _quiet_warp() -> None:
         return
     if warp.config.log_level <= warp.LOG_INFO:
         warp.config.log_level = warp.LOG_WARNING
+    # Warp compiles CPU kernels for the host (-march=native, FMA contraction), so the same
+    # skinning could round differently on another CPU; Anny's kernels are compiled for the
+    # generic x86-64 / aarch64 target without contraction instead, so the body's vertices do
+    # not depend on the machine (measured: the same data, at the same speed, on this one).
+    warp.set_module_options({"cpu_compiler_flags": "", "fuse_fp": False}, module=ANNY_WARP_MODULE)
 
 
 def _load_anny(topology: str):

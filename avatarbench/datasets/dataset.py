@@ -143,6 +143,18 @@ class Dataset(ABC):
         """Identifies the data: a new version is new cells."""
 
     @property
+    def content_sha256(self) -> str | None:
+        """sha256 of the frames' bytes where the dataset records one (the gate compares it),
+        else None. A version names how data were made; this names what they are."""
+        return None
+
+    @property
+    def made_with(self) -> dict:
+        """The package versions (``packages``), Python and CPU the data were made with, where
+        the dataset records them (generated data do), else empty."""
+        return {}
+
+    @property
     @abstractmethod
     def skinning_weights(self) -> np.ndarray:
         """(V, 24) per-vertex part weights of the shared topology; rows sum to 1."""

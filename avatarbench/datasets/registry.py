@@ -1,6 +1,8 @@
 """Datasets by name: what a suite's ``dataset: {name: ..., ...}`` opens.
 
-``synthetic-cape`` generates (or reuses) the open synthetic data; ``cape`` reads CAPE where the
+``synthetic-cape`` generates (or reuses) the open synthetic data, or with ``source: shipped`` reads
+the reference copy the package ships of a preset (`avatarbench.datasets.synthetic.shipped_dataset`:
+the same bytes on every machine); ``cape`` reads CAPE where the
 user keeps it, with the user's SMPL-layout model file. A dataset's `locator` opens it again in a
 worker process or for rescoring (`reopen_dataset`).
 """
@@ -16,9 +18,12 @@ from avatarbench.datasets.errors import DatasetError
 
 __all__ = ["DATASET_OPTIONS", "check_dataset_spec", "open_dataset", "reopen_dataset", "dataset_of_run"]
 
+# where synthetic-cape data come from: generated here (reused when the version matches), or
+# the copy shipped with the package
+SYNTHETIC_SOURCES = ("generated", "shipped")
 # the keys a suite's dataset entry may hold, by dataset name (required keys first)
 DATASET_OPTIONS: dict[str, dict[str, tuple[str, ...]]] = {
-    "synthetic-cape": {"required": (), "optional": ("preset", "seed", "overrides")},
+    "synthetic-cape": {"required": (), "optional": ("preset", "seed", "overrides", "source")},
     "cape": {"required": ("root", "smpl_model", "train_subjects", "test_subjects", "finetune_actions",
                           "test_actions", "interpolation_every"),
              "optional": ("interpolation_offset", "minimal_shapes", "betas")},
@@ -28,7 +33,7 @@ _PATH_KEYS = ("root", "smpl_model", "minimal_shapes")
 _OPTION_TYPES = {
     **dict.fromkeys(("train_subjects", "test_subjects", "finetune_actions", "test_actions"), ((list,), "a list")),
     **dict.fromkeys(("interpolation_every", "interpolation_offset", "seed"), ((int,), "an integer")),
-    **dict.fromkeys(("root", "smpl_model", "minimal_shapes", "preset"), ((str,), "a string")),
+    **dict.fromkeys(("root", "smpl_model", "minimal_shapes", "preset", "source"), ((str,), "a string")),
     **dict.fromkeys(("betas", "overrides"), ((dict,), "a mapping")),
 }
 
@@ -52,6 +57,13 @@ def check_dataset_spec(spec: Any, where: str = "suite") -> dict:
         expected = _OPTION_TYPES.get(key)
         if expected is not None and (not isinstance(value, expected[0]) or isinstance(value, bool)):
             raise DatasetError(f"{where}: dataset {name!r}: {key} must be {expected[1]}, got {value!r}")
+    source = spec.get("source", "generated")
+    if source not in SYNTHETIC_SOURCES:
+        raise DatasetError(f"{where}: dataset {name!r}: source must be one of {', '.join(SYNTHETIC_SOURCES)}, "
+                           f"got {source!r}")
+    if source == "shipped" and spec.get("overrides"):
+        raise DatasetError(f"{where}: dataset {name!r}: shipped data are a preset as it is; overrides need "
+                           "source: generated")
     return dict(spec)
 
 
@@ -65,13 +77,16 @@ def _path(value: Any, base_dir: Path | None) -> Path:
 
 def open_dataset(spec: dict, *, data_dir: str | Path | None = None, base_dir: str | Path | None = None,
                  progress: bool = True) -> Dataset:
-    """The dataset a suite names. ``data_dir`` is where synthetic data are generated;
+    """The dataset a suite names. ``data_dir`` is where synthetic data are generated (shipped
+    data are read where the package keeps them);
     relative paths of a ``cape`` entry are taken from ``base_dir`` (the suite file's folder),
     and ``$VARS`` / ``~`` in them are expanded."""
     spec = check_dataset_spec(spec)
     if spec["name"] == "synthetic-cape":
-        from avatarbench.datasets.synthetic import SyntheticCape, synthesize
+        from avatarbench.datasets.synthetic import SyntheticCape, shipped_dataset, synthesize
 
+        if spec.get("source") == "shipped":
+            return SyntheticCape(shipped_dataset(spec.get("preset", "smoke"), seed=int(spec.get("seed", 0))))
         return SyntheticCape(synthesize(spec.get("preset", "smoke"), seed=int(spec.get("seed", 0)),
                                         data_dir=data_dir, overrides=spec.get("overrides"), progress=progress))
     from avatarbench.datasets.cape import CapeDataset

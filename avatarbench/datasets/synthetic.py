@@ -45,7 +45,8 @@ from avatarbench.datasets.frame import Frame, load_frame_npz
 from avatarbench.geometry import Mesh, atomic_write_bytes
 from avatarbench.metrics.volume import self_intersecting_vertices
 
-__all__ = ["SyntheticPreset", "PRESETS", "synthesize", "SyntheticCape", "default_data_dir", "GENERATOR_VERSION"]
+__all__ = ["SyntheticPreset", "PRESETS", "synthesize", "SyntheticCape", "default_data_dir", "GENERATOR_VERSION",
+           "SHIPPED_DATA_DIR", "shipped_dataset", "frames_content_sha256"]
 
 GENERATOR_VERSION = "6"
 DATASET_NAME = "synthetic-cape"
@@ -136,6 +137,10 @@ PRESETS: dict[str, SyntheticPreset] = {
 
 
 _HASHED_WHEN_SET = ("shape_spread", "n_val_subjects", "test_cloth_types")
+# Reference copies of generated data, shipped with the package: the cloth simulation amplifies
+# rounding differences between machines (docs/reproducibility.md), so the suites that gate and
+# document numbers (`smoke`, `ci`) score these bytes wherever they run, with `source: shipped`.
+SHIPPED_DATA_DIR = Path(__file__).resolve().parent / "shipped"
 GARMENT_LABELS = "garments.npy"
 SIM_TOPOLOGY = LIGHT_TOPOLOGY  # the coarse body garments are cut from and simulated on
 
@@ -159,6 +164,46 @@ def dataset_version(preset: SyntheticPreset, seed: int) -> str:
     if preset.garments == "simulated":  # another engine version may fold the cloth differently
         payload["mujoco"] = version("mujoco")
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def shipped_dataset(preset: str, seed: int = 0) -> Path:
+    """The folder of the shipped copy of ``preset`` at ``seed`` (`SHIPPED_DATA_DIR`); a
+    `DatasetError` names the shipped ones when there is none."""
+    matches = sorted((SHIPPED_DATA_DIR / DATASET_NAME).glob(f"{preset}-seed{int(seed)}-*"))
+    matches = [m for m in matches if (m / "manifest.json").is_file()]
+    if len(matches) != 1:
+        shipped = sorted(p.name for p in (SHIPPED_DATA_DIR / DATASET_NAME).glob("*-seed*-*"))
+        raise DatasetError(f"no shipped synthetic-cape data for preset {preset!r}, seed {seed} "
+                           f"(shipped: {', '.join(shipped) or 'none'}); generate it instead (source: generated)"
+                           if not matches else f"{SHIPPED_DATA_DIR}: several shipped copies of {preset!r} seed {seed}")
+    return matches[0]
+
+
+def frames_content_sha256(dataset: "SyntheticCape") -> str:
+    """sha256 of every kept frame's arrays, read back from the files in the order `synthesize`
+    hashed them (frames in `SyntheticCape.frame_refs` order, each frame's arrays by key name, raw
+    bytes): equal to the manifest's ``content_sha256`` when the files are the ones written."""
+    content = hashlib.sha256()
+    for ref in dataset.frame_refs():
+        path = dataset.path / ref.subject / ref.cloth_type / ref.action / f"{ref.index:04d}.npz"
+        try:
+            with np.load(path, allow_pickle=False) as arrays:
+                for k in sorted(arrays.files):
+                    content.update(arrays[k].tobytes())
+        except (OSError, ValueError) as exc:
+            raise DatasetError(f"{path}: unreadable frame ({exc})") from exc
+    return content.hexdigest()
+
+
+def made_with() -> dict:
+    """What generated data record of their making: the versions of
+    `avatarbench.environment.DATA_DEPENDENCIES`, Python, the CPU and torch's settings."""
+    import platform
+
+    from avatarbench.environment import DATA_DEPENDENCIES, cpu_model, package_versions, torch_settings
+
+    return {"packages": package_versions(DATA_DEPENDENCIES), "python": platform.python_version(),
+            "cpu": cpu_model(), **torch_settings()}
 
 
 def resolve_preset(preset: str | SyntheticPreset, overrides: dict | None = None) -> SyntheticPreset:
@@ -302,6 +347,7 @@ def synthesize(
                 "test_actions": [a for a in preset.actions if a not in preset.finetune_actions],
                 "interpolation": {"every": preset.interpolation_every, "offset": preset.interpolation_offset},
             },
+            "made_with": made_with(),
             "garments": preset.garments, "frames": frames_stats, "sequences": sequences, "dropped_frames": dropped,
             "build_seconds": round(time.perf_counter() - started, 2),
         }
@@ -365,6 +411,18 @@ class SyntheticCape(Dataset):
     def version(self) -> str:
         """The dataset version (hash of the generator version and parameters)."""
         return self.manifest["version"]
+
+    @property
+    def content_sha256(self) -> str:
+        """sha256 of every frame's arrays, as the manifest records it (`frames_content_sha256`
+        recomputes it from the files)."""
+        return self.manifest["content_sha256"]
+
+    @property
+    def made_with(self) -> dict:
+        """The package versions, Python, CPU and torch settings the data were generated with
+        (empty for data generated before they were recorded)."""
+        return dict(self.manifest.get("made_with") or {})
 
     @cached_property
     def skinning_weights(self) -> np.ndarray:

@@ -16,9 +16,20 @@ number and is NaN now. A value in the baseline but not in the run is missing, an
 gate unless missing values are allowed (a suite run with ``--methods`` on a subset, say).
 Timing tables are not compared: wall seconds vary with the machine.
 
-The baseline file (``format`` 1)::
+A baseline also records the run's **inputs** (`run_inputs`): the dataset's name, version and
+content sha256 and the package versions it was made with, the package versions, Python and lock
+file the cells ran with, and (not compared) the CPU. Before any value is compared, the gate checks
+the run's inputs against the baseline's; where they differ it names each difference ("data made
+with mujoco 4.2.0, baseline with 4.1.0") and fails with exit code 3, without a list of
+regressions: other data or libraries are no regression of the method. ``allow_input_change``
+compares the values anyway, with the differences as notes.
 
-    {"format": 1, "suite": "ci", "commit": "<git commit of the runs>", "created": "<UTC, ISO 8601>",
+The baseline file (``format`` 2; format 1, without ``inputs``, is still read)::
+
+    {"format": 2, "suite": "ci", "commit": "<git commit of the runs>", "created": "<UTC, ISO 8601>",
+     "inputs": {"dataset": {"name": "synthetic-cape", "version": "...", "content_sha256": "...",
+                            "made_with": {"mujoco": "4.1.0", ...}},
+                "versions": {"torch": "2.15.0", ...}, "python": "3.11.7", "lock_sha256": "...", "cpu": "..."},
      "tolerances": {"default": {"abs": 0.001, "rel": 0.01}, "chamfer_cm": {"abs": 0.001, "rel": 0.01}, ...},
      "values": [{"table": "main", "method": "body-lbs", "split": "interpolation", "metric": "chamfer_cm",
                  "value": 2.7593..., "higher_is_better": false, "unit": "cm", "n": 1, "failed": 0.0}, ...]}
@@ -39,9 +50,12 @@ from typing import Mapping
 import pandas as pd
 
 __all__ = ["GateError", "Tolerance", "GateRow", "GateResult", "Baseline", "DEFAULT_TOLERANCE", "BASELINE_FORMAT",
-           "STATUSES", "gate_values", "write_baseline", "read_baseline", "compare"]
+           "STATUSES", "EXIT_INPUTS_DIFFER", "gate_values", "run_inputs", "input_differences", "write_baseline",
+           "read_baseline", "compare"]
 
-BASELINE_FORMAT = 1
+BASELINE_FORMAT = 2
+READABLE_FORMATS = (1, 2)  # format 1 has no inputs
+EXIT_INPUTS_DIFFER = 3  # the run's data or environment are not the baseline's
 # abs: the tables' last printed digit (0.001 cm, mm or IoU); rel: 1% of the baseline. Loose
 # enough for float noise across machines and library versions, tight enough to catch a method
 # that got worse.
@@ -112,6 +126,14 @@ class GateResult:
     run_commit: str | None = None
     allow_missing: bool = False
     notes: tuple[str, ...] = ()
+    input_differences: tuple[str, ...] = ()  # the run's inputs against the baseline's
+    allow_input_change: bool = False
+
+    @property
+    def inputs_differ(self) -> bool:
+        """The run's inputs differ from the baseline's and that is not allowed: no value was
+        compared, and the gate fails with `EXIT_INPUTS_DIFFER`."""
+        return bool(self.input_differences) and not self.allow_input_change
 
     def with_status(self, status: str) -> list[GateRow]:
         """The rows of one status."""
@@ -127,11 +149,14 @@ class GateResult:
 
     @property
     def passed(self) -> bool:
-        return not self.regressions and (self.allow_missing or not self.missing)
+        return not self.inputs_differ and not self.regressions and (self.allow_missing or not self.missing)
 
     @property
     def exit_code(self) -> int:
-        """0 when the gate passed, 1 when it did not (the CLI's 2 is for a `GateError`)."""
+        """0 when the gate passed, 1 on a regression or missing value, `EXIT_INPUTS_DIFFER` (3)
+        when the run's inputs are not the baseline's (the CLI's 2 is for a `GateError`)."""
+        if self.inputs_differ:
+            return EXIT_INPUTS_DIFFER
         return 0 if self.passed else 1
 
     def counts(self) -> dict[str, int]:
@@ -147,6 +172,10 @@ class GateResult:
     def headline(self) -> str:
         """One line: passed, or how many regressions (and missing values) failed the gate."""
         n_reg, n_miss = len(self.regressions), len(self.missing)
+        if self.inputs_differ:
+            n = len(self.input_differences)
+            return (f"avatarbench gate: failed, the run's inputs differ from the baseline's in {n} "
+                    f"thing{'s' if n != 1 else ''}; no value was compared")
         if self.passed:
             extra = f" ({n_miss} missing, allowed)" if n_miss else ""
             return f"avatarbench gate: passed{extra}"
@@ -163,6 +192,15 @@ class GateResult:
         counts = self.counts()
         mark = "✅" if self.passed else "❌"
         lines = [f"## {mark} {self.headline()}", ""]
+        if self.inputs_differ:
+            lines += [f"The run in `{self.results_dir}` was not made on the inputs of the baseline "
+                      f"`{self.baseline_path}`:", "", *[f"- {d}" for d in self.input_differences], "",
+                      "Run the suite under the lock file (`pip install -c requirements.lock ...`) on the "
+                      "suite's data, or refresh the baseline on the new inputs (docs/reproducibility.md); "
+                      "`--allow-input-change` compares the values anyway.", ""]
+            if self.notes:
+                lines += ["### Notes", "", *[f"- {n}" for n in self.notes], ""]
+            return "\n".join(lines)
         commits = f" (commit {_short(self.baseline_commit)})" if self.baseline_commit else ""
         now = f" (commit {_short(self.run_commit)})" if self.run_commit else ""
         lines.append(f"Suite `{self.suite}`: the run in `{self.results_dir}`{now} against the baseline "
@@ -306,6 +344,70 @@ def gate_values(results_dir: str | Path, *, suite: str | None = None) -> pd.Data
     return frame[["suite", "table", *keys, "metric", *_VALUE_FIELDS]] if len(frame) else frame
 
 
+# ---- the run's inputs ----------------------------------------------------------------------
+
+def _json_field(value):
+    if isinstance(value, str) and value[:1] in "{[":
+        try:
+            return json.loads(value)
+        except json.JSONDecodeError:
+            return value
+    return None if value is None or (isinstance(value, float) and math.isnan(value)) else value
+
+
+def run_inputs(runs: pd.DataFrame) -> dict:
+    """What a suite's stored runs were made on: ``dataset`` (name, version, content_sha256,
+    made_with: the data's package versions), ``versions`` (the packages the cells ran with),
+    ``python``, ``lock_sha256`` and ``cpu``. A field on which the cells disagree holds the list
+    of their values (`input_differences` names it). Rows stored before a field was recorded
+    leave it None."""
+    def field(name: str):
+        if name not in runs.columns:
+            return None
+        values = []
+        for v in runs[name]:
+            v = _json_field(v)
+            if v is not None and v not in values:
+                values.append(v)
+        return None if not values else values[0] if len(values) == 1 else values
+
+    made_with = field("dataset_made_with")
+    return {
+        "dataset": {"name": field("dataset"), "version": field("dataset_version"),
+                    "content_sha256": field("dataset_content_sha256"),
+                    "made_with": made_with.get("packages") if isinstance(made_with, dict) else made_with},
+        "versions": field("versions"), "python": field("python"), "lock_sha256": field("lock_sha256"),
+        "cpu": field("cpu"),
+    }
+
+
+def input_differences(now: Mapping, baseline: Mapping) -> list[str]:
+    """One sentence per way the run's inputs (`run_inputs`) differ from a baseline's: the
+    dataset, its content, the packages it was made with, the packages, Python and lock the
+    cells ran with; a field that one side lacks is not compared, and the CPU never is (the
+    shipped data and the measured tolerances cover another CPU)."""
+    from avatarbench.environment import version_differences
+
+    out: list[str] = []
+    mixed = [name for name, v in [*now.get("dataset", {}).items(), *now.items()] if isinstance(v, list)]
+    out += [f"the run's cells differ among themselves in {name}" for name in dict.fromkeys(mixed)]
+    data_now, data_base = now.get("dataset") or {}, baseline.get("dataset") or {}
+    for name, what in (("name", "dataset"), ("version", "data version"), ("content_sha256", "data content sha256")):
+        a, b = data_now.get(name), data_base.get(name)
+        if a is not None and b is not None and a != b and not isinstance(a, list):
+            out.append(f"{what} {a}, baseline {b}")
+    made_now, made_base = data_now.get("made_with"), data_base.get("made_with")
+    if isinstance(made_now, dict) and isinstance(made_base, dict):
+        out += version_differences(made_now, made_base, what_now="data made", what_then="baseline's data")
+    if isinstance(now.get("versions"), dict) and isinstance(baseline.get("versions"), dict):
+        out += version_differences(now["versions"], baseline["versions"], what_now="run", what_then="baseline")
+    for name, what in (("python", "Python"), ("lock_sha256", "lock file sha256")):
+        a, b = now.get(name), baseline.get(name)
+        if a is not None and b is not None and a != b and not isinstance(a, list):
+            out.append(f"run with {what} {a}, baseline with {b}")
+    return out
+
+
 # ---- the baseline file ---------------------------------------------------------------------
 
 def _run_commit(runs: pd.DataFrame) -> str | None:
@@ -375,8 +477,13 @@ def write_baseline(results_dir: str | Path, path: str | Path, *, suite: str | No
         stored[metric] = {**given["default"], **given.get(metric, {})}
     for name, entry in given.items():  # tolerances for metrics this run lacks are kept too
         stored.setdefault(name, {**given["default"], **entry})
+    inputs = run_inputs(report.runs)
+    mixed = [d for d in input_differences(inputs, {}) if d.startswith("the run's cells")]
+    if mixed:  # a baseline names one set of inputs
+        raise GateError(f"{results_dir}: {'; '.join(mixed)}; a baseline is written from cells made on one "
+                        "dataset and environment (run the suite again into a fresh results directory)")
     head = {"format": BASELINE_FORMAT, "suite": report.suite.name, "commit": _run_commit(report.runs),
-            "created": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"), "inputs": inputs}
     path = Path(path)
     atomic_write_bytes(path, _baseline_text(head, stored, [{**r, "value": _json_number(r["value"])}
                                                            for r in records]).encode())
@@ -404,6 +511,7 @@ class Baseline:
     commit: str | None
     tolerances: dict[str, dict]
     values: dict[tuple, dict] = field(default_factory=dict)
+    inputs: dict | None = None  # None: a format-1 file, which records none
 
 
 def read_baseline(path: str | Path) -> Baseline:
@@ -419,8 +527,12 @@ def read_baseline(path: str | Path) -> Baseline:
         raise GateError(f"{path}: not a readable JSON file ({exc})") from exc
     if not isinstance(doc, dict) or "format" not in doc:
         raise GateError(f"{path}: not an avatarbench baseline (no 'format' key)")
-    if doc["format"] != BASELINE_FORMAT:
-        raise GateError(f"{path}: baseline format {doc['format']!r}, this avatarbench reads format {BASELINE_FORMAT}")
+    if doc["format"] not in READABLE_FORMATS:
+        raise GateError(f"{path}: baseline format {doc['format']!r}, this avatarbench reads formats "
+                        f"{', '.join(map(str, READABLE_FORMATS))}")
+    inputs = doc.get("inputs")
+    if doc["format"] >= 2 and not isinstance(inputs, dict):
+        raise GateError(f"{path}: a format-{doc['format']} baseline needs an 'inputs' mapping")
     if not isinstance(doc.get("values"), list):
         raise GateError(f"{path}: 'values' must be a list of values")
     tolerances = _check_tolerances(doc.get("tolerances"), str(path))
@@ -438,7 +550,8 @@ def read_baseline(path: str | Path) -> Baseline:
         if key in values:
             raise GateError(f"{path}: value {i + 1} repeats the key {dict(key)}")
         values[key] = {**v, "value": float(number)}
-    return Baseline(path, doc.get("suite"), doc.get("commit"), tolerances, values)
+    return Baseline(path, doc.get("suite"), doc.get("commit"), tolerances, values,
+                    inputs if isinstance(inputs, dict) else None)
 
 
 # ---- comparing -----------------------------------------------------------------------------
@@ -494,17 +607,32 @@ def _status(base: float, now: float, allowed: float, higher: bool) -> str:
 
 
 def compare(results_dir: str | Path, baseline_path: str | Path, *, suite: str | None = None,
-            allow_missing: bool = False) -> GateResult:
+            allow_missing: bool = False, allow_input_change: bool = False) -> GateResult:
     """Compare the run under ``results_dir`` with the baseline file ``baseline_path``: the
     suite is ``suite``, else the baseline's, else the store's only one. Returns a
     `GateResult` (``passed``, ``to_markdown``); raises `GateError` on bad input. See the
     module's docstring for what regresses; ``allow_missing`` lets values missing from the run
-    pass (they are still listed)."""
+    pass (they are still listed). First the run's inputs are checked against the baseline's:
+    where they differ, no value is compared and the result fails with `EXIT_INPUTS_DIFFER`,
+    unless ``allow_input_change`` (then the differences are notes)."""
     baseline = read_baseline(baseline_path)
     results, report = _suite_reports(results_dir, suite, prefer=baseline.suite)
     notes: list[str] = [*results.warnings, *report.notes]
     if baseline.suite and report.suite.name != baseline.suite:
         notes.append(f"the baseline is of suite {baseline.suite!r}, the run of {report.suite.name!r}")
+    differences: tuple[str, ...] = ()
+    if baseline.inputs is None:
+        notes.append("the baseline records no inputs (data hash, package versions), so they were not checked; "
+                     "refresh it with --write-baseline")
+    else:
+        differences = tuple(input_differences(run_inputs(report.runs), baseline.inputs))
+    common = dict(suite=report.suite.name, baseline_path=Path(baseline_path), results_dir=Path(results_dir),
+                  baseline_commit=baseline.commit, run_commit=_run_commit(report.runs), allow_missing=allow_missing,
+                  input_differences=differences, allow_input_change=allow_input_change)
+    if differences and not allow_input_change:
+        return GateResult(rows=(), notes=tuple(notes), **common)
+    if differences:
+        notes += [f"input changed (allowed): {d}" for d in differences]
     wheres = {spec.name: dict(spec.where) for spec in report.suite.tables}
     failed = _failed_cells(report)
     run = {_key(r): r for r in _records(report)}
@@ -537,7 +665,5 @@ def compare(results_dir: str | Path, baseline_path: str | Path, *, suite: str | 
             rows.append(GateRow(key, None, now["value"], None, now["higher_is_better"], "new"))
     order = {s: i for i, s in enumerate(STATUSES)}
     rows.sort(key=lambda r: order[r.status])  # stable: each status keeps the tables' order
-    return GateResult(suite=report.suite.name, baseline_path=Path(baseline_path), results_dir=Path(results_dir),
-                      rows=tuple(rows), baseline_commit=baseline.commit, run_commit=_run_commit(report.runs),
-                      allow_missing=allow_missing, notes=tuple(notes))
+    return GateResult(rows=tuple(rows), notes=tuple(notes), **common)
 

@@ -74,16 +74,6 @@ def _warn_stderr(message: str) -> None:
     print(f"warning: {message}", file=sys.stderr)
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def _git_state() -> tuple[str | None, bool | None]:
     here = Path(__file__).resolve().parent
     try:
@@ -98,35 +88,21 @@ def _git_state() -> tuple[str | None, bool | None]:
         return None, None
 
 
-# the distributions whose versions can change a score: numerics, meshes and booleans, ray
-# casting, marching cubes, the body model, the cloth simulator
-SCORE_DEPENDENCIES = ("numpy", "scipy", "torch", "kornia", "libigl", "manifold3d", "embreex", "trimesh", "pyvista",
-                      "vtk", "anny", "mujoco")
-
-
-def _versions(names: tuple[str, ...]) -> dict[str, str | None]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for name in names:
-        try:
-            out[name] = version(name)
-        except PackageNotFoundError:
-            out[name] = None
-    return out
-
-
 def provenance() -> dict:
     """Where and with what a result was produced (lm-evaluation-harness style): the package
-    and git state, the machine, and ``versions`` (a JSON object) of `SCORE_DEPENDENCIES`."""
+    and git state, the machine, ``versions`` (a JSON object) of
+    `avatarbench.environment.SCORE_DEPENDENCIES`, the lock file's sha256 and torch's threads
+    and determinism setting."""
     from avatarbench import __version__
+    from avatarbench.environment import SCORE_DEPENDENCIES, cpu_model, lock_sha256, package_versions, torch_settings
 
     commit, dirty = _git_state()
-    versions = _versions(SCORE_DEPENDENCIES)
+    versions = package_versions(SCORE_DEPENDENCIES)
     return {
         "package_version": __version__, "git_commit": commit, "git_dirty": dirty,
         "python": platform.python_version(), "torch": versions["torch"], "versions": versions,
-        "cpu": _cpu_model(), "n_cpus": os.cpu_count(), "hostname": socket.gethostname(),
+        "lock_sha256": lock_sha256(), **torch_settings(),
+        "cpu": cpu_model(), "n_cpus": os.cpu_count(), "hostname": socket.gethostname(),
     }
 
 

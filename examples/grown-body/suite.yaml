@@ -1,7 +1,7 @@
 # The example method beside the bare body, on the smoke data (a few minutes on two cores).
 name: grown-body
 description: The example method grown-body beside body-lbs.
-dataset: {name: synthetic-cape, preset: smoke, seed: 0}
+dataset: {name: synthetic-cape, preset: smoke, seed: 0, source: shipped}
 protocol: metaavatar-cape-v1
 methods:
   - {name: grown-body, preset: smoke}

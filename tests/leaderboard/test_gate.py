@@ -72,7 +72,7 @@ def test_values_are_the_tables_means_over_subjects_unrounded(store, baseline):
     stored = {(v["method"], v["split"], v["metric"]): v["value"] for v in json.loads(baseline.read_text())["values"]}
     assert stored == {(r.method, r.split, r.metric): r.value for r in values.itertuples()}
     doc = json.loads(baseline.read_text())
-    assert doc["format"] == 1 and doc["suite"] == "tiny" and set(doc["tolerances"]) == {"default", "chamfer_cm", "iou"}
+    assert doc["format"] == 2 and doc["suite"] == "tiny" and set(doc["tolerances"]) == {"default", "chamfer_cm", "iou"}
     assert {"higher_is_better"} <= set(doc["values"][0]) and doc["created"]
 
 
@@ -196,6 +196,83 @@ def test_the_same_seed_gives_identical_values_in_another_store(store, tmp_path):
     pd.testing.assert_frame_equal(first, again, check_exact=True)
 
 
+def test_the_baseline_records_the_data_and_environment_of_the_run(store, baseline):
+    from importlib.metadata import version
+
+    from avatarbench.datasets.synthetic import SyntheticCape, frames_content_sha256
+    from avatarbench.environment import lock_sha256
+
+    inputs = json.loads(baseline.read_text())["inputs"]
+    (folder,) = (store / "data" / "synthetic-cape").iterdir()
+    data = SyntheticCape(folder)
+    assert inputs["dataset"]["name"] == "synthetic-cape" and inputs["dataset"]["version"] == data.version
+    assert inputs["dataset"]["content_sha256"] == frames_content_sha256(data)  # the files' bytes
+    assert inputs["dataset"]["made_with"]["anny"] == version("anny")
+    assert inputs["versions"]["torch"] == version("torch") and inputs["versions"]["mujoco"] == version("mujoco")
+    assert inputs["lock_sha256"] == lock_sha256() and inputs["cpu"]
+
+
+def test_other_data_or_package_versions_fail_first_with_their_own_exit_code(store, baseline, tmp_path):
+    from importlib.metadata import version
+
+    from avatarbench.cli import main
+
+    def other_inputs(doc):
+        doc["inputs"]["dataset"]["made_with"]["anny"] = "0.0.1"
+        doc["inputs"]["dataset"]["content_sha256"] = "0" * 64
+        doc["inputs"]["versions"]["torch"] = "1.0.0"
+        _entry(doc, "body-lbs", "chamfer_cm", "interpolation")["value"] = 0.0  # a regression, were it compared
+
+    path = _edited(baseline, tmp_path, other_inputs)
+    result = compare(store / "results", path)
+    assert not result.passed and result.exit_code == 3 and result.rows == ()  # no value compared
+    assert set(result.input_differences) == {
+        f"data made with anny {version('anny')}, baseline's data with 0.0.1",
+        f"data content sha256 {json.loads(baseline.read_text())['inputs']['dataset']['content_sha256']}, "
+        f"baseline {'0' * 64}",
+        f"run with torch {version('torch')}, baseline with 1.0.0"}
+    md = result.to_markdown()
+    assert "inputs differ" in md.splitlines()[0] and "### Regressions" not in md
+    assert f"run with torch {version('torch')}, baseline with 1.0.0" in md
+    assert main(["gate", str(store / "results"), "--baseline", str(path)]) == 3
+    # allowed: the values are compared (the edited one regresses) and the differences are notes
+    allowed = compare(store / "results", path, allow_input_change=True)
+    assert allowed.exit_code == 1 and _status(allowed, "body-lbs", "chamfer_cm", "interpolation") == "regressed"
+    assert any("torch" in n for n in allowed.notes)
+    assert main(["gate", str(store / "results"), "--baseline", str(path), "--allow-input-change"]) == 1
+
+
+def test_a_format_1_baseline_without_inputs_is_compared_with_a_note(store, baseline, tmp_path):
+    def old_format(doc):
+        doc["format"] = 1
+        del doc["inputs"]
+
+    result = compare(store / "results", _edited(baseline, tmp_path, old_format))
+    assert result.passed and {r.status for r in result.rows} == {"unchanged"}
+    assert any("records no inputs" in n for n in result.notes)
+    doc = json.loads(baseline.read_text())
+    del doc["inputs"]
+    (tmp_path / "v2.json").write_text(json.dumps(doc))
+    with pytest.raises(GateError, match="needs an 'inputs' mapping"):
+        read_baseline(tmp_path / "v2.json")
+
+
+def test_refreshing_a_baseline_can_keep_its_edited_tolerances(store, baseline, tmp_path):
+    from avatarbench.cli import main
+
+    def loosen(doc):
+        doc["tolerances"]["iou"] = {"abs": 0.02, "rel": 0.07}
+        _entry(doc, "body-lbs", "iou", "interpolation")["value"] = 0.5  # a stale value, refreshed below
+
+    path = _edited(baseline, tmp_path, loosen)
+    assert main(["gate", str(store / "results"), "--write-baseline", str(path), "--keep-tolerances"]) == 0
+    doc = json.loads(path.read_text())
+    assert doc["tolerances"]["iou"] == {"abs": 0.02, "rel": 0.07}
+    assert _entry(doc, "body-lbs", "iou", "interpolation")["value"] != 0.5
+    assert main(["gate", str(store / "results"), "--write-baseline", str(path)]) == 0  # without: the defaults
+    assert json.loads(path.read_text())["tolerances"]["iou"] == {"abs": 0.001, "rel": 0.01}
+
+
 def test_bad_input_is_a_clear_error(store, baseline, tmp_path):
     with pytest.raises(GateError, match="no such baseline file"):
         compare(store / "results", tmp_path / "nope.json")
@@ -223,7 +300,8 @@ def test_the_ci_suite_is_small_and_gates_only_scores():
     from avatarbench.methods.registry import get_method
 
     suite = load_suite("ci")
-    assert suite.dataset == load_suite("smoke").dataset == {"name": "synthetic-cape", "preset": "smoke", "seed": 0}
+    assert suite.dataset == load_suite("smoke").dataset == {"name": "synthetic-cape", "preset": "smoke", "seed": 0,
+                                                           "source": "shipped"}
     assert {m["name"] for m in suite.methods} >= {"gt-oracle", "body-lbs", "nearest-frame"}
     assert all(m["preset"] == "smoke" for m in suite.methods)
     for m in suite.methods:  # an override may only shorten a smoke preset's training

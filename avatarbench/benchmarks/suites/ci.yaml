@@ -11,7 +11,9 @@
 # thing to gate on.
 name: ci
 description: Reference baselines, SIREN and Chamfer fitting at their smoke presets on synthetic-cape smoke, for the CI regression gate.
-dataset: {name: synthetic-cape, preset: smoke, seed: 0}
+# The data are the smoke data shipped with the package (`source: shipped`): the gate compares
+# methods, not what another machine's cloth simulation made (docs/reproducibility.md).
+dataset: {name: synthetic-cape, preset: smoke, seed: 0, source: shipped}
 protocol: metaavatar-cape-v1
 methods:
   - {name: gt-oracle, preset: smoke}

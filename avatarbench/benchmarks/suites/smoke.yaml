@@ -8,7 +8,9 @@
 # scores every second query frame of each split.
 name: smoke
 description: Reference baselines, MetaAvatar, its MLP / PosEnc / SIREN ablations, NASA, LEAP and SCANimate, and LVD registration vs Chamfer fitting, on synthetic-cape smoke.
-dataset: {name: synthetic-cape, preset: smoke, seed: 0}
+# The smoke data are the copy shipped with the package (`source: shipped`), the same bytes on
+# every machine, so the tables below reproduce to the digit (docs/reproducibility.md).
+dataset: {name: synthetic-cape, preset: smoke, seed: 0, source: shipped}
 protocol: metaavatar-cape-v1
 methods:
   - {name: gt-oracle, preset: smoke}
