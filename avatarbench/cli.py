@@ -293,6 +293,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         slurm = (slurm_options(args.slurm_profile, partition=args.slurm_partition, time=args.slurm_time,
                                gpus=args.slurm_gpus, cpus=args.slurm_cpus, mem=args.slurm_mem)
                  if args.executor == "slurm" else None)
+        if args.threads is not None:
+            _set_threads(args.threads, args.executor)
         executor = make_executor(args.executor, jobs=args.jobs, device=args.device, results_dir=args.results,
                                  ray_address=args.ray_address, slurm=slurm, dry_run=args.dry_run)
         summary = run_suite(suite, results_dir=args.results, data_dir=args.data_dir, methods=methods,
@@ -319,6 +321,23 @@ def cmd_run(args: argparse.Namespace) -> int:
         for method, label, key, error in summary.failures:
             print(f"  {label} [cell {key}]: {error}", file=sys.stderr)
     return EXIT_PROBLEM_FOUND if summary.failed else EXIT_OK
+
+
+def _set_threads(threads: int, executor: str) -> None:
+    """torch's thread count for every cell of a local or Ray run: in this process, in spawned
+    workers (which read ``OMP_NUM_THREADS`` when they import torch) and as a Ray cell's CPUs.
+    Float reductions split over threads round differently, so a run reproduces another's
+    learned numbers only at the same count (docs/reproducibility.md)."""
+    import os
+
+    if threads < 1:
+        raise CommandError(f"--threads must be at least 1, got {threads}")
+    if executor == "slurm":
+        raise CommandError("with --executor slurm, --slurm-cpus sets each cell's CPUs and torch threads")
+    import torch
+
+    torch.set_num_threads(threads)
+    os.environ["OMP_NUM_THREADS"] = str(threads)
 
 
 def cmd_check(args: argparse.Namespace) -> int:
@@ -610,6 +629,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--data-dir", help="data directory (default $AVATARBENCH_DATA or ~/.cache/avatarbench/data)")
     r.add_argument("--overwrite", action="store_true", help="re-run cells that are already stored")
     r.add_argument("--jobs", type=int, default=1, help="parallel worker processes (same results as 1)")
+    r.add_argument("--threads", type=int, default=None,
+                   help="torch threads per cell (default: torch's, this machine's cores); learned methods "
+                        "reproduce another run's numbers at the same count")
     r.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch device for methods")
     r.add_argument("--executor", default="local", choices=["local", "ray", "slurm"],
                    help="where cells run: local processes, a Ray cluster, a Slurm job array (docs/scale-out.md)")

@@ -17,10 +17,10 @@ gate unless missing values are allowed (a suite run with ``--methods`` on a subs
 Timing tables are not compared: wall seconds vary with the machine.
 
 A baseline also records the run's **inputs** (`run_inputs`): the dataset's name, version and
-content sha256 and the package versions it was made with, the package versions, Python and lock
-file the cells ran with, and (not compared) the CPU. Before any value is compared, the gate checks
-the run's inputs against the baseline's; where they differ it names each difference ("data made
-with mujoco 4.2.0, baseline with 4.1.0") and fails with exit code 3, without a list of
+content sha256 and the package versions it was made with, the package versions, Python, lock
+file and torch thread count the cells ran with, and (not compared) the CPU. Before any value is
+compared, the gate checks the run's inputs against the baseline's; where they differ it names
+each difference ("data made with mujoco 4.2.0, baseline's data with 4.1.0") and fails with exit code 3, without a list of
 regressions: other data or libraries are no regression of the method. ``allow_input_change``
 compares the values anyway, with the differences as notes.
 
@@ -29,7 +29,8 @@ The baseline file (``format`` 2; format 1, without ``inputs``, is still read)::
     {"format": 2, "suite": "ci", "commit": "<git commit of the runs>", "created": "<UTC, ISO 8601>",
      "inputs": {"dataset": {"name": "synthetic-cape", "version": "...", "content_sha256": "...",
                             "made_with": {"mujoco": "4.1.0", ...}},
-                "versions": {"torch": "2.15.0", ...}, "python": "3.11.7", "lock_sha256": "...", "cpu": "..."},
+                "versions": {"torch": "2.15.0", ...}, "python": "3.11.7", "lock_sha256": "...", "torch_threads": 2,
+                "cpu": "..."},
      "tolerances": {"default": {"abs": 0.001, "rel": 0.01}, "chamfer_cm": {"abs": 0.001, "rel": 0.01}, ...},
      "values": [{"table": "main", "method": "body-lbs", "split": "interpolation", "metric": "chamfer_cm",
                  "value": 2.7593..., "higher_is_better": false, "unit": "cm", "n": 1, "failed": 0.0}, ...]}
@@ -347,6 +348,9 @@ def gate_values(results_dir: str | Path, *, suite: str | None = None) -> pd.Data
 # ---- the run's inputs ----------------------------------------------------------------------
 
 def _json_field(value):
+    """A runs cell as plain JSON: JSON text parsed, a NumPy scalar as a Python number, NaN as None."""
+    if hasattr(value, "item") and not isinstance(value, (str, bytes)):
+        value = value.item()
     if isinstance(value, str) and value[:1] in "{[":
         try:
             return json.loads(value)
@@ -358,8 +362,8 @@ def _json_field(value):
 def run_inputs(runs: pd.DataFrame) -> dict:
     """What a suite's stored runs were made on: ``dataset`` (name, version, content_sha256,
     made_with: the data's package versions), ``versions`` (the packages the cells ran with),
-    ``python``, ``lock_sha256`` and ``cpu``. A field on which the cells disagree holds the list
-    of their values (`input_differences` names it). Rows stored before a field was recorded
+    ``python``, ``lock_sha256``, ``torch_threads`` and ``cpu``. A field on which the cells
+    disagree holds the list of their values (`input_differences` names it). Rows stored before a field was recorded
     leave it None."""
     def field(name: str):
         if name not in runs.columns:
@@ -377,19 +381,20 @@ def run_inputs(runs: pd.DataFrame) -> dict:
                     "content_sha256": field("dataset_content_sha256"),
                     "made_with": made_with.get("packages") if isinstance(made_with, dict) else made_with},
         "versions": field("versions"), "python": field("python"), "lock_sha256": field("lock_sha256"),
-        "cpu": field("cpu"),
+        "torch_threads": field("torch_threads"), "cpu": field("cpu"),
     }
 
 
 def input_differences(now: Mapping, baseline: Mapping) -> list[str]:
     """One sentence per way the run's inputs (`run_inputs`) differ from a baseline's: the
-    dataset, its content, the packages it was made with, the packages, Python and lock the
-    cells ran with; a field that one side lacks is not compared, and the CPU never is (the
-    shipped data and the measured tolerances cover another CPU)."""
+    dataset, its content, the packages it was made with, the packages, Python, lock and torch
+    thread count the cells ran with; a field that one side lacks is not compared, and the CPU
+    never is (the shipped data and the measured tolerances cover another CPU)."""
     from avatarbench.environment import version_differences
 
     out: list[str] = []
-    mixed = [name for name, v in [*now.get("dataset", {}).items(), *now.items()] if isinstance(v, list)]
+    mixed = [name for name, v in [*now.get("dataset", {}).items(), *now.items()]
+             if isinstance(v, list) and name != "cpu"]  # cells of one run may run on several machines
     out += [f"the run's cells differ among themselves in {name}" for name in dict.fromkeys(mixed)]
     data_now, data_base = now.get("dataset") or {}, baseline.get("dataset") or {}
     for name, what in (("name", "dataset"), ("version", "data version"), ("content_sha256", "data content sha256")):
@@ -401,7 +406,8 @@ def input_differences(now: Mapping, baseline: Mapping) -> list[str]:
         out += version_differences(made_now, made_base, what_now="data made", what_then="baseline's data")
     if isinstance(now.get("versions"), dict) and isinstance(baseline.get("versions"), dict):
         out += version_differences(now["versions"], baseline["versions"], what_now="run", what_then="baseline")
-    for name, what in (("python", "Python"), ("lock_sha256", "lock file sha256")):
+    for name, what in (("python", "Python"), ("lock_sha256", "lock file sha256"),
+                       ("torch_threads", "torch threads")):
         a, b = now.get(name), baseline.get(name)
         if a is not None and b is not None and a != b and not isinstance(a, list):
             out.append(f"run with {what} {a}, baseline with {b}")

@@ -36,7 +36,8 @@ jobs:
           cache: pip
 
       # ~/.cache/avatarbench holds Anny's cache (anny/: ~1.4 GB, about a minute to build) and
-      # the generated smoke data (data/: about a minute to generate on two cores). Both depend
+      # the data your own suites generate (data/; the ci suite reads the smoke data shipped
+      # with avatarbench). Both depend
       # on the avatarbench version your package pins, not on your code; a stale copy is never
       # used (Anny's cache and the data carry their versions and are rebuilt when they differ).
       # Bump the -v1 suffix to start afresh.
@@ -44,15 +45,19 @@ jobs:
         uses: actions/cache@v4
         with:
           path: ~/.cache/avatarbench
-          key: avatarbench-${{ runner.os }}-${{ hashFiles('setup.cfg', 'pyproject.toml', 'requirements*.txt') }}-v1
+          key: avatarbench-${{ runner.os }}-${{ hashFiles('setup.cfg', 'pyproject.toml', 'requirements*') }}-v1
           restore-keys: avatarbench-${{ runner.os }}-
 
       - name: Install avatarbench and the method
         run: |
           python -m pip install --upgrade pip
           # your method package (it registers the method under the avatarbench.methods entry
-          # point); it pulls avatarbench in. For avatarbench alone: pip install avatarbench
-          pip install -e .
+          # point); it pulls avatarbench in. For avatarbench alone: pip install avatarbench.
+          # With a copy of avatarbench's requirements.lock beside your setup files, every package
+          # that can move a number is pinned, so an upstream release cannot change the numbers
+          # between two pull requests (the gate exits 3 naming the package if one did;
+          # docs/reproducibility.md in avatarbench).
+          if [ -f requirements.lock ]; then pip install -c requirements.lock -e .; else pip install -e .; fi
 
       - name: Run the ci suite
         # a suite file of your own (your method beside the references) works the same way:

@@ -210,6 +210,11 @@ def test_the_baseline_records_the_data_and_environment_of_the_run(store, baselin
     assert inputs["dataset"]["made_with"]["anny"] == version("anny")
     assert inputs["versions"]["torch"] == version("torch") and inputs["versions"]["mujoco"] == version("mujoco")
     assert inputs["lock_sha256"] == lock_sha256() and inputs["cpu"]
+    import torch
+
+    runs = pd.concat(pd.read_parquet(p) for p in (store / "results" / "runs").glob("*.parquet"))
+    assert (runs["torch_threads"] == torch.get_num_threads()).all()  # the default here and in a worker
+    assert (~runs["torch_deterministic_algorithms"]).all()
 
 
 def test_other_data_or_package_versions_fail_first_with_their_own_exit_code(store, baseline, tmp_path):
@@ -240,6 +245,32 @@ def test_other_data_or_package_versions_fail_first_with_their_own_exit_code(stor
     assert allowed.exit_code == 1 and _status(allowed, "body-lbs", "chamfer_cm", "interpolation") == "regressed"
     assert any("torch" in n for n in allowed.notes)
     assert main(["gate", str(store / "results"), "--baseline", str(path), "--allow-input-change"]) == 1
+
+
+def test_a_run_at_another_thread_count_is_named_as_an_input_difference(store, baseline, tmp_path):
+    import os
+
+    import torch
+
+    from avatarbench.cli import main
+
+    threads, omp = torch.get_num_threads(), os.environ.get("OMP_NUM_THREADS")
+    try:  # --threads sets this process's torch threads: restored for the tests after this one
+        assert main(["run", str(write_suite(tmp_path, METHODS)), "--results", str(tmp_path / "one"), "--data-dir",
+                     str(store / "data"), "--threads", "1", "--methods", "body-lbs", "--quiet"]) == 0
+    finally:
+        torch.set_num_threads(threads)
+        if omp is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = omp
+    runs = pd.concat(pd.read_parquet(p) for p in (tmp_path / "one" / "runs").glob("*.parquet"))
+    assert (runs["torch_threads"] == 1).all()
+    result = compare(tmp_path / "one", baseline, allow_missing=True)
+    if threads != 1:
+        assert result.exit_code == 3
+        assert result.input_differences == (f"run with torch threads 1, baseline with {threads}",)
+    assert main(["run", str(write_suite(tmp_path, METHODS)), "--results", str(tmp_path / "bad"), "--threads", "0"]) == 2
 
 
 def test_a_format_1_baseline_without_inputs_is_compared_with_a_note(store, baseline, tmp_path):
