@@ -93,3 +93,18 @@ def test_a_suite_reads_the_shipped_data_in_place_and_refuses_what_cannot_be_ship
                       "overrides": {"frames_per_action": 3}}, data_dir=tmp_path)
     with pytest.raises(DatasetError, match="no shipped synthetic-cape data for preset 'smoke', seed 1"):
         open_dataset({"name": "synthetic-cape", "preset": "smoke", "seed": 1, "source": "shipped"}, data_dir=tmp_path)
+
+
+def test_the_ci_baseline_was_made_on_the_shipped_data_under_this_lock():
+    """A lock refresh or re-shipped data without a refreshed `.ci/baseline.json` would fail the
+    gate at the end of .ci/run with exit code 3; this says so in a second."""
+    from pathlib import Path
+
+    from avatarbench.environment import lock_sha256
+    from avatarbench.leaderboard.gate import read_baseline
+
+    baseline = read_baseline(Path(__file__).resolve().parents[2] / ".ci" / "baseline.json")
+    data = SyntheticCape(shipped_dataset("smoke", seed=0))
+    assert baseline.inputs["dataset"]["content_sha256"] == data.content_sha256
+    assert baseline.inputs["dataset"]["version"] == data.version
+    assert baseline.inputs["lock_sha256"] == lock_sha256(), "requirements.lock changed: refresh .ci/baseline.json"
