@@ -469,6 +469,8 @@ def cmd_gate(args: argparse.Namespace) -> int:
     from avatarbench.leaderboard.gate import GateError, compare, write_baseline
 
     try:
+        if args.keep_tolerances and not args.write_baseline:
+            raise CommandError("--keep-tolerances goes with --write-baseline FILE (it keeps FILE's tolerances)")
         if args.write_baseline:
             tolerances = None
             if args.keep_tolerances:  # the tolerances of the file being refreshed, as edited
@@ -716,7 +718,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=cmd_bench)
 
     g = sub.add_parser("gate", help="compare a run's tables with a stored baseline (exit 1 on a regression, "
-                                             "3 on other data or package versions)")
+                                    "3 on other data or package versions)")
     g.add_argument("results", help="results directory of the run")
     mode = g.add_mutually_exclusive_group(required=True)
     mode.add_argument("--baseline", help="the baseline JSON file to compare the run with")

@@ -99,8 +99,8 @@ def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | No
                     raise AssertionError(f"{spec.name}.predict returned an invalid {stage} mesh: {exc}") from None
                 if registration:  # a body on the body's topology: its vertex centroid (robust to strays)
                     offset = float(np.linalg.norm(pred.vertices.mean(0) - frame.body.vertices.mean(0)))
-                else:
-                    offset = float(np.linalg.norm(pred.bounds().mean(axis=0) - frame.clothed.bounds().mean(axis=0)))
+                else:  # the surface's area-weighted centroid: a missing or extra hand moves it little
+                    offset = float(np.linalg.norm(_surface_centroid(pred) - _surface_centroid(frame.clothed)))
                 assert offset < 0.2, (f"{spec.name}: {stage} prediction for {frame.action}/{frame.index} is centred "
                                       f"{offset:.2f} m from the query's body; is the pose or translation applied?")
             again = _predicted_meshes(spec, first.predict(query), registration, n_vertices)
@@ -126,3 +126,11 @@ def _predicted_meshes(spec, pred, registration: bool, n_vertices: int) -> dict:
         assert mesh.n_vertices == n_vertices, (f"{spec.name}: stage {stage} has {mesh.n_vertices} vertices, the body "
                                                f"topology {n_vertices}")
     return dict(pred.stages)
+
+
+def _surface_centroid(mesh) -> np.ndarray:
+    """(3,) the area-weighted mean of a mesh's face centroids, in metres: where its surface is,
+    which a thin part the method misses (a hand, a forearm) barely moves, unlike its bounding
+    box's centre."""
+    areas = mesh.face_areas()
+    return (mesh.triangles().mean(axis=1) * areas[:, None]).sum(axis=0) / max(float(areas.sum()), 1e-12)

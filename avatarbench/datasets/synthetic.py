@@ -46,7 +46,7 @@ from avatarbench.geometry import Mesh, atomic_write_bytes
 from avatarbench.metrics.volume import self_intersecting_vertices
 
 __all__ = ["SyntheticPreset", "PRESETS", "synthesize", "SyntheticCape", "default_data_dir", "GENERATOR_VERSION",
-           "SHIPPED_DATA_DIR", "shipped_dataset", "frames_content_sha256"]
+           "SHIPPED_DATA_DIR", "shipped_dataset", "frames_content_sha256", "made_with"]
 
 GENERATOR_VERSION = "6"
 DATASET_NAME = "synthetic-cape"

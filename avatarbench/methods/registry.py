@@ -48,7 +48,11 @@ def get_method(name: str) -> type[Method]:
     """The adapter class registered under ``name``."""
     table = method_table()
     if name not in table:
-        raise MethodNotFound(f"unknown method {name!r}; known: {', '.join(sorted(table))}")
+        import difflib
+
+        close = difflib.get_close_matches(name, table, n=3, cutoff=0.6)
+        hint = f" (did you mean {' or '.join(repr(c) for c in close)}?)" if close else ""
+        raise MethodNotFound(f"unknown method {name!r}{hint}; known: {', '.join(sorted(table))}")
     module, _, attr = table[name].partition(":")
     try:
         cls = getattr(importlib.import_module(module), attr)

@@ -52,7 +52,8 @@ jobs:
         run: |
           python -m pip install --upgrade pip
           # your method package (it registers the method under the avatarbench.methods entry
-          # point); it pulls avatarbench in. For avatarbench alone: pip install avatarbench.
+          # point); it pulls avatarbench in. avatarbench is not on the package index: depend on it
+          # by its repository, e.g. `avatarbench @ git+<avatarbench's repository URL>@<commit>`.
           # With a copy of avatarbench's requirements.lock beside your setup files, every package
           # that can move a number is pinned, so an upstream release cannot change the numbers
           # between two pull requests (the gate exits 3 naming the package if one did;

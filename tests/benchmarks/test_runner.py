@@ -213,8 +213,10 @@ def test_bad_suites_and_methods_give_clear_errors(tmp_path):
     bad.write_text(base + "methods: [body-lbs]\ntables: [{name: t, metrics: [iou], paired: nasa}]\n")
     with pytest.raises(SuiteError, match=r"table 't': paired method 'nasa' is not one of the suite's methods \(body-lbs\)"):
         load_suite(bad)
-    with pytest.raises(MethodNotFound, match="unknown method 'metaavatar-v9'"):
+    with pytest.raises(MethodNotFound, match=r"unknown method 'metaavatar-v9' \(did you mean 'metaavatar'\?\); known"):
         get_method("metaavatar-v9")
+    with pytest.raises(MethodNotFound, match="unknown method 'zzzz'; known: "):  # nothing close: no guess
+        get_method("zzzz")
     r = subprocess.run([sys.executable, "-m", "avatarbench.cli", "run", str(tmp_path / "missing.yaml")],
                        capture_output=True, text=True, env=_env())
     assert r.returncode == 2 and "missing.yaml: no such suite file" in r.stderr
