@@ -8,6 +8,7 @@ import sys
 
 import pytest
 
+from avatarbench.datasets.errors import DatasetError
 from avatarbench.datasets.synthetic import (PRESETS, SyntheticCape, dataset_version, frames_content_sha256, made_with,
                                             shipped_dataset, synthesize)
 from avatarbench.environment import version_differences
@@ -42,7 +43,7 @@ def test_the_shipped_smoke_data_are_intact_and_say_what_made_them():
     # the folder's version is what this generator computes for the preset under those versions
     if {k: packages[k] for k in ("anny", "mujoco")} == {k: made_with()["packages"][k] for k in ("anny", "mujoco")}:
         assert data.version == dataset_version(PRESETS["smoke"], 0)
-    with pytest.raises(Exception, match="no shipped synthetic-cape data for preset 'default'"):
+    with pytest.raises(DatasetError, match="no shipped synthetic-cape data for preset 'default'"):
         shipped_dataset("default", seed=0)
 
 
@@ -78,7 +79,6 @@ def test_generation_is_bit_identical_across_threads_cpu_dispatch_and_processes(t
 
 
 def test_a_suite_reads_the_shipped_data_in_place_and_refuses_what_cannot_be_shipped(tmp_path):
-    from avatarbench.datasets.errors import DatasetError
     from avatarbench.datasets.registry import open_dataset, reopen_dataset
     from avatarbench.datasets.synthetic import SHIPPED_DATA_DIR
 
