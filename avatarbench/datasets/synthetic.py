@@ -179,6 +179,13 @@ def shipped_dataset(preset: str, seed: int = 0) -> Path:
     return matches[0]
 
 
+def _hash_frame(content, arrays) -> None:
+    """Add one frame's arrays to the running ``content`` hash: by key name, raw bytes (the one
+    definition `synthesize` writes into the manifest and `frames_content_sha256` checks)."""
+    for k in sorted(arrays.keys()):
+        content.update(np.asarray(arrays[k]).tobytes())
+
+
 def frames_content_sha256(dataset: "SyntheticCape") -> str:
     """sha256 of every kept frame's arrays, read back from the files in the order `synthesize`
     hashed them (frames in `SyntheticCape.frame_refs` order, each frame's arrays by key name, raw
@@ -188,8 +195,7 @@ def frames_content_sha256(dataset: "SyntheticCape") -> str:
         path = dataset.path / ref.subject / ref.cloth_type / ref.action / f"{ref.index:04d}.npz"
         try:
             with np.load(path, allow_pickle=False) as arrays:
-                for k in sorted(arrays.files):
-                    content.update(arrays[k].tobytes())
+                _hash_frame(content, arrays)
         except (OSError, ValueError) as exc:
             raise DatasetError(f"{path}: unreadable frame ({exc})") from exc
     return content.hexdigest()
@@ -325,8 +331,7 @@ def synthesize(
                     "bone_transforms": seq.bone_transforms[t].astype(np.float32),
                     "joints": seq.joints[t].astype(np.float32),
                 }
-                for k in sorted(arrays):
-                    content.update(arrays[k].tobytes())
+                _hash_frame(content, arrays)
                 atomic_write_bytes(work / sid / cloth / action / f"{t:04d}.npz", _npz_bytes(**arrays))
                 bar.update(1)
             frames_stats.setdefault(sid, {}).setdefault(cloth, {})[action] = seq_stats
