@@ -315,6 +315,11 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"note: {method}: exact IoU fell back to sampling {FALLBACK_POINTS:,} points on {fallbacks} of "
                   f"{frames} frames, where the mesh booleans did not add up (a prediction, or the ground truth, "
                   "crosses itself or is open); such frames are what make a run slow", file=sys.stderr)
+    for method, (failed, frames, reason) in summary.failed_frames.items():
+        if failed:
+            print(f"note: {method}: {failed} of {frames} predictions could not be scored and got the protocol's "
+                  f"penalties (first: {reason}); the scores files keep each one's reason (column frame_error)",
+                  file=sys.stderr)
     if summary.failures:
         print(f"failed cells ({len(summary.failures)}; the full tracebacks are in {args.results}/runs/<cell>.parquet, "
               "column error):", file=sys.stderr)
@@ -341,6 +346,7 @@ def _set_threads(threads: int, executor: str) -> None:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
+    from avatarbench.benchmarks.runner import last_error_line
     from avatarbench.leaderboard.report import store_notes
     from avatarbench.leaderboard.store import DAMAGED_REMEDY, ResultsStore
 
@@ -353,6 +359,11 @@ def cmd_check(args: argparse.Namespace) -> int:
     failed = [c for c in checks if c.status == "failed"]
     for c in damaged:
         print(f"damaged: cell {c.key}: {c.problem}")
+    for c in failed:
+        run = c.run.iloc[0]
+        where = " ".join(str(run.get(k)) for k in ("method", "subject", "cloth_type") if k in run.index)
+        print(f"failed: cell {c.key} ({where} budget={run.get('budget')} seed={run.get('seed')}): "
+              f"{last_error_line(run.get('error'))}")
     print(f"{root}: {len(checks)} cells, {len(checks) - len(damaged) - len(failed)} ok, {len(failed)} failed, "
           f"{len(damaged)} damaged" + (f"; {DAMAGED_REMEDY}" if damaged else ""), file=sys.stderr)
     for note in store_notes(store.read("runs")):  # what tables leave out, or rank without the registry
@@ -447,10 +458,13 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
 def cmd_methods(args: argparse.Namespace) -> int:
     from avatarbench.methods.registry import get_method, method_table
 
+    from avatarbench.methods.base import FIT_INPUTS
+
     for name, target in sorted(method_table().items()):
         spec = get_method(name).spec
         print(f"{name:16s} {spec.task:12s} {spec.status:9s} presets: {', '.join(spec.presets):14s} {spec.title}"
               + ("" if spec.ranked else " (not ranked)"))
+        print(f"{'':16s} fits on {FIT_INPUTS[spec.fits_on]}")
         if spec.description:
             print(f"{'':16s} {spec.description}")
     return 0
@@ -471,13 +485,17 @@ def cmd_gate(args: argparse.Namespace) -> int:
     try:
         if args.keep_tolerances and not args.write_baseline:
             raise CommandError("--keep-tolerances goes with --write-baseline FILE (it keeps FILE's tolerances)")
+        if args.allow_failed and not args.write_baseline:
+            raise CommandError("--allow-failed goes with --write-baseline FILE (the gate itself always fails a "
+                               "failed cell)")
         if args.write_baseline:
             tolerances = None
             if args.keep_tolerances:  # the tolerances of the file being refreshed, as edited
                 from avatarbench.leaderboard.gate import read_baseline
 
                 tolerances = read_baseline(args.write_baseline).tolerances
-            path = write_baseline(args.results, args.write_baseline, suite=args.suite, tolerances=tolerances)
+            path = write_baseline(args.results, args.write_baseline, suite=args.suite, tolerances=tolerances,
+                                  allow_failed=args.allow_failed)
             print(f"wrote the baseline {path}", file=sys.stderr)
             return EXIT_OK
         result = compare(args.results, args.baseline, suite=args.suite, allow_missing=args.allow_missing,
@@ -666,7 +684,8 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--out", default="site", help="output folder (index.html and img/)")
     lb.set_defaults(func=cmd_leaderboard)
 
-    ck = sub.add_parser("check", help="list damaged cells in a results store (exit code 1 if any)")
+    ck = sub.add_parser("check", help="list damaged and failed cells in a results store (exit code 1 if a cell is "
+                                      "damaged)")
     ck.add_argument("--results", default="avatarbench-results")
     ck.set_defaults(func=cmd_check)
 
@@ -729,6 +748,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="values in the baseline but not in the run are listed but do not fail the gate")
     g.add_argument("--keep-tolerances", action="store_true",
                    help="with --write-baseline: keep the tolerances of the baseline file being overwritten")
+    g.add_argument("--allow-failed", action="store_true",
+                   help="with --write-baseline: store values with failed frames or from failed cells (their "
+                        "penalties) instead of refusing the run")
     g.add_argument("--allow-input-change", action="store_true",
                    help="compare the values even where the run's data or package versions differ from the "
                         "baseline's (otherwise the gate names the differences and exits 3)")

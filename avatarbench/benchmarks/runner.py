@@ -4,10 +4,11 @@ A cell is one method (with its preset) x one held-out subject x cloth type x dat
 What a cell fits, queries and scores is its method's task (`avatarbench.benchmarks.tasks`:
 avatar, scan registration or image registration); the runner opens the dataset, trains
 across subjects once per method config (`prepare`, checkpointed), times ``fit`` and every
-``predict``, and stores the cell's rows. A cell's key is a hash of the method config, the
-dataset version, the protocol and the cell's coordinates: a cell already stored as ok is
-skipped (``overwrite`` re-runs it); a cell that raises is stored as failed with its traceback
-and the run goes on.
+``predict``, and stores the cell's rows. A cell's key is a hash of the method config (and the
+method's version from 2 on), the dataset version, the protocol and the cell's coordinates: a
+cell already stored as ok is skipped (``overwrite`` re-runs it); a cell that raises is stored as
+failed with its traceback, one none of whose predictions could be scored as failed with their
+reasons, and the run goes on.
 """
 from __future__ import annotations
 
@@ -27,7 +28,8 @@ import pandas as pd
 from avatarbench.benchmarks.denormals import flush_denormals
 from avatarbench.benchmarks.suite import Suite
 
-__all__ = ["Cell", "expand_cells", "run_cell", "run_suite", "store_failed_cell", "RunSummary"]
+__all__ = ["Cell", "expand_cells", "run_cell", "run_suite", "store_failed_cell", "RunSummary", "method_facts",
+           "last_error_line"]
 
 # a cell's timings table: one row per harness stage
 TIMING_COLUMNS = ["stage", "wall_s", "cpu_s", "peak_memory_mb"]
@@ -50,10 +52,13 @@ class Cell:
     dataset_version: str
     protocol: str
     frame_stride: int = 1  # every how-many-th frame a cell queries (registration) or scores (avatar)
+    method_version: str = "1"  # the spec's version: a method whose numbers changed makes new cells
 
     @property
     def key(self) -> str:
         fields = {**self.__dict__, "params": list(self.params)}
+        if self.method_version == "1":  # version 1 hashes as before, so results stored under it stay valid
+            del fields["method_version"]
         # a protocol whose numbers changed (a fix against its reference code) is a new cell;
         # revision 1 hashes as before, so results stored under it stay valid
         revision = _protocol_revision(self.protocol)
@@ -88,23 +93,26 @@ class RunSummary:
     failures: list = field(default_factory=list)
     repaired: list = field(default_factory=list)
     iou_fallbacks: dict = field(default_factory=dict)  # method -> [frames whose exact IoU fell back, frames]
+    # method -> [failed frames, frames, the first failed frame's reason] of the cells that ran ok
+    failed_frames: dict = field(default_factory=dict)
 
 
 def expand_cells(suite: Suite, dataset, method_filter: list[str] | None = None) -> list[Cell]:
     """Every cell of ``suite`` on ``dataset`` (a `avatarbench.datasets.dataset.Dataset`), in a
     fixed order."""
-    from avatarbench.benchmarks.suite import SuiteError
+    from avatarbench.benchmarks.suite import SuiteError, suite_entries
     from avatarbench.benchmarks.tasks import task_for
     from avatarbench.methods.params import resolve_params
     from avatarbench.methods.registry import get_method
 
-    if method_filter:
-        unknown = sorted(set(method_filter) - {m["name"] for m in suite.methods})
+    if method_filter:  # method names (all their entries) or entry labels
+        unknown = sorted(set(method_filter) - {m["name"] for m in suite.methods} - {m["label"] for m in suite.methods})
         if unknown:
             raise ValueError(f"method(s) {unknown} are not in suite {suite.name!r}")
+    suite_entries(suite)  # two entries of one configuration are refused
     cells = []
     for m in suite.methods:
-        if method_filter and m["name"] not in method_filter:
+        if method_filter and m["name"] not in method_filter and m["label"] not in method_filter:
             continue
         cls = get_method(m["name"])
         params = resolve_params(cls, m["preset"], m["params"])  # every value, defaults included: the key
@@ -117,7 +125,8 @@ def expand_cells(suite: Suite, dataset, method_filter: list[str] | None = None) 
                 for budget in task.budgets(suite):
                     for seed in suite.seeds:
                         cells.append(Cell(m["name"], m["preset"], tuple(sorted(params.items())), subject, cloth,
-                                          budget, seed, dataset.version, protocol, task.frame_stride(suite)))
+                                          budget, seed, dataset.version, protocol, task.frame_stride(suite),
+                                          str(cls.spec.version)))
     return cells
 
 
@@ -208,13 +217,13 @@ def run_cell(cell: Cell, dataset_locator: dict, results_dir: str, suite_name: st
     t0 = time.perf_counter()
     timings: list[dict] = []
     rows: list[dict] = []
-    status, error, method_version, n_fit_frames, ranked = "ok", None, None, None, None
+    status, error, n_fit_frames, facts = "ok", None, None, {}
     torch.manual_seed(cell.seed)
     np.random.seed(cell.seed)
     try:
         dataset = reopen_dataset(dataset_locator, expect_version=cell.dataset_version)
         cls = get_method(cell.method)
-        method_version, ranked = cls.spec.version, cls.spec.ranked
+        facts = method_facts(cls)
         method = cls(seed=cell.seed, device=device, **dict(cell.params))
         task = task_for(cls.spec)
 
@@ -229,29 +238,67 @@ def run_cell(cell: Cell, dataset_locator: dict, results_dir: str, suite_name: st
             with _Stage("fit", timings):
                 n_fit_frames = task.fit(method, ctx, observe_frame)
         clock = {"stage": "predict", "wall_s": 0.0, "cpu_s": 0.0, "peak_memory_mb": 0.0}
+        reasons: list[str | None] = []  # per query: why it failed, None when it scored
         for probe in task.probes(ctx, observe_frame):
             prediction, frame_error = timed_predict(method, probe.query, clock)
-            rows += task.score(ctx, method, probe, prediction, frame_error)
+            probe_rows = task.score(ctx, method, probe, prediction, frame_error)
+            reasons.append(_failure_reason(probe_rows, ctx.protocol))
+            rows += probe_rows
         clock["peak_memory_mb"] = _peak_memory_mb()
         timings.append(clock)
+        if reasons and all(r is not None for r in reasons):
+            status, error = "failed", _every_frame_failed(reasons)
     except Exception as exc:
         status, error = "failed", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"
     run = _run_row(cell, dataset_locator, suite_name, eval_splits, device, suite_source, suite_text, status=status,
-                   error=error, method_version=method_version, ranked=ranked, n_fit_frames=n_fit_frames,
-                   started=started, duration_s=time.perf_counter() - t0)
+                   error=error, method=facts, n_fit_frames=n_fit_frames, started=started,
+                   duration_s=time.perf_counter() - t0)
     scores = pd.DataFrame(rows, columns=SCORE_COLUMNS)
     store.write_cell(cell.key, run, scores, pd.DataFrame(timings, columns=TIMING_COLUMNS))
     return status
 
 
-def _run_row(cell: Cell, dataset_locator: dict, suite_name: str, eval_splits: tuple[str, ...], device: str,
-             suite_source: str, suite_text: str, *, status: str, error: str | None, method_version, ranked,
-             n_fit_frames, started: datetime, duration_s: float) -> dict:
-    """A cell's runs row: identity, config, the suite, status and provenance."""
-    from avatarbench.leaderboard.store import provenance
+def _failure_reason(rows: list[dict], protocol) -> str | None:
+    """Why a query's prediction could not be scored (every row of a protocol metric failed),
+    or None."""
+    scored = [r for r in rows if r["metric"] in protocol.keys]
+    if scored and all(r["frame_status"] == "failed" for r in scored):
+        return scored[0]["frame_error"] or "failed"
+    return None
 
+
+def _every_frame_failed(reasons: list[str]) -> str:
+    """A cell's error when none of its queries could be scored: the commonest reason first."""
+    from collections import Counter
+
+    counts = Counter(reasons).most_common()
+    text = "; ".join(f"{reason} ({n} frame{'s' if n != 1 else ''})" for reason, n in counts[:3])
+    more = f"; {len(counts) - 3} other reasons" if len(counts) > 3 else ""
+    return (f"FailedPrediction: none of the cell's {len(reasons)} predictions could be scored (each got the "
+            f"protocol's penalties): {text}{more}")
+
+
+def method_facts(method_cls: type) -> dict:
+    """What a runs row records of a method: its spec's ``method_version``, ``ranked`` and
+    ``fits_on``, and where its code comes from (`avatarbench.methods.provenance`)."""
+    from avatarbench.methods.provenance import method_provenance
+
+    spec = method_cls.spec
+    return {"method_version": spec.version, "ranked": spec.ranked, "fits_on": spec.fits_on,
+            **method_provenance(method_cls)}
+
+
+def _run_row(cell: Cell, dataset_locator: dict, suite_name: str, eval_splits: tuple[str, ...], device: str,
+             suite_source: str, suite_text: str, *, status: str, error: str | None, method: dict, n_fit_frames,
+             started: datetime, duration_s: float) -> dict:
+    """A cell's runs row: identity, config, the method's facts (`method_facts`; None where the
+    method could not be loaded), the suite, status and provenance."""
+    from avatarbench.leaderboard.store import provenance
+    from avatarbench.methods.provenance import PROVENANCE_FIELDS
+
+    facts = {**dict.fromkeys(("method_version", "ranked", "fits_on", *PROVENANCE_FIELDS)), **method}
     return {
-        "method": cell.method, "method_version": method_version, "ranked": ranked, "preset": cell.preset,
+        "method": cell.method, **facts, "preset": cell.preset,
         "method_config": dict(cell.params),
         "subject": cell.subject, "cloth_type": cell.cloth_type, "budget": str(cell.budget), "seed": cell.seed,
         "frame_stride": cell.frame_stride,
@@ -290,17 +337,15 @@ def store_failed_cell(cell: Cell, dataset_locator: dict, results_dir: str, suite
     from avatarbench.benchmarks.tasks import SCORE_COLUMNS
     from avatarbench.leaderboard.store import ResultsStore
 
-    method_version = ranked = None
+    facts = {}
     try:
         from avatarbench.methods.registry import get_method
 
-        spec = get_method(cell.method).spec
-        method_version, ranked = spec.version, spec.ranked
+        facts = method_facts(get_method(cell.method))
     except Exception:  # the run row is still worth writing without them
         pass
     run = _run_row(cell, dataset_locator, suite_name, eval_splits, device, suite_source, suite_text, status="failed",
-                   error=error, method_version=method_version, ranked=ranked, n_fit_frames=None,
-                   started=datetime.now(timezone.utc), duration_s=0.0)
+                   error=error, method=facts, n_fit_frames=None, started=datetime.now(timezone.utc), duration_s=0.0)
     ResultsStore(results_dir).write_cell(cell.key, run, pd.DataFrame(columns=SCORE_COLUMNS),
                                          pd.DataFrame(columns=TIMING_COLUMNS))
 
@@ -347,11 +392,16 @@ def run_suite(suite: Suite, *, results_dir: str | Path, data_dir: str | Path | N
                 counts = summary.iou_fallbacks.setdefault(cell.method, [0, 0])
                 counts[0] += int((frames["iou_method"] == "sampled-fallback").sum())
                 counts[1] += len(frames)
+                failed = frames[frames["frame_status"] == "failed"] if "frame_status" in frames.columns else frames[:0]
+                tally = summary.failed_frames.setdefault(cell.method, [0, 0, None])
+                tally[0], tally[1] = tally[0] + len(failed), tally[1] + len(frames)
+                if len(failed) and tally[2] is None and "frame_error" in failed.columns:
+                    tally[2] = failed["frame_error"].iloc[0]
         else:
             summary.failed += 1
             state = store.check(cell.key)
             error = state.run["error"].iloc[0] if state is not None and state.run is not None else None
-            summary.failures.append((cell.method, cell.label(), cell.key, _last_error_line(error)))
+            summary.failures.append((cell.method, cell.label(), cell.key, last_error_line(error)))
         bar.update(1)
 
     def started(cell: Cell) -> None:
@@ -379,7 +429,7 @@ def run_suite(suite: Suite, *, results_dir: str | Path, data_dir: str | Path | N
     return summary
 
 
-def _last_error_line(error) -> str:
+def last_error_line(error) -> str:
     """The exception line of a stored error (message, then traceback): its first line."""
     if not isinstance(error, str) or not error.strip():
         return "(no error recorded)"

@@ -10,14 +10,15 @@ import yaml
 
 from avatarbench.leaderboard.table_spec import TableSpec, TableSpecError
 
-__all__ = ["Suite", "TableSpec", "load_suite", "load_suite_text", "list_suites", "stored_suite", "SuiteError"]
+__all__ = ["Suite", "SuiteEntry", "TableSpec", "load_suite", "load_suite_text", "list_suites", "stored_suite",
+           "SuiteError", "default_label", "suite_entries"]
 
 _KNOWN_KEYS = {"name", "description", "dataset", "protocol", "methods", "budgets", "seeds", "eval_splits",
                "eval_frame_stride", "tables", "registration"}
 # registration methods (LVD, chamfer-fit): their protocol and every how-many-th frame of each
 # test subject they register (fitting every frame of a long sequence adds little)
 _REGISTRATION_DEFAULTS = {"protocol": "lvd-registration-v1", "frame_stride": 1}
-_METHOD_KEYS = ("name", "preset", "params")
+_METHOD_KEYS = ("name", "preset", "params", "label")
 
 
 class SuiteError(ValueError):
@@ -30,7 +31,7 @@ class Suite:
     description: str
     dataset: dict
     protocol: str | None  # of avatar methods; registration methods use registration["protocol"]
-    methods: tuple[dict, ...]
+    methods: tuple[dict, ...]  # each {name, preset, params (the suite's overrides), label (its row)}
     budgets: tuple
     seeds: tuple[int, ...]
     eval_splits: tuple[str, ...]
@@ -59,13 +60,57 @@ class Suite:
     def order(self, field_name: str) -> list[str]:
         """The suite's own order of a table field's values (methods, budgets, splits), for
         rows and columns; empty for other fields."""
-        if field_name == "method":
-            return [m["name"] for m in self.methods]
+        if field_name == "method":  # a table's rows are the suite's entries, by label
+            return [m["label"] for m in self.methods]
         if field_name == "budget":
             return [str(b) for b in self.budgets]
         if field_name == "split":
             return list(self.eval_splits)
         return []
+
+
+@dataclass(frozen=True)
+class SuiteEntry:
+    """One entry of a suite's ``methods:`` as the harness reads it now: its row ``label``, the
+    method's ``name`` and ``preset``, ``config`` (every parameter's value: the preset, the
+    suite's overrides and the code's defaults, as `avatarbench.methods.params.resolve_params`
+    gives them) and the method's spec ``version``. ``config`` and ``version`` are None where
+    the method cannot be loaded here (``problem`` says why): its stored cells are matched by
+    name and preset only."""
+
+    label: str
+    name: str
+    preset: str
+    config: dict | None
+    version: str | None
+    problem: str | None = None
+
+    def same_config(self, stored: dict) -> bool:
+        """Whether a stored cell's parameters (its runs row's ``method_config``) are this
+        entry's; True where either side is unknown."""
+        return self.config is None or stored is None or stored == self.config
+
+
+def suite_entries(suite: "Suite") -> list[SuiteEntry]:
+    """The suite's entries with their configurations resolved (`SuiteEntry`). A
+    `SuiteError` names two entries that resolve to one configuration: they would be one cell."""
+    from avatarbench.methods.params import ParameterError, resolve_params
+    from avatarbench.methods.registry import MethodNotFound, get_method
+
+    entries = []
+    for m in suite.methods:
+        try:
+            cls = get_method(m["name"])
+            config, version, problem = resolve_params(cls, m["preset"], m["params"]), cls.spec.version, None
+        except (MethodNotFound, ParameterError) as exc:
+            config, version, problem = None, None, exc.args[0] if exc.args else str(exc)
+        entries.append(SuiteEntry(m["label"], m["name"], m["preset"], config, version, problem))
+    for i, a in enumerate(entries):
+        for b in entries[i + 1:]:
+            if a.name == b.name and a.preset == b.preset and a.config is not None and a.config == b.config:
+                raise SuiteError(f"{suite.source}: methods {a.label!r} and {b.label!r} resolve to the same parameters "
+                                 "(one configuration is one set of cells); give one of them other params")
+    return entries
 
 
 def list_suites() -> list[str]:
@@ -126,6 +171,41 @@ def _check_keys(source: str, what: str, entry: dict, known: tuple[str, ...]) -> 
         raise SuiteError(f"{source}: {what}: unknown key(s) {unknown}; known: {', '.join(known)}")
 
 
+def _yaml_value(value) -> str:
+    """A parameter value as a label shows it: as YAML writes it (``false``, ``0.01``, ``[1, 2]``)."""
+    return yaml.safe_dump(value, default_flow_style=True, width=10**6).strip().removesuffix("...").strip()
+
+
+def default_label(entry: dict, others: list[dict]) -> str:
+    """The row label of a suite entry without ``label:``: the method's name when the suite
+    lists it once; otherwise the name plus what sets this entry apart from the method's other
+    entries (a preset they do not all share, its overrides that differ), e.g.
+    ``leap (use_pose=false)``."""
+    same = [o for o in others if o["name"] == entry["name"]]
+    if len(same) < 2:
+        return entry["name"]
+    parts = []
+    if len({o["preset"] for o in same}) > 1:
+        parts.append(f"preset={entry['preset']}")
+    for key, value in entry["params"].items():
+        if any(key not in o["params"] or o["params"][key] != value for o in same):
+            parts.append(f"{key}={_yaml_value(value)}")
+    return f"{entry['name']} ({', '.join(parts)})" if parts else entry["name"]
+
+
+def _label_entries(methods: list[dict], source: str) -> None:
+    """Give every entry its row label (``label:``, else `default_label`); labels are unique,
+    as each names one row of every table and one set of the gate's values."""
+    for m in methods:
+        m.setdefault("label", default_label(m, methods))
+    seen: dict[str, int] = {}
+    for i, m in enumerate(methods, start=1):
+        if m["label"] in seen:
+            raise SuiteError(f"{source}: methods {seen[m['label']]} and {i} are both labelled {m['label']!r}; give "
+                             "one a `label:` of its own (each entry is a row of the tables)")
+        seen[m["label"]] = i
+
+
 def load_suite_text(text: str, source: str) -> Suite:
     """A suite from its YAML ``text``; ``source`` names it in errors and in stored runs."""
     try:
@@ -164,18 +244,21 @@ def load_suite_text(text: str, source: str) -> Suite:
         _check_keys(source, f"method {m['name']!r}", m, _METHOD_KEYS)
         if not isinstance(m.get("params", {}), dict):
             raise SuiteError(f"{source}: method {m['name']!r}: params is a mapping, got {m['params']!r}")
+        if "label" in m and (not isinstance(m["label"], str) or not m["label"].strip()):
+            raise SuiteError(f"{source}: method {m['name']!r}: label is a non-empty string, got {m['label']!r}")
         methods.append({"preset": "smoke", "params": {}, **m})
+    _label_entries(methods, source)
     tables = []
     for t in data.get("tables", []):
         try:
             tables.append(TableSpec.from_mapping(t, position=len(tables) + 1))
         except TableSpecError as exc:
             raise SuiteError(f"{source}: {exc}") from exc
-    names = [m["name"] for m in methods]
+    labels = [m["label"] for m in methods]
     for table in tables:
-        if table.paired is not None and table.paired not in names:
+        if table.paired is not None and table.paired not in labels:
             raise SuiteError(f"{source}: table {table.name!r}: paired method {table.paired!r} is not one of the "
-                             f"suite's methods ({', '.join(names)})")
+                             f"suite's methods ({', '.join(labels)})")
     from avatarbench.datasets.dataset import check_budget
     from avatarbench.datasets.errors import DatasetError
     from avatarbench.datasets.registry import check_dataset_spec

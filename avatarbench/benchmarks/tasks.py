@@ -37,7 +37,8 @@ __all__ = ["Task", "AvatarTask", "ScanRegistrationTask", "ImageRegistrationTask"
            "CellContext", "protocol_rows", "SCORE_COLUMNS"]
 
 SCORE_COLUMNS = ["method", "subject", "cloth_type", "budget", "seed", "split", "stage", "iteration", "view", "action",
-                 "frame", "metric", "value", "unit", "higher_is_better", "frame_status", "iou_method", "mesh_sha256"]
+                 "frame", "metric", "value", "unit", "higher_is_better", "frame_status", "frame_error", "iou_method",
+                 "mesh_sha256"]
 
 _TRACE_LENGTH = 10  # the least a descent trace is reported over (LVD: converged within 10)
 
@@ -95,14 +96,15 @@ def save_prediction(mesh, path: Path, **extras: np.ndarray) -> str:
     return hashlib.sha256(buf.getvalue()).hexdigest()
 
 
-def score_row(coords: dict, metric: str, value: float, *, status: str = "ok", iou_method: str | None = None,
-              sha: str | None = None) -> dict:
+def score_row(coords: dict, metric: str, value: float, *, status: str = "ok", error: str | None = None,
+              iou_method: str | None = None, sha: str | None = None) -> dict:
     """One score row: the cell and frame ``coords`` (method ... frame), a metric and its value
-    with the metric's declared unit and direction."""
+    with the metric's declared unit and direction; ``status`` ``failed`` with the ``error``
+    that says why for a frame scored with the protocol's penalties."""
     from avatarbench.metrics.declarations import metric_info
 
     return {**coords, **metric_info(metric).row_fields(), "value": float(value), "frame_status": status,
-            "iou_method": iou_method, "mesh_sha256": sha}
+            "frame_error": error, "iou_method": iou_method, "mesh_sha256": sha}
 
 
 def frame_coords(cell, split: str, frame, *, stage: str = "", iteration: int = -1, view: int = -1) -> dict:
@@ -117,16 +119,19 @@ def protocol_rows(coords: dict, protocol, prediction, gt_frame, *, seed: int, gt
                   joint_regressor=None, error: str | None = None, sha: str | None = None) -> list[dict]:
     """Score ``prediction`` (a mesh, or None for a missing one) against ``gt_frame`` under
     ``protocol``: one row per protocol metric. A registration protocol scores the body fit
-    against the frame's clothed surface and its body; ``error`` marks a frame whose predict
-    failed (its rows carry the protocol's penalties)."""
+    against the frame's clothed surface and its body. The frame failed, its rows carry the
+    protocol's penalties and its reason, when ``error`` says predict failed, or when the
+    prediction cannot be scored: missing or empty (the method owed a mesh), NaN or inf
+    coordinates, faces out of range, a point cloud."""
     from avatarbench.metrics.protocols import evaluate
 
     context = {"gt_body": gt_frame.body, "joint_regressor": joint_regressor} if protocol.needs_body else \
         {"gt_part_weights": gt_part_weights}
     row = evaluate(prediction, gt_frame.clothed, protocol, seed=seed, **context)
-    status = "failed" if error else row["status"]
-    return [score_row(coords, m.key, row[m.key], status=status, iou_method=row.get("iou_method"), sha=sha)
-            for m in protocol.metrics]
+    reason = error or row["error"] or (None if row["status"] == "ok" else f"prediction {row['status']}")
+    status = "ok" if reason is None else "failed"
+    return [score_row(coords, m.key, row[m.key], status=status, error=reason, iou_method=row.get("iou_method"),
+                      sha=sha) for m in protocol.metrics]
 
 
 class Task(ABC):

@@ -11,14 +11,17 @@ missing, and `GateResult.to_markdown` writes the summary for a pull-request comm
 A value regresses when it is worse than the baseline, in its metric's declared direction
 (`avatarbench.metrics.declarations`), by more than ``max(abs, rel * |baseline|)`` of its
 metric's tolerance; when a cell of its method failed in the run (a failed cell's scores are
-penalties or partial); when more of its frames failed than in the baseline; or when it was a
-number and is NaN now. A value in the baseline but not in the run is missing, and fails the
+penalties or partial), unless the baseline (written ``--allow-failed``) had at least as many
+failed frames; when more of its frames failed than in the baseline; or when it was a number and
+is NaN now. A value in the baseline but not in the run is missing, and fails the
 gate unless missing values are allowed (a suite run with ``--methods`` on a subset, say).
 Timing tables are not compared: wall seconds vary with the machine.
 
 A baseline also records the run's **inputs** (`run_inputs`): the dataset's name, version and
 content sha256 and the package versions it was made with, the package versions, Python, lock
-file and torch thread count the cells ran with, and (not compared) the CPU. Before any value is
+file and torch thread count the cells ran with, and (not compared) the CPU and, per row of a
+method from another distribution than avatarbench, that distribution's name, version and git
+commit (``methods``: a changed one is a note, as the method is what the gate tests). Before any value is
 compared, the gate checks the run's inputs against the baseline's; where they differ it names
 each difference ("data made with mujoco 4.2.0, baseline's data with 4.1.0") and fails with exit code 3, without a list of
 regressions: other data or libraries are no regression of the method. ``allow_input_change``
@@ -51,7 +54,8 @@ from typing import Mapping
 import pandas as pd
 
 __all__ = ["GateError", "Tolerance", "GateRow", "GateResult", "Baseline", "DEFAULT_TOLERANCE", "BASELINE_FORMAT",
-           "STATUSES", "EXIT_INPUTS_DIFFER", "gate_values", "run_inputs", "input_differences", "write_baseline",
+           "STATUSES", "EXIT_INPUTS_DIFFER", "gate_values", "run_inputs", "input_differences", "method_changes",
+           "write_baseline",
            "read_baseline", "compare"]
 
 BASELINE_FORMAT = 2
@@ -305,7 +309,10 @@ def _suite_reports(results_dir: str | Path, suite: str | None, *, prefer: str | 
         raise GateError(f"suite {suite!r}: {exc}") from exc
     if definition.name not in names:
         raise GateError(f"{root}: no stored runs of suite {definition.name!r} (it holds {', '.join(names)})")
-    return results, suite_report(results, definition, suite_note=note)
+    try:
+        return results, suite_report(results, definition, suite_note=note)
+    except SuiteError as exc:
+        raise GateError(str(exc)) from exc
 
 
 def _records(report) -> list[dict]:
@@ -376,13 +383,53 @@ def run_inputs(runs: pd.DataFrame) -> dict:
         return None if not values else values[0] if len(values) == 1 else values
 
     made_with = field("dataset_made_with")
+    methods = _third_party_methods(runs)
     return {
         "dataset": {"name": field("dataset"), "version": field("dataset_version"),
                     "content_sha256": field("dataset_content_sha256"),
                     "made_with": made_with.get("packages") if isinstance(made_with, dict) else made_with},
         "versions": field("versions"), "python": field("python"), "lock_sha256": field("lock_sha256"),
         "torch_threads": field("torch_threads"), "cpu": field("cpu"),
+        **({"methods": methods} if methods else {}),
     }
+
+
+def _third_party_methods(runs: pd.DataFrame) -> dict[str, dict]:
+    """Per row label of a method from another distribution than avatarbench: its
+    ``distribution``, ``version`` and ``commit`` (`avatarbench.methods.provenance`; a list
+    where the cells differ). avatarbench's own methods are covered by the baseline's commit."""
+    names = {"distribution": "method_distribution", "version": "method_distribution_version",
+             "commit": "method_commit"}
+    if runs.empty or "method_distribution" not in runs.columns:
+        return {}
+    out = {}
+    for label, group in runs.groupby("method", sort=False):
+        dist = group["method_distribution"].dropna()
+        if dist.empty or set(dist) == {"avatarbench"}:
+            continue
+        entry = {}
+        for key, column in names.items():
+            values = list(dict.fromkeys(_json_field(v) for v in group[column])) if column in group.columns else []
+            values = [v for v in values if v is not None]
+            entry[key] = None if not values else values[0] if len(values) == 1 else values
+        out[str(label)] = entry
+    return out
+
+
+def method_changes(now: Mapping, baseline: Mapping) -> list[str]:
+    """One sentence per third-party method whose distribution, version or commit differs from
+    the baseline's (`run_inputs`' ``methods``): notes, since the method is what the gate tests."""
+    out = []
+    before = baseline.get("methods") or {}
+    for label, entry in (now.get("methods") or {}).items():
+        then = before.get(label)
+        if not isinstance(then, Mapping):
+            continue
+        moved = [f"{key} {then.get(key)} -> {entry.get(key)}" for key in ("distribution", "version", "commit")
+                 if then.get(key) is not None and entry.get(key) is not None and then.get(key) != entry.get(key)]
+        if moved:
+            out.append(f"method {label}: {', '.join(moved)} since the baseline")
+    return out
 
 
 def input_differences(now: Mapping, baseline: Mapping) -> list[str]:
@@ -458,22 +505,32 @@ def _json_number(value: float) -> float | None:
 
 
 def write_baseline(results_dir: str | Path, path: str | Path, *, suite: str | None = None,
-                   tolerances: Mapping[str, Mapping[str, float]] | None = None) -> Path:
+                   tolerances: Mapping[str, Mapping[str, float]] | None = None, allow_failed: bool = False) -> Path:
     """Write the baseline of the run under ``results_dir`` to ``path`` (JSON, atomically) and
     return the path: the suite's `gate_values`, numbers as they are, and the tolerances
     beside them: ``default`` (`DEFAULT_TOLERANCE`, or the one ``tolerances`` gives) and an
     entry per metric of the run (``tolerances``' entry for it, else the default's numbers),
     so each can be edited in the file. A `GateError` names a bad input, and refuses a run
-    with failed cells (their values are penalties, and the gate fails on failed cells)."""
+    with failed values (a failed cell, or a value with failed frames: penalties, not the
+    method's numbers) unless ``allow_failed``."""
     from avatarbench.geometry import atomic_write_bytes
 
     _, report = _suite_reports(results_dir, suite)
     failed = _failed_cells(report)
-    if len(failed):  # their penalty values would be the baseline, and the gate fails on failed cells anyway
-        names = ", ".join(sorted(set(failed["method"].astype(str)))) if "method" in failed.columns else "?"
-        raise GateError(f"{results_dir}: {len(failed)} cells of suite {report.suite.name!r} failed ({names}); "
-                        "a baseline is written from a run without failures: `avatarbench run` runs them again")
     records = _records(report)
+    with_failed_frames = [r for r in records if r["failed"] > 0]
+    if (len(failed) or with_failed_frames) and not allow_failed:
+        problems = []
+        if len(failed):
+            names = ", ".join(sorted(set(failed["method"].astype(str)))) if "method" in failed.columns else "?"
+            problems.append(f"{len(failed)} cells failed ({names})")
+        if with_failed_frames:
+            names = ", ".join(dict.fromkeys(str(r.get("method", r["table"])) for r in with_failed_frames))
+            problems.append(f"{len(with_failed_frames)} values have failed frames ({names})")
+        raise GateError(f"{results_dir}: suite {report.suite.name!r}: {' and '.join(problems)}; their numbers are "
+                        "the protocol's penalties, so a baseline is written from a run without failures "
+                        "(`avatarbench run` runs failed cells again; `avatarbench check` lists them), or with "
+                        "--allow-failed to store them as they are")
     if not records:
         raise GateError(f"{results_dir}: suite {report.suite.name!r} has no score-table values to store "
                         "(no finished cells, or no score tables)")
@@ -631,7 +688,9 @@ def compare(results_dir: str | Path, baseline_path: str | Path, *, suite: str | 
         notes.append("the baseline records no inputs (data hash, package versions), so they were not checked; "
                      "refresh it with --write-baseline")
     else:
-        differences = tuple(input_differences(run_inputs(report.runs), baseline.inputs))
+        inputs = run_inputs(report.runs)
+        differences = tuple(input_differences(inputs, baseline.inputs))
+        notes += method_changes(inputs, baseline.inputs)
     common = dict(suite=report.suite.name, baseline_path=Path(baseline_path), results_dir=Path(results_dir),
                   baseline_commit=baseline.commit, run_commit=_run_commit(report.runs), allow_missing=allow_missing,
                   input_differences=differences, allow_input_change=allow_input_change)
@@ -657,10 +716,13 @@ def compare(results_dir: str | Path, baseline_path: str | Path, *, suite: str | 
             continue
         n = now["value"]
         status, note = _status(b, n, allowed, higher), ""
-        if cell_note:
+        base_failed = float(base.get("failed") or 0.0)
+        if cell_note and not 0 < now["failed"] <= base_failed:  # a baseline written --allow-failed knew of it
             status, note = "regressed", cell_note
-        elif now["failed"] > float(base.get("failed") or 0.0):
-            status, note = "regressed", f"failed frames {float(base.get('failed') or 0):.0%} -> {now['failed']:.0%}"
+        elif cell_note:
+            note = f"{cell_note}, as in the baseline"
+        elif now["failed"] > base_failed:
+            status, note = "regressed", f"failed frames {base_failed:.0%} -> {now['failed']:.0%}"
         elif status == "regressed" and math.isnan(n):
             note = "no number now"
         if "n" in base and base["n"] is not None and int(base["n"]) != now["n"]:

@@ -3,13 +3,19 @@
 it says which tables there are, the rows each aggregates and its rendered content, which
 methods are ranked, and the notes on what was left out or needs a look.
 
-Which stored runs a suite's tables show: runs of the methods the suite lists, with a preset it
-lists for them, scored under one of its protocols (``protocol``, ``registration.protocol``),
-and stored by this suite or by another suite on the same dataset. A cell's key does not
-include the suite, so a cell another suite stored on the same data is this suite's cell too
-(`avatarbench run` skips it as stored). Runs scored under an earlier revision of their
-protocol are left out, with a note (`current_revision_runs`); failed cells are counted in a
-note; damaged cells are skipped by the store, with a warning (`StoredResults.warnings`).
+Which stored runs a suite's tables show: a table row is one entry of the suite's ``methods:``
+(its ``label``), and shows the cells of exactly that entry's configuration as the suite reads
+now: the method, its preset, every parameter's value (the suite's overrides and the code's
+defaults included) and the method's version, scored under one of the suite's protocols
+(``protocol``, ``registration.protocol``), stored by this suite or by another suite on the
+same dataset. Cells of the suite's methods in another configuration (an edited entry, a
+changed default) are left out with a note counting them, never averaged in; entries without
+cells are named in a note. A cell's key does not include the suite, so a cell another suite
+stored on the same data is this suite's cell too (`avatarbench run` skips it as stored). Runs
+scored under an earlier revision of their protocol are left out, with a note
+(`current_revision_runs`); failed cells are counted in a note; damaged cells are skipped by the
+store, with a warning (`StoredResults.warnings`). A table whose rows are methods shows what
+each fits a subject on (`fits_on_labels`), and names the rows that fit on privileged inputs.
 
 Ranking (which rows may be bold): a method the registry knows is ranked as its spec says
 (``ranked=False`` keeps the ground-truth oracle out). A method the registry does not know or
@@ -95,12 +101,16 @@ class ReportTable:
     ranked: frozenset[str]
     row_order: tuple[str, ...]
     perceptual: dict | None = None
+    fits_on: dict[str, str] | None = None  # row label -> what it fits on (tables whose rows are methods)
 
     def render(self, fmt: str = "md") -> str:
         """The table in Markdown, LaTeX, HTML or CSV (`tables.FORMATS`), with a ``ps`` column
-        when it has ``perceptual`` scores."""
+        when it has ``perceptual`` scores and a "fits on" column when its rows are methods."""
+        shown = set(self.aggregated["row"].astype(str)) if len(self.aggregated) else set()
+        fits_on = {row: text for row, text in self.fits_on.items() if row in shown} if self.fits_on else None
         return render_table(self.aggregated, self.spec, fmt=fmt, ranked=set(self.ranked),
-                            row_order=list(self.row_order), perceptual=self.perceptual)
+                            row_order=list(self.row_order), perceptual=self.perceptual, fits_on=fits_on,
+                            fits_on_note=_fits_on_note(fits_on))
 
     def render_reported(self, fmt: str = "md") -> str | None:
         """The paper's own numbers printed beside this table (``reported``), or None."""
@@ -144,16 +154,23 @@ def _dataset_of(suite_text) -> dict | None:
     return data.get("dataset") if isinstance(data, dict) else None
 
 
-def suite_runs(runs: pd.DataFrame, suite: SuiteDefinition) -> pd.DataFrame:
-    """The stored runs whose cells ``suite``'s tables show (see the module's docstring); a
-    condition on a column that old stores lack is not applied."""
-    if runs.empty or "method" not in runs.columns:
-        return runs
-    keep = runs["method"].isin([m["name"] for m in suite.methods])
-    if "preset" in runs.columns:
-        presets = {(m["name"], m.get("preset")) for m in suite.methods}
-        keep &= pd.Series([pd.isna(p) or (m, p) in presets for m, p in zip(runs["method"], runs["preset"])],
-                          index=runs.index, dtype=bool)
+def _stored_config(text) -> dict | None:
+    """A runs row's ``method_config`` (JSON text) as a mapping; None where the row has none."""
+    import json
+
+    if not isinstance(text, str) or not text:
+        return None
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        return None
+    return value if isinstance(value, dict) else None
+
+
+def _candidate_runs(runs: pd.DataFrame, suite: SuiteDefinition) -> pd.DataFrame:
+    """The stored runs scored under one of the suite's protocols and stored by this suite or
+    by another on the same dataset, whatever their method and configuration."""
+    keep = pd.Series(True, index=runs.index)
     if "protocol" in runs.columns:
         keep &= runs["protocol"].isin({suite.protocol, (suite.registration or {}).get("protocol")} - {None})
     if "suite" in runs.columns:
@@ -163,6 +180,69 @@ def suite_runs(runs: pd.DataFrame, suite: SuiteDefinition) -> pd.DataFrame:
             same_data = runs["suite_text"].map(lambda text: datasets.get(text, False)).astype(bool)
         keep &= (runs["suite"] == suite.name) | same_data
     return runs[keep]
+
+
+def _entry_labels(runs: pd.DataFrame, entries) -> pd.Series:
+    """Per stored run, the label of the suite entry whose configuration it is (method, preset,
+    every parameter's value, method version), or None. A condition on a column an old store
+    lacks, or on an entry whose method cannot be loaded here, is not applied."""
+    configs = {text: _stored_config(text) for text in runs["method_config"].dropna().unique()} \
+        if "method_config" in runs.columns else {}
+    column = {name: runs[name] if name in runs.columns else pd.Series(None, index=runs.index, dtype=object)
+              for name in ("preset", "method_config", "method_version")}
+    labels = []
+    for method, preset, config, version in zip(runs["method"], column["preset"], column["method_config"],
+                                               column["method_version"]):
+        stored = configs.get(config) if isinstance(config, str) else None
+        label = None
+        for e in entries:
+            if (e.name == method and (pd.isna(preset) or preset == e.preset) and e.same_config(stored)
+                    and (e.version is None or pd.isna(version) or str(version) == e.version)):
+                label = e.label
+                break
+        labels.append(label)
+    return pd.Series(labels, index=runs.index, dtype=object)
+
+
+def suite_runs(runs: pd.DataFrame, suite: SuiteDefinition, entries=None) -> pd.DataFrame:
+    """The stored runs whose cells ``suite``'s tables show (see the module's docstring), each
+    with the label of its suite entry in column ``entry``: only cells whose configuration is
+    an entry's as the suite reads now (`avatarbench.benchmarks.suite.suite_entries`, or the
+    given ``entries``)."""
+    from avatarbench.benchmarks.suite import suite_entries
+
+    if runs.empty or "method" not in runs.columns:
+        return runs.assign(entry=pd.Series(dtype=object))
+    candidates = _candidate_runs(runs, suite)
+    labels = _entry_labels(candidates, suite_entries(suite) if entries is None else entries)
+    return candidates[labels.notna()].assign(entry=labels[labels.notna()])
+
+
+def _other_config_note(runs: pd.DataFrame, shown: pd.DataFrame, suite: SuiteDefinition) -> list[str]:
+    """A note on the stored cells of the suite's methods, on its data and protocols, that the
+    tables leave out because no entry has their configuration (other parameters, a changed
+    default, another preset or method version): never averaged with the entries' cells."""
+    if runs.empty or "method" not in runs.columns or "cell" not in runs.columns:
+        return []
+    candidates = _candidate_runs(runs, suite)
+    other = candidates[candidates["method"].isin([m["name"] for m in suite.methods])
+                       & ~candidates["cell"].isin(shown["cell"])]
+    if other.empty:
+        return []
+    counts = ", ".join(f"{method}: {n}" for method, n in other.groupby("method", sort=False).size().items())
+    return [f"{len(other)} stored cells of the suite's methods were made with a configuration no entry of the suite "
+            f"has now (other parameters, defaults, preset or method version) and are left out ({counts})"]
+
+
+def _entries_without_rows(shown: pd.DataFrame, suite: SuiteDefinition) -> list[str]:
+    """A note naming the suite's entries that have no stored cell in the tables (a run with
+    ``--methods`` on a subset, cells not run yet, an entry added since)."""
+    have = set(shown["entry"]) if "entry" in shown.columns else set()
+    missing = [m["label"] for m in suite.methods if m["label"] not in have]
+    if not missing:
+        return []
+    return [f"no stored cells for {len(missing)} of the suite's {len(suite.methods)} entries, so the tables have no "
+            f"row for them: {', '.join(missing)} (`avatarbench run` on the suite runs them)"]
 
 
 def current_revision_runs(runs: pd.DataFrame) -> tuple[pd.DataFrame, dict[str, int]]:
@@ -239,16 +319,19 @@ def _failed_note(runs: pd.DataFrame) -> list[str]:
 
 
 def _unlisted_note(runs: pd.DataFrame, shown: pd.DataFrame, suite: SuiteDefinition) -> list[str]:
-    """A note on the cells this suite stored that its tables do not show (the suite as it is
-    now lists another method, preset or protocol: an edited file, a rescore under another
-    protocol)."""
+    """A note on the cells this suite stored that its tables do not show because the suite as
+    it is now lists neither their method nor their protocol (an edited file, a rescore under
+    another protocol); cells of a listed method in another configuration have their own note."""
     if runs.empty or "suite" not in runs.columns or "cell" not in runs.columns:
         return []
-    hidden = runs[(runs["suite"] == suite.name) & ~runs["cell"].isin(shown["cell"])]
+    other_config = _candidate_runs(runs, suite)
+    other_config = other_config[other_config["method"].isin([m["name"] for m in suite.methods])]
+    hidden = runs[(runs["suite"] == suite.name) & ~runs["cell"].isin(shown["cell"])
+                  & ~runs["cell"].isin(other_config["cell"])]
     if hidden.empty:
         return []
     return [f"{len(hidden)} stored cells of this suite are not shown: the suite as it is now does not list their "
-            f"method, preset or protocol ({', '.join(sorted(set(hidden['method'].astype(str))))})"]
+            f"method or protocol ({', '.join(sorted(set(hidden['method'].astype(str))))})"]
 
 
 def _shown_spec(spec: TableSpec, suite: SuiteDefinition, runs: pd.DataFrame) -> TableSpec:
@@ -290,16 +373,67 @@ def stored_perceptual(results_dir: str | Path, suite: str) -> tuple[dict | None,
     return None, []
 
 
+def fits_on_labels(entries, runs: pd.DataFrame) -> dict[str, str]:
+    """Per suite entry label, what its method fits a subject on, as the "fits on" column
+    shows it (`avatarbench.methods.base.FIT_INPUTS`): from the method's spec, or for a method
+    that cannot be loaded here from its stored runs (``fits_on``), else ``?``."""
+    from avatarbench.methods.base import FIT_INPUTS
+    from avatarbench.methods.registry import MethodNotFound, get_method
+
+    out = {}
+    for e in entries:
+        try:
+            key = get_method(e.name).spec.fits_on
+        except MethodNotFound:
+            stored = runs.loc[runs["method"] == e.name, "fits_on"].dropna() if "fits_on" in runs.columns else ()
+            key = stored.iloc[0] if len(stored) else None
+        out[e.label] = FIT_INPUTS.get(key, "?")
+    return out
+
+
+def _fits_on_note(fits_on: dict[str, str] | None) -> str | None:
+    """What a table's "fits on" column says, naming the rows that fit on privileged inputs."""
+    from avatarbench.methods.base import FIT_INPUTS, PRIVILEGED_FIT_INPUTS
+
+    if not fits_on:
+        return None
+    privileged = {FIT_INPUTS[k] for k in PRIVILEGED_FIT_INPUTS}
+    rows = [label for label, text in fits_on.items() if text in privileged]
+    if not rows:
+        return None
+    return (f"fits on: what each method fits a test subject on; {', '.join(rows)} fit on privileged inputs (the "
+            "frames' registered clothed meshes, or the ground truth) that MetaAvatar, fitting on depth points, "
+            "does not get")
+
+
+def _as_entries(runs: pd.DataFrame, scores: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Runs and scores with ``method`` set to each cell's suite entry label (a table's rows,
+    the gate's keys), the registered method name kept in ``method_name``."""
+    label = dict(zip(runs["cell"], runs["entry"])) if "cell" in runs.columns else {}
+    runs = runs.assign(method_name=runs["method"], method=runs["entry"]) if "method" in runs.columns else runs
+    if not scores.empty and "method" in scores.columns:
+        scores = scores.assign(method_name=scores["method"], method=scores["cell"].map(label))
+    return runs, scores
+
+
 def suite_report(results: StoredResults, suite: SuiteDefinition, *, suite_note: str | None = None) -> SuiteReport:
     """``suite``'s tables from ``results``; ``suite_note`` says the suite file changed since
-    its runs (`stored_suite`'s note) and leads the notes."""
-    listed = suite_runs(results.runs, suite)
+    its runs (`stored_suite`'s note) and leads the notes. A table row is one suite entry (its
+    label): the cells of its exact configuration only. The report's ``runs`` and ``scores``
+    carry the entry label in ``method`` and the registered name in ``method_name``."""
+    from avatarbench.benchmarks.suite import suite_entries
+
+    entries = suite_entries(suite)
+    listed = suite_runs(results.runs, suite, entries)
     runs, stale = current_revision_runs(listed)
     runs, n_old_budgets = current_budget_runs(runs)
     ranked, unknown = ranked_methods(runs)
     cells = runs["cell"] if "cell" in runs.columns else pd.Series(dtype=str)
     scores = results.scores[results.scores["cell"].isin(cells)] if not results.scores.empty else results.scores
     timings = results.timings[results.timings["cell"].isin(cells)] if not results.timings.empty else results.timings
+    ranked = frozenset(e.label for e in entries if e.name in ranked)
+    fits_on = fits_on_labels(entries, runs)
+    runs, scores = _as_entries(runs, scores)
     perceptual, perceptual_notes = (stored_perceptual(results.root, suite.name)
                                     if any(spec.perceptual for spec in suite.tables) else (None, []))
     tables = []
@@ -307,11 +441,13 @@ def suite_report(results: StoredResults, suite: SuiteDefinition, *, suite_note: 
         spec = _shown_spec(spec, suite, runs)
         rows = table_rows(spec, scores, runs, timings)
         tables.append(ReportTable(spec, rows, runs, aggregate(rows, spec), ranked, tuple(suite.order(spec.rows)),
-                                  perceptual if spec.perceptual else None))
+                                  perceptual if spec.perceptual else None,
+                                  fits_on if spec.rows == "method" else None))
     notes = ([f"{suite_note}; the tables follow the file as it is now"] if suite_note else [])
     notes += perceptual_notes
-    notes += (_unlisted_note(results.runs, listed, suite) + _revision_notes(stale) + _budget_note(n_old_budgets)
-              + unknown + _failed_note(runs))
+    notes += (_unlisted_note(results.runs, listed, suite) + _other_config_note(results.runs, listed, suite)
+              + _revision_notes(stale) + _budget_note(n_old_budgets) + unknown + _failed_note(runs)
+              + _entries_without_rows(runs, suite))
     return SuiteReport(suite, runs, scores, timings, tuple(tables), tuple(notes))
 
 
@@ -336,7 +472,11 @@ def store_reports(results: StoredResults, resolve_suite: SuiteResolver,
             if skipped is not None:
                 skipped.append(f"suite {name!r} is left out: {exc}")
             continue
-        reports.append(suite_report(results, suite, suite_note=note))
+        try:
+            reports.append(suite_report(results, suite, suite_note=note))
+        except ValueError as exc:  # entries the registry resolves to one configuration
+            if skipped is not None:
+                skipped.append(f"suite {name!r} is left out: {exc}")
     return reports
 
 

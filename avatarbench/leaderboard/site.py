@@ -184,11 +184,13 @@ def build_site(results_dir: str | Path, out_dir: str | Path, *, resolve_suite: S
             figs = "".join(f"<figure><img src='img/{f}' alt='{html.escape(c)}'><figcaption>{html.escape(c)}"
                            "</figcaption></figure>" for c, f in thumbs)
             parts.append(f"<h3>Predictions</h3><div class='thumbs'>{figs}</div>")
-        prov_cols = ["method", "status", "package_version", "git_commit", "git_dirty", "python", "torch", "cpu",
-                     "hostname", "started", "duration_s"]
+        prov_cols = ["method", "status", "method_distribution", "method_distribution_version", "method_commit",
+                     "package_version", "git_commit", "git_dirty", "python", "torch", "cpu", "hostname", "started",
+                     "duration_s"]
         prov = report.runs[[c for c in prov_cols if c in report.runs]].copy()
-        if "git_commit" in prov:
-            prov["git_commit"] = prov["git_commit"].astype(str).str[:10]
+        for commit in ("git_commit", "method_commit"):
+            if commit in prov:
+                prov[commit] = prov[commit].map(lambda c: c[:10] if isinstance(c, str) else c)
         parts.append("<h3>Provenance</h3>" + prov.to_html(index=False, border=0, classes="provenance",
                                                           float_format=lambda x: f"{x:.2f}"))
     from avatarbench.leaderboard.reported import render_reported, reported_tables

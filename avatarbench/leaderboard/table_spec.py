@@ -46,11 +46,11 @@ class TableSpec:
     in the results store (``perceptual/<suite>-<source>.json``, `avatarbench study score`;
     human raters' where stored, else simulated raters', never both), its header naming the
     source and the numbers of clips and raters; without stored scores the table is as without.
-    ``paired: METHOD`` (rows ``method`` on scores) shows every other method's per-subject
-    difference from METHOD instead of its value: on each subject (and column) the method's
-    value minus METHOD's, then the mean over the subjects both have, with the 95% bootstrap
-    interval of those differences and the number of subjects on which the method is the better
-    one (``k/n``); METHOD's own row is left out. Subjects differ more from one another than
+    ``paired: METHOD`` (rows ``method`` on scores; METHOD is a suite entry's row label) shows
+    every other method's per-subject difference from METHOD instead of its value: on each
+    subject (and column) the method's value minus METHOD's, then the mean over the subjects
+    both have, with the 95% bootstrap interval of those differences and the number of subjects
+    on which the method is the better one (``k/n``); METHOD's own row is left out. Subjects differ more from one another than
     two methods do on one subject, so a paired difference can be clear where the two
     methods' own intervals overlap.
 

@@ -115,12 +115,12 @@ def geometric_init(net, xyz_features: int = 3, radius: float = 0.5) -> None:
 
 
 class PoseMLP(_PoseConditioned):
-    spec = MethodSpec(name="mlp", title="MLP (ablation)", inputs=("depth",), citation=CITATION,
+    spec = MethodSpec(name="mlp", fits_on="depth", title="MLP (ablation)", inputs=("depth",), citation=CITATION,
                       description=_DESCRIPTION.format("MLP on xyz"), presets=load_presets("mlp"))
 
 
 class PosEncMLP(_PoseConditioned):
-    spec = MethodSpec(name="posenc", title="PosEnc (ablation)", inputs=("depth",), citation=CITATION,
+    spec = MethodSpec(name="posenc", fits_on="depth", title="PosEnc (ablation)", inputs=("depth",), citation=CITATION,
                       description=_DESCRIPTION.format("MLP on the 8-frequency positional encoding of xyz"),
                       presets=load_presets("posenc"))
     point_features = 51
@@ -132,7 +132,7 @@ class PosEncMLP(_PoseConditioned):
 
 
 class PoseSiren(_PoseConditioned):
-    spec = MethodSpec(name="siren", title="SIREN (ablation)", inputs=("depth",), citation=CITATION,
+    spec = MethodSpec(name="siren", fits_on="depth", title="SIREN (ablation)", inputs=("depth",), citation=CITATION,
                       description=_DESCRIPTION.format("SIREN"), presets=load_presets("siren"))
     Parameters = SirenParameters
     params: SirenParameters

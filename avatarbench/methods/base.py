@@ -18,7 +18,8 @@ from avatarbench.methods.params import NoParameters, build_params, check_paramet
 from avatarbench.methods.queries import AvatarQuery, ImageQuery, ScanQuery
 
 __all__ = ["MethodSpec", "Method", "SubjectData", "TrainData", "AvatarQuery", "ScanQuery", "ImageQuery",
-           "Registration", "REGISTRATION_STAGES", "TASK_NAMES", "STATUSES", "INPUTS"]
+           "Registration", "REGISTRATION_STAGES", "TASK_NAMES", "STATUSES", "INPUTS", "FIT_INPUTS",
+           "PRIVILEGED_FIT_INPUTS"]
 
 # the stages of a registration, in the order of LVD's Table 2: the network's own vertices, a
 # body-model fit, and the fit with free per-vertex displacements
@@ -28,6 +29,13 @@ REGISTRATION_STAGES = ("forward", "body", "body+d")
 TASK_NAMES = ("avatar", "registration", "image")  # the tasks: `avatarbench.benchmarks.tasks`
 STATUSES = ("complete", "partial", "reference")
 INPUTS = ("depth", "scan", "image", "gt_pose")
+# what a method fits a subject on (avatar methods: the fine-tuning frames it reads; registration
+# and image methods: the query's observation), as a table's "fits on" column names it.
+# "registered" and "ground-truth" are privileged: MetaAvatar fits a test subject on depth points
+# only, and real captures come without registered clothed meshes.
+FIT_INPUTS = {"depth": "depth points", "registered": "registered meshes", "body": "body model only",
+              "scan": "scans", "image": "images", "ground-truth": "ground truth"}
+PRIVILEGED_FIT_INPUTS = ("registered", "ground-truth")
 
 
 @dataclass(frozen=True)
@@ -51,6 +59,13 @@ class MethodSpec:
     normal-map / silhouette views (`avatarbench.datasets.views.frame_with_views`: LVD's four
     yaws for queries, four seeded yaws per training frame); ``"gt_pose"`` the ground-truth
     pose in image queries (unranked image references only).
+
+    ``fits_on`` (a key of `FIT_INPUTS`) says what the method fits a subject on, for the
+    tables' "fits on" column: ``depth`` (depth points only, as MetaAvatar), ``registered``
+    (the frames' registered clothed meshes), ``body`` (the body model and pose only), ``scan``,
+    ``image``, ``ground-truth`` (oracles). Left empty it is ``scan`` or ``image`` for those
+    tasks and ``registered`` for an avatar method: its fitting frames carry the registered
+    meshes, so that is the claim to make unless the method declares less.
     """
 
     name: str
@@ -63,6 +78,7 @@ class MethodSpec:
     ranked: bool = True
     inputs: tuple[str, ...] = ()
     task: str = "avatar"
+    fits_on: str = ""
 
     def __post_init__(self):
         where = f"method {self.name!r}"
@@ -81,6 +97,13 @@ class MethodSpec:
         needs = {"registration": "scan", "image": "image"}.get(self.task)
         if needs and needs not in self.inputs:
             raise ValueError(f"{where}: task {self.task!r} needs input {needs!r}, inputs are {self.inputs}")
+        if not self.fits_on:
+            object.__setattr__(self, "fits_on", {"registration": "scan", "image": "image"}.get(self.task, "registered"))
+        if self.fits_on not in FIT_INPUTS:
+            raise ValueError(f"{where}: fits_on {self.fits_on!r} is not one of {', '.join(FIT_INPUTS)}")
+        if self.fits_on in ("depth", "scan", "image") and self.fits_on not in self.inputs:
+            raise ValueError(f"{where}: fits_on {self.fits_on!r} needs input {self.fits_on!r}, inputs are "
+                             f"{self.inputs}")
         if "gt_pose" in self.inputs:
             if self.task != "image":
                 raise ValueError(f"{where}: input 'gt_pose' is for image methods (task 'image'), task is "

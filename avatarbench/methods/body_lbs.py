@@ -7,7 +7,7 @@ from avatarbench.methods.queries import AvatarQuery
 
 
 class BodyLBS(Method):
-    spec = MethodSpec(name="body-lbs", title="Unclothed body (LBS)", status="reference",
+    spec = MethodSpec(name="body-lbs", fits_on="body", title="Unclothed body (LBS)", status="reference",
                       description="Reference: the subject's minimally-clothed body posed by skinning.")
 
     def fit(self, subject: SubjectData) -> None:

@@ -29,7 +29,7 @@ class ChamferFitParameters:
 
 class ChamferFit(Method):
     spec = MethodSpec(
-        name="chamfer-fit", title="Body fit, no correspondences", task="registration", inputs=("scan",),
+        name="chamfer-fit", fits_on="scan", title="Body fit, no correspondences", task="registration", inputs=("scan",),
         status="reference", presets=load_presets("lvd", "chamfer-fit"), citation=CITATION,
         description="Reference of LVD's Table 2: the body model fitted to the scan by Chamfer distance from the "
                     "rest pose, without correspondences.",

@@ -7,7 +7,8 @@ from avatarbench.methods.queries import AvatarQuery
 
 
 class GroundTruthOracle(Method):
-    spec = MethodSpec(name="gt-oracle", title="Ground truth (oracle)", status="reference", ranked=False,
+    spec = MethodSpec(name="gt-oracle", fits_on="ground-truth", title="Ground truth (oracle)", status="reference",
+                      ranked=False,
                       description="Sanity check of the harness: the ground truth itself, which must score "
                                   "perfectly.")
 

@@ -44,7 +44,8 @@ class GroundTruthRemeshedParameters:
 
 
 class GroundTruthRemeshed(Method):
-    spec = MethodSpec(name="gt-remeshed", title="Ground truth re-meshed at the extraction spacing (oracle)",
+    spec = MethodSpec(name="gt-remeshed", fits_on="ground-truth",
+                      title="Ground truth re-meshed at the extraction spacing (oracle)",
                       status="reference", ranked=False,
                       presets={"smoke": {"spacing_cm": 1.7}, "cpu": {"spacing_cm": 1.7},
                                "paper": {"spacing_cm": 0.85}},

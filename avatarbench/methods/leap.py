@@ -182,7 +182,7 @@ class _FrameData:
 
 class LEAP(Method):
     spec = MethodSpec(
-        name="leap", title="LEAP", version="1", citation=CITATION,
+        name="leap", fits_on="registered", title="LEAP", version="1", citation=CITATION,
         description="Articulated occupancy: learned inverse / forward skinning to a canonical space where an "
                     "occupancy network conditioned on shape, kinematic-tree structure and cloth type decides "
                     "inside / outside.",

@@ -404,7 +404,7 @@ class LVD(VertexDescentMethod):
     ``methods/presets/lvd.yaml``."""
 
     spec = MethodSpec(
-        name="lvd", title="LVD (voxel)", task="registration", inputs=("scan",), citation=CITATION,
+        name="lvd", fits_on="scan", title="LVD (voxel)", task="registration", inputs=("scan",), citation=CITATION,
         description="Scan registration by learned vertex descent: an IF-Net voxel encoder predicts every body "
                     "vertex's displacement from any point.",
         presets=load_presets("lvd", "lvd"),

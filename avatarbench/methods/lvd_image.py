@@ -94,7 +94,7 @@ class LVDImage(VertexDescentMethod):
     ``methods/presets/lvd.yaml``."""
 
     spec = MethodSpec(
-        name="lvd-image", title="LVD (image)", task="image", inputs=("image",), citation=CITATION,
+        name="lvd-image", fits_on="image", title="LVD (image)", task="image", inputs=("image",), citation=CITATION,
         description="Body shape from one image by learned vertex descent on pixel-aligned stacked-hourglass "
                     "features.",
         presets=load_presets("lvd", "lvd-image"),

@@ -15,7 +15,8 @@ __all__ = ["MeanBody"]
 
 class MeanBody(Method):
     spec = MethodSpec(
-        name="mean-body", title="Mean body, true pose (reference)", task="image", inputs=("image", "gt_pose"),
+        name="mean-body", fits_on="ground-truth", title="Mean body, true pose (reference)", task="image",
+        inputs=("image", "gt_pose"),
         status="reference", ranked=False, presets={"smoke": {}, "cpu": {}, "paper": {}}, citation=CITATION,
         description="Reference of LVD's Table 1: the body model's default shape posed with the ground-truth pose.",
     )

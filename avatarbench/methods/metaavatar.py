@@ -63,7 +63,7 @@ class MetaAvatarParameters(CanonicalSDFParameters):
 
 class MetaAvatar(CanonicalSDFAvatar):
     spec = MethodSpec(
-        name="metaavatar", title="MetaAvatar", version="1", inputs=("depth",), citation=CITATION,
+        name="metaavatar", fits_on="depth", title="MetaAvatar", version="1", inputs=("depth",), citation=CITATION,
         description="A meta-learned hypernetwork SDF in canonical space, fine-tuned on a subject's depth frames "
                     "and posed by learned skinning.",
         presets=load_presets("metaavatar"),

@@ -97,7 +97,7 @@ class NASAParameters:
 
 class NASA(Method):
     spec = MethodSpec(
-        name="nasa", title="NASA", version="1", citation=CITATION,
+        name="nasa", fits_on="registered", title="NASA", version="1", citation=CITATION,
         description="One occupancy network per body part on the point in its bone's rest frame, blended by a "
                     "soft-max; trained per subject on its posed clothed meshes.",
         presets=load_presets("nasa", "nasa"),

@@ -10,7 +10,8 @@ from avatarbench.methods.queries import AvatarQuery
 
 
 class NearestFrame(Method):
-    spec = MethodSpec(name="nearest-frame", title="Nearest training frame, re-posed", status="reference",
+    spec = MethodSpec(name="nearest-frame", fits_on="registered", title="Nearest training frame, re-posed",
+                      status="reference",
                       description="Reference: the canonical clothing of the fitted frame with the closest pose, "
                                   "posed by LBS.")
 

@@ -70,7 +70,7 @@ class ParamRegressor(Method):
     ``methods/presets/lvd.yaml``."""
 
     spec = MethodSpec(
-        name="param-regressor", title="Parameter regressor (ResNet)", task="image", inputs=("image",),
+        name="param-regressor", fits_on="image", title="Parameter regressor (ResNet)", task="image", inputs=("image",),
         citation=CITATION,
         description="LVD's ResNet baseline: the body model's shape and pose regressed from one image in one pass.",
         presets=load_presets("lvd", "param-regressor"),

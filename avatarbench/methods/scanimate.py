@@ -139,7 +139,7 @@ class _Frame:
 
 class SCANimate(Method):
     spec = MethodSpec(
-        name="scanimate", title="SCANimate", version="1", citation=CITATION,
+        name="scanimate", fits_on="registered", title="SCANimate", version="1", citation=CITATION,
         description="Forward and inverse skinning fields learned with cycle consistency from posed point clouds, "
                     "and a canonical IGR SDF conditioned on the pose masked by each point's skinning weights.",
         presets=load_presets("scanimate", "scanimate"),

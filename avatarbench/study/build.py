@@ -181,6 +181,10 @@ def plan_study(suite: str | Path, results_dir: str | Path, *, reference: str = "
         raise StudyError(str(exc)) from None
     avatar = _avatar_methods(suite_obj)
     in_suite = [m["name"] for m in suite_obj.methods]
+    twice = sorted({name for name in in_suite if in_suite.count(name) > 1})
+    if twice:  # the study's clips and its PS column name methods, so one configuration each
+        raise StudyError(f"suite {suite_obj.name!r} lists {', '.join(twice)} more than once; a study compares one "
+                         "configuration per method: build it from a suite that lists the entry to compare once")
     if reference not in avatar:
         why = "is not an avatar method of" if reference in in_suite else "is not a method of"
         raise StudyError(f"reference {reference!r} {why} suite {suite_obj.name!r}; its avatar methods: "

@@ -28,6 +28,7 @@ def write_suite(folder: Path, methods: list[str]) -> Path:
 PLUGIN = '''
 from avatarbench.methods.body_lbs import BodyLBS
 from avatarbench.methods.base import Method, MethodSpec
+from avatarbench.methods.params import inference, parameters
 
 
 class ShiftedBody(BodyLBS):
@@ -95,6 +96,44 @@ class Recorder(BodyLBS):
         super().fit(subject)
 
 
+@parameters
+class ShiftParameters:
+    shift_cm: float = inference(1.0)  # how far up the body moves
+
+
+class ShiftBy(BodyLBS):
+    """The body moved ``shift_cm`` up: a method whose parameter changes its numbers."""
+
+    spec = MethodSpec(name="shift-by", title="Body shifted by a parameter", fits_on="body",
+                      presets={"smoke": {}, "paper": {}})
+    Parameters = ShiftParameters
+
+    def predict(self, query):
+        mesh = super().predict(query)
+        return mesh.with_vertices(mesh.vertices + [0.0, self.params.shift_cm / 100, 0.0])
+
+
+@parameters
+class NaNParameters:
+    every: int = inference(1)  # every how-many-th prediction has NaN coordinates
+
+
+class NaNBody(BodyLBS):
+    """The body, with NaN coordinates in every ``every``-th prediction (counted per instance)."""
+
+    spec = MethodSpec(name="nan-body", title="Body with NaN predictions", fits_on="body")
+    Parameters = NaNParameters
+
+    def predict(self, query):
+        import numpy as np
+
+        self.calls = getattr(self, "calls", 0) + 1
+        mesh = super().predict(query)
+        if self.calls % self.params.every == 0:
+            return mesh.with_vertices(np.full_like(mesh.vertices, np.nan))
+        return mesh
+
+
 class Broken(Method):
     spec = MethodSpec(name="broken", title="Always fails")
 
@@ -114,12 +153,15 @@ def plugin_path(tmp_path_factory):
     info = root / "abplugin-0.1.dist-info"
     info.mkdir()
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: abplugin\nVersion: 0.1\n")
+    (info / "top_level.txt").write_text("abplugin\n")
     (info / "entry_points.txt").write_text(textwrap.dedent("""
         [avatarbench.methods]
         shifted-body = abplugin:ShiftedBody
         broken = abplugin:Broken
         mean-offset = abplugin:MeanOffset
         recorder = abplugin:Recorder
+        shift-by = abplugin:ShiftBy
+        nan-body = abplugin:NaNBody
     """))
     sys.path.insert(0, str(root))
     yield root

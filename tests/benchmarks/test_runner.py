@@ -1,3 +1,4 @@
+import json
 import os
 import re
 import signal
@@ -526,8 +527,14 @@ def test_registration_cells_score_every_stage_and_the_descent(tmp_path):
     summary = run_suite(suite, results_dir=tmp_path / "res", data_dir=tmp_path / "data", progress=False)
     store = ResultsStore(tmp_path / "res")
     runs, scores = store.read("runs"), store.read("scores")
-    # the second chamfer-fit asks for no scan points: its frames fail, the cell is still stored
-    assert summary.total == 3 and summary.failed == 0 and set(runs.budget) == {"none"}
+    # the second chamfer-fit asks for no scan points: every frame fails, so the cell failed,
+    # stored with its frames' penalties and the reason
+    assert summary.total == 3 and summary.failed == 1 and set(runs.budget) == {"none"}
+    (error,) = runs[runs.status == "failed"].error
+    assert error.startswith("FailedPrediction: none of the cell's 2 predictions could be scored")
+    assert [m["label"] for m in suite.methods] == [
+        "lvd", "chamfer-fit (fit_scan_steps=10, displacement_steps=5, fit_scan_points=500)",
+        "chamfer-fit (fit_scan_points=0)"]
     assert set(runs.frame_stride) == {10}  # the scan stride is the cell's, not a data budget
     test = scores[scores.split == "test"]
     stages = test.groupby("method")["stage"].unique()
@@ -545,7 +552,7 @@ def test_registration_cells_score_every_stage_and_the_descent(tmp_path):
     (name, png), = table_plots(suite.tables[1], scores, runs)
     assert name == "convergence" and png[:4] == b"\x89PNG"
     before = scores[scores.metric == "vertex_error_cm"].sort_values(["cell", "stage", "frame"]).value.to_numpy()
-    assert rescore(tmp_path / "res") == 3
+    assert rescore(tmp_path / "res") == 2  # the cells that ran ok
     after = store.read("scores")
     assert (after[after.metric == "vertex_error_cm"].sort_values(["cell", "stage", "frame"]).value.to_numpy()
             == before).all()
@@ -635,3 +642,142 @@ def test_the_readme_example_package_installs_passes_its_test_and_keeps_exact_iou
     assert len(grown) and set(grown.iou_method.dropna()) == {"exact"}
     m = _means(tmp_path / "res")
     assert 0.0 < m.loc["grown-body", "iou"] < 1.0 and m.loc["grown-body", "chamfer_cm"] > 0.0
+
+
+def _tiny_suite(folder, entries: str, name: str = "tiny.yaml"):
+    from tests.benchmarks.conftest import TINY_SUITE
+
+    path = folder / name
+    path.write_text(TINY_SUITE % entries)
+    return path
+
+
+def _main_table(results, suite_path):
+    """The main table's aggregated values by (row, split) and the report's notes."""
+    from avatarbench.leaderboard.report import read_results, suite_report
+
+    report = suite_report(read_results(results), load_suite(suite_path))
+    agg = report.tables[0].aggregated
+    chamfer = agg[agg.metric == "chamfer_cm"].set_index(["row", "column"])["mean"]
+    return chamfer, report
+
+
+def _own_mean(results, config: dict, split: str) -> float:
+    """The mean over subjects of one configuration's chamfer, from its own stored cells."""
+    store = ResultsStore(results)
+    runs, scores = store.read("runs"), store.read("scores")
+    cells = runs[(runs.method == "shift-by") & (runs.method_config.map(json.loads) == config)].cell
+    s = scores[scores.cell.isin(cells) & (scores.metric == "chamfer_cm") & (scores.split == split)
+               & (scores.budget == "all")]
+    return float(s.groupby("subject")["value"].mean().mean())
+
+
+def test_each_suite_entry_is_its_own_row_and_other_configurations_are_never_pooled(plugin_path, smoke_run, tmp_path,
+                                                                                    monkeypatch):
+    from avatarbench.leaderboard.gate import compare, write_baseline
+
+    _, root, _ = smoke_run
+    data, res = root / "data", tmp_path / "res"
+    two = _tiny_suite(tmp_path, "{name: shift-by}, {name: shift-by, params: {shift_cm: 3.0}}")
+    assert [m["label"] for m in load_suite(two).methods] == ["shift-by", "shift-by (shift_cm=3.0)"]
+    assert run_suite(load_suite(two), results_dir=res, data_dir=data, progress=False).failed == 0
+    chamfer, report = _main_table(res, two)
+    one_cm, three_cm = _own_mean(res, {"shift_cm": 1.0}, "interpolation"), _own_mean(res, {"shift_cm": 3.0},
+                                                                                       "interpolation")
+    assert chamfer[("shift-by", "interpolation")] == pytest.approx(one_cm)
+    assert chamfer[("shift-by (shift_cm=3.0)", "interpolation")] == pytest.approx(three_cm)
+    assert three_cm > one_cm + 1.0  # 2 cm further up: the two rows are two configurations
+    assert not any("configuration" in n for n in report.notes)
+    rendered = report.tables[0].render("md")
+    assert "| shift-by | body model only |" in rendered and "| shift-by (shift_cm=3.0) | body model only |" in rendered
+    # the gate keys values the same way: two rows, each its own number
+    runs = ResultsStore(res).read("runs")
+    assert set(runs.method_distribution) == {"abplugin"} and set(runs.method_distribution_version) == {"0.1"}
+    assert set(runs.fits_on) == {"body"}
+    baseline = write_baseline(res, tmp_path / "baseline.json")
+    assert json.loads(baseline.read_text())["inputs"]["methods"] == {
+        label: {"distribution": "abplugin", "version": "0.1", "commit": None}
+        for label in ("shift-by", "shift-by (shift_cm=3.0)")}
+    gate = compare(res, baseline)
+    assert gate.passed and {r.field("method") for r in gate.rows} == {"shift-by", "shift-by (shift_cm=3.0)"}
+
+    # the second entry deleted: its cells leave the table, counted in a note
+    one = _tiny_suite(tmp_path, "{name: shift-by}")
+    chamfer, report = _main_table(res, one)
+    assert set(chamfer.index.get_level_values(0)) == {"shift-by"}
+    assert chamfer[("shift-by", "interpolation")] == pytest.approx(one_cm)
+    n_cells = len(ResultsStore(res).read("runs")) // 2
+    assert any(f"{n_cells} stored cells of the suite's methods were made with a configuration no entry" in n
+               for n in report.notes), report.notes
+
+    # the code's default changed (1 -> 2 cm): the old cells are never averaged with the new
+    from avatarbench.methods.params import inference, parameters
+
+    @parameters
+    class NewDefault:
+        shift_cm: float = inference(2.0)
+
+    monkeypatch.setattr(get_method("shift-by"), "Parameters", NewDefault)
+    chamfer, report = _main_table(res, one)
+    assert chamfer.empty  # nothing of the new configuration is stored yet
+    assert any("no stored cells for 1 of the suite's 1 entries" in n and "shift-by" in n for n in report.notes)
+    assert run_suite(load_suite(one), results_dir=res, data_dir=data, progress=False).ran == n_cells
+    chamfer, _ = _main_table(res, one)
+    two_cm = _own_mean(res, {"shift_cm": 2.0}, "interpolation")
+    assert chamfer[("shift-by", "interpolation")] == pytest.approx(two_cm)
+    assert one_cm < two_cm < three_cm
+    # the gate sees the whole change of the value (1 cm -> 2 cm shift), not half of it
+    now = compare(res, baseline, suite=str(one), allow_missing=True)
+    row = next(r for r in now.rows if r.key == (("table", "main"), ("method", "shift-by"), ("split", "interpolation"),
+                                                 ("metric", "chamfer_cm")))
+    assert row.status == "regressed" and row.now == pytest.approx(two_cm) and row.baseline == pytest.approx(one_cm)
+
+
+def test_two_entries_of_one_configuration_and_repeated_labels_are_refused(tmp_path):
+    same = _tiny_suite(tmp_path, "{name: body-lbs}, {name: body-lbs, label: again}", "same.yaml")
+    with pytest.raises(SuiteError, match="resolve to the same parameters"):
+        expand_cells(load_suite(same), None)
+    with pytest.raises(SuiteError, match="both labelled 'twin'"):
+        load_suite(_tiny_suite(tmp_path, "{name: body-lbs, label: twin}, {name: nearest-frame, label: twin}",
+                               "twins.yaml"))
+
+
+def test_unscorable_predictions_are_failed_frames_and_an_all_failed_cell_is_a_failed_cell(plugin_path, smoke_run,
+                                                                                           tmp_path):
+    from avatarbench.leaderboard.gate import GateError, compare, write_baseline
+
+    _, root, _ = smoke_run
+    suite_path = _tiny_suite(tmp_path, "{name: body-lbs}, {name: nan-body, label: nan-always}, "
+                                       "{name: nan-body, label: nan-half, params: {every: 2}}")
+    r = subprocess.run([sys.executable, "-m", "avatarbench.cli", "run", str(suite_path), "--results",
+                        str(tmp_path / "res"), "--data-dir", str(root / "data"), "--quiet"], env=_env(plugin_path),
+                       capture_output=True, text=True, timeout=600)
+    runs = ResultsStore(tmp_path / "res").read("runs")
+    configs = runs.method_config.map(lambda text: json.loads(text).get("every"))
+    always, half = runs[configs == 1], runs[configs == 2]
+    n = len(always)
+    assert r.returncode == 1 and f"{n} failed" in r.stderr, r.stderr
+    assert set(always.status) == {"failed"} and set(half.status) == {"ok"}
+    assert always.error.str.contains("none of the cell's").all() and always.error.str.contains("NaN or inf").all()
+    listing = r.stderr[r.stderr.index(f"failed cells ({n}"):].splitlines()[1:n + 1]
+    assert all(line.strip().startswith("nan-body ") and "FailedPrediction" in line for line in listing), listing
+    assert "nan-body: " in r.stderr and "could not be scored" in r.stderr  # the half-failed cells' frames
+    scores = ResultsStore(tmp_path / "res").read("scores")
+    half_scores = scores[scores.cell.isin(half.cell)]
+    failed = half_scores[half_scores.frame_status == "failed"]
+    assert 0 < len(failed) < len(half_scores) and failed.frame_error.str.contains("NaN or inf").all()
+    assert half_scores[half_scores.frame_status == "ok"].frame_error.isna().all()
+    # check lists each failed cell
+    c = subprocess.run([sys.executable, "-m", "avatarbench.cli", "check", "--results", str(tmp_path / "res")],
+                       env=_env(plugin_path), capture_output=True, text=True, timeout=300)
+    assert sum(line.startswith("failed: cell ") for line in c.stdout.splitlines()) == n, c.stdout
+    assert f"{n} failed" in c.stderr
+    # a baseline refuses failed values unless told
+    with pytest.raises(GateError, match="--allow-failed"):
+        write_baseline(tmp_path / "res", tmp_path / "b.json", suite=str(suite_path))
+    ok_only = _tiny_suite(tmp_path, "{name: body-lbs}, {name: nan-body, label: nan-half, params: {every: 2}}",
+                          "half.yaml")
+    with pytest.raises(GateError, match="values have failed frames"):
+        write_baseline(tmp_path / "res", tmp_path / "b.json", suite=str(ok_only))
+    path = write_baseline(tmp_path / "res", tmp_path / "b.json", suite=str(suite_path), allow_failed=True)
+    assert compare(tmp_path / "res", path, suite=str(suite_path)).passed  # the failures it was written with

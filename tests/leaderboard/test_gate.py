@@ -184,7 +184,7 @@ def test_a_failed_cell_regresses_the_values_of_its_method(store, baseline, plugi
     assert len(broken) == 4 and {r.status for r in broken} == {"regressed"}
     assert all("failed cell" in r.note for r in broken)
     assert not result.passed and len(result.regressions) == 4  # the other methods' values are unchanged
-    with pytest.raises(GateError, match="2 cells of suite 'tiny' failed \\(broken\\)"):  # all, one-per-sequence
+    with pytest.raises(GateError, match="suite 'tiny': 2 cells failed \\(broken\\)"):  # all, one-per-sequence
         write_baseline(results, tmp_path / "from-failed.json", suite=str(suite_path))
 
 
@@ -357,3 +357,13 @@ def test_the_workflow_template_caches_the_data_runs_ci_and_gates():
     assert "avatarbench run ci --results results" in runs
     assert "avatarbench gate results --baseline ci/baseline.json --summary gate.md" in runs
     assert "$GITHUB_STEP_SUMMARY" in runs
+
+
+def test_a_third_party_method_whose_code_moved_is_a_note_not_an_input_difference():
+    from avatarbench.leaderboard.gate import input_differences, method_changes
+
+    then = {"methods": {"grown-body": {"distribution": "avatarbench-grown-body", "version": "0.1", "commit": "a1"}}}
+    now = {"methods": {"grown-body": {"distribution": "avatarbench-grown-body", "version": "0.2", "commit": "b2"},
+                       "new-method": {"distribution": "other", "version": "1.0", "commit": None}}}
+    assert method_changes(now, then) == ["method grown-body: version 0.1 -> 0.2, commit a1 -> b2 since the baseline"]
+    assert method_changes(then, then) == [] and input_differences(now, then) == []

@@ -160,6 +160,12 @@ def test_tables_hold_the_hand_computed_means_bold_and_notes(store):
         ("body-lbs", "n"): "2",
     }
     assert {k: main[k] for k in expected} == expected
+    # what each row fits on: from the spec, "?" for a method this registry cannot load
+    assert {row: main[(row, "fits on")] for row in rows} == {
+        "gt-oracle": "ground truth", "body-lbs": "body model only", "nearest-frame": "registered meshes",
+        "ghost-method": "?"}
+    assert ("gt-oracle, nearest-frame fit on privileged inputs (the frames' registered clothed meshes, or the "
+            "ground truth) that MetaAvatar, fitting on depth points, does not get") in out.split("**Fit time")[0]
     assert "some frames failed" in out
     timing = _cells(out, "Fit time (device: cpu; Test CPU)")  # the stale 9 s cell is left out
     assert timing[("body-lbs", "fit_s ↓ s1-longshort")] == "2.000"

@@ -201,6 +201,11 @@ def test_unknown_reference_or_method_is_refused(study_suite, study_store, tmp_pa
     with pytest.raises(StudyError, match="budget 'every-5'"):
         plan_study(study_suite, study_store, reference=REFERENCE, budget="every-5")
     assert not (tmp_path / "s").exists()
+    twice = tmp_path / "twice.yaml"  # two entries of one method: which one would the clips show?
+    twice.write_text(study_suite.read_text().replace("methods: [", "methods: [{name: body-lbs, label: lbs-2, "
+                                                                   "params: {}, preset: paper}, ", 1))
+    with pytest.raises(StudyError, match="lists body-lbs more than once"):
+        plan_study(twice, study_store, reference=REFERENCE)
 
 
 def test_a_folder_holding_another_study_is_refused_and_the_same_study_reuses_its_clips(

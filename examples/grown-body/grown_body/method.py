@@ -14,6 +14,7 @@ class GrownBodyParameters:
 class GrownBody(Method):
     spec = MethodSpec(name="grown-body", title="Posed body scaled 1.02 about its centre",
                       description="The subject's unclothed body in the query's pose, scaled up about its centre.",
+                      fits_on="body",  # the body model and pose only: the tables' "fits on" column
                       presets={"smoke": {"scale": 1.02}, "paper": {"scale": 1.02}})
     Parameters = GrownBodyParameters  # self.params is a GrownBodyParameters, checked when constructed
 
