@@ -127,7 +127,9 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
                     pred = Mesh(z["vertices"], z["faces"])
             frame = dataset.load(FrameRef(run["subject"], run["cloth_type"], f["action"], int(f["frame"])))
             # a frame whose predict raised stored no mesh: it stays failed, with the penalties
-            error = "predict failed (as stored)" if pred is None and f.get("frame_status") == "failed" else None
+            stored = f.get("frame_error")
+            stored = stored if isinstance(stored, str) else "predict failed (as stored)"
+            error = stored if pred is None and f.get("frame_status") == "failed" else None
             rows += protocol_rows(f[_FRAME_KEYS].to_dict(), proto, pred, frame, seed=int(run["seed"]), sha=sha,
                                   error=error, **context)
         if missing:

@@ -21,10 +21,11 @@ A baseline also records the run's **inputs** (`run_inputs`): the dataset's name,
 content sha256 and the package versions it was made with, the package versions, Python, lock
 file and torch thread count the cells ran with, and (not compared) the CPU and, per row of a
 method from another distribution than avatarbench, that distribution's name, version and git
-commit (``methods``: a changed one is a note, as the method is what the gate tests). Before any value is
-compared, the gate checks the run's inputs against the baseline's; where they differ it names
-each difference ("data made with mujoco 4.2.0, baseline's data with 4.1.0") and fails with exit code 3, without a list of
-regressions: other data or libraries are no regression of the method. ``allow_input_change``
+commit (``methods``: a changed one is a note, as the method is what the gate tests). Before
+any value is compared, the gate checks the run's inputs against the baseline's; where they
+differ it names each difference ("data made with mujoco 4.2.0, baseline's data with 4.1.0") and
+fails with exit code 3, without a list of regressions: other data or libraries are no
+regression of the method. ``allow_input_change``
 compares the values anyway, with the differences as notes.
 
 The baseline file (``format`` 2; format 1, without ``inputs``, is still read)::

@@ -24,10 +24,21 @@ from avatarbench.methods.registry import BUILTIN_METHODS, get_method
     ({"task": "image", "inputs": ("scan",)}, "task 'image' needs input 'image'"),
     ({"task": "image", "inputs": ("image", "gt_pose")}, "only unranked references"),
     ({"inputs": ("gt_pose",), "ranked": False}, "input 'gt_pose' is for image methods"),
+    ({"fits_on": "meshes"}, "fits_on 'meshes' is not one of depth, registered, body, scan, image, ground-truth"),
+    ({"fits_on": "depth"}, "fits_on 'depth' needs input 'depth'"),
 ])
 def test_a_bad_spec_is_named_when_defined(kwargs, message):
     with pytest.raises(ValueError, match=message):
         MethodSpec(name="m", title="M", **kwargs)
+
+
+def test_what_a_method_fits_on_defaults_to_its_task_and_otherwise_to_the_registered_meshes():
+    assert MethodSpec(name="m", title="M").fits_on == "registered"  # its frames carry them: the safe claim
+    assert MethodSpec(name="m", title="M", task="registration", inputs=("scan",)).fits_on == "scan"
+    assert MethodSpec(name="m", title="M", task="image", inputs=("image",)).fits_on == "image"
+    assert MethodSpec(name="m", title="M", inputs=("depth",), fits_on="depth").fits_on == "depth"
+    assert {name: get_method(name).spec.fits_on for name in ("metaavatar", "leap", "body-lbs", "gt-oracle")} == {
+        "metaavatar": "depth", "leap": "registered", "body-lbs": "body", "gt-oracle": "ground-truth"}
 
 
 def test_specs_of_the_image_methods_have_the_image_task_and_the_split_citation():

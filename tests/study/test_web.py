@@ -326,6 +326,7 @@ def answer_in_browser(driver, choice: str) -> str:
 def start_as(driver, url: str, rater: str) -> str:
     """Type ``rater`` (blank: let the study make one up) on the start page; the rater id the HIT page shows."""
     from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
 
     driver.get(url)
     assert "cloth deformation looks more realistic" in driver.find_element(By.ID, "instruction").text
@@ -333,6 +334,8 @@ def start_as(driver, url: str, rater: str) -> str:
     box.clear()
     box.send_keys(rater)
     driver.find_element(By.ID, "start").click()
+    # the click starts a navigation: wait for the HIT page rather than query the start page
+    WebDriverWait(driver, 15).until(lambda d: d.find_elements(By.ID, "rater"))
     return driver.find_element(By.ID, "rater").text
 
 
