@@ -74,16 +74,15 @@ class SuiteEntry:
     """One entry of a suite's ``methods:`` as the harness reads it now: its row ``label``, the
     method's ``name`` and ``preset``, ``config`` (every parameter's value: the preset, the
     suite's overrides and the code's defaults, as `avatarbench.methods.params.resolve_params`
-    gives them) and the method's spec ``version``. ``config`` and ``version`` are None where
-    the method cannot be loaded here (``problem`` says why): its stored cells are matched by
-    name and preset only."""
+    gives them), the method's spec ``version`` and ``fits_on``. All three are None where the
+    method cannot be loaded here: its stored cells are matched by name and preset only."""
 
     label: str
     name: str
     preset: str
     config: dict | None
     version: str | None
-    problem: str | None = None
+    fits_on: str | None = None
 
     def same_config(self, stored: dict) -> bool:
         """Whether a stored cell's parameters (its runs row's ``method_config``) are this
@@ -101,10 +100,10 @@ def suite_entries(suite: "Suite") -> list[SuiteEntry]:
     for m in suite.methods:
         try:
             cls = get_method(m["name"])
-            config, version, problem = resolve_params(cls, m["preset"], m["params"]), cls.spec.version, None
-        except (MethodNotFound, ParameterError) as exc:
-            config, version, problem = None, None, exc.args[0] if exc.args else str(exc)
-        entries.append(SuiteEntry(m["label"], m["name"], m["preset"], config, version, problem))
+            config, version, fits_on = resolve_params(cls, m["preset"], m["params"]), cls.spec.version, cls.spec.fits_on
+        except (MethodNotFound, ParameterError):
+            config = version = fits_on = None
+        entries.append(SuiteEntry(m["label"], m["name"], m["preset"], config, version, fits_on))
     for i, a in enumerate(entries):
         for b in entries[i + 1:]:
             if a.name == b.name and a.preset == b.preset and a.config is not None and a.config == b.config:

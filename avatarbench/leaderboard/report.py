@@ -218,15 +218,19 @@ def suite_runs(runs: pd.DataFrame, suite: SuiteDefinition, entries=None) -> pd.D
     return candidates[labels.notna()].assign(entry=labels[labels.notna()])
 
 
-def _other_config_note(runs: pd.DataFrame, shown: pd.DataFrame, suite: SuiteDefinition) -> list[str]:
-    """A note on the stored cells of the suite's methods, on its data and protocols, that the
-    tables leave out because no entry has their configuration (other parameters, a changed
-    default, another preset or method version): never averaged with the entries' cells."""
+def _other_config_runs(runs: pd.DataFrame, shown: pd.DataFrame, suite: SuiteDefinition) -> pd.DataFrame:
+    """The stored runs of the suite's methods, on its data and protocols, that the tables leave
+    out because no entry has their configuration (other parameters, a changed default, another
+    preset or method version)."""
     if runs.empty or "method" not in runs.columns or "cell" not in runs.columns:
-        return []
+        return runs.iloc[0:0]
     candidates = _candidate_runs(runs, suite)
-    other = candidates[candidates["method"].isin([m["name"] for m in suite.methods])
-                       & ~candidates["cell"].isin(shown["cell"])]
+    return candidates[candidates["method"].isin([m["name"] for m in suite.methods])
+                      & ~candidates["cell"].isin(shown["cell"])]
+
+
+def _other_config_note(other: pd.DataFrame) -> list[str]:
+    """A note counting `_other_config_runs`: never averaged with the entries' cells."""
     if other.empty:
         return []
     counts = ", ".join(f"{method}: {n}" for method, n in other.groupby("method", sort=False).size().items())
@@ -318,14 +322,14 @@ def _failed_note(runs: pd.DataFrame) -> list[str]:
     return [f"{failed.sum()} stored cells failed ({counts}); `avatarbench run` runs them again and prints their errors"]
 
 
-def _unlisted_note(runs: pd.DataFrame, shown: pd.DataFrame, suite: SuiteDefinition) -> list[str]:
+def _unlisted_note(runs: pd.DataFrame, shown: pd.DataFrame, other_config: pd.DataFrame,
+                   suite: SuiteDefinition) -> list[str]:
     """A note on the cells this suite stored that its tables do not show because the suite as
     it is now lists neither their method nor their protocol (an edited file, a rescore under
-    another protocol); cells of a listed method in another configuration have their own note."""
+    another protocol); cells of a listed method in another configuration (``other_config``)
+    have their own note."""
     if runs.empty or "suite" not in runs.columns or "cell" not in runs.columns:
         return []
-    other_config = _candidate_runs(runs, suite)
-    other_config = other_config[other_config["method"].isin([m["name"] for m in suite.methods])]
     hidden = runs[(runs["suite"] == suite.name) & ~runs["cell"].isin(shown["cell"])
                   & ~runs["cell"].isin(other_config["cell"])]
     if hidden.empty:
@@ -375,16 +379,14 @@ def stored_perceptual(results_dir: str | Path, suite: str) -> tuple[dict | None,
 
 def fits_on_labels(entries, runs: pd.DataFrame) -> dict[str, str]:
     """Per suite entry label, what its method fits a subject on, as the "fits on" column
-    shows it (`avatarbench.methods.base.FIT_INPUTS`): from the method's spec, or for a method
-    that cannot be loaded here from its stored runs (``fits_on``), else ``?``."""
+    shows it (`avatarbench.methods.base.FIT_INPUTS`): from the method's spec (the entry's
+    ``fits_on``), or for a method that cannot be loaded here from its stored runs, else ``?``."""
     from avatarbench.methods.base import FIT_INPUTS
-    from avatarbench.methods.registry import MethodNotFound, get_method
 
     out = {}
     for e in entries:
-        try:
-            key = get_method(e.name).spec.fits_on
-        except MethodNotFound:
+        key = e.fits_on
+        if key is None:
             stored = runs.loc[runs["method"] == e.name, "fits_on"].dropna() if "fits_on" in runs.columns else ()
             key = stored.iloc[0] if len(stored) else None
         out[e.label] = FIT_INPUTS.get(key, "?")
@@ -445,7 +447,8 @@ def suite_report(results: StoredResults, suite: SuiteDefinition, *, suite_note: 
                                   fits_on if spec.rows == "method" else None))
     notes = ([f"{suite_note}; the tables follow the file as it is now"] if suite_note else [])
     notes += perceptual_notes
-    notes += (_unlisted_note(results.runs, listed, suite) + _other_config_note(results.runs, listed, suite)
+    other_config = _other_config_runs(results.runs, listed, suite)
+    notes += (_unlisted_note(results.runs, listed, other_config, suite) + _other_config_note(other_config)
               + _revision_notes(stale) + _budget_note(n_old_budgets) + unknown + _failed_note(runs)
               + _entries_without_rows(runs, suite))
     return SuiteReport(suite, runs, scores, timings, tuple(tables), tuple(notes))
