@@ -8,7 +8,10 @@ it honours the contract: `prepare` (when the method has one) trains on the train
 and its checkpoint (`prepared_state` -> `load_prepared_state`) restores the same method; `fit`
 receives only fine-tuning frames; `predict` returns a valid, non-empty mesh placed where the
 query's body is; `predict` does not change the method (the same query twice gives the same
-mesh); and two instances with the same seed agree. Frames carry the observations the spec's
+mesh); and two instances with the same seed agree. For a method whose surface the harness
+extracts (`avatarbench.methods.params.owns_extraction`), the grid spacing of
+`Method.extracted_mesh` is measured on every axis and must be the parameters' ``spacing_cm``
+within 1% (the method converted its normalisation to world units). Frames carry the observations the spec's
 ``inputs`` ask for, as in the harness. A registration method (``spec.task`` ``"registration"``)
 gets scan queries, an image method (``"image"``) one query per view, and each must return a
 `Registration` whose every stage is a valid mesh on the body topology, placed where the frame's
@@ -45,6 +48,7 @@ def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | No
     from avatarbench.geometry import MeshError
     from avatarbench.methods.base import Method
     from avatarbench.methods.observations import observe
+    from avatarbench.methods.params import owns_extraction
 
     assert isinstance(method_cls, type) and issubclass(method_cls, Method), \
         f"{method_cls!r} is not a subclass of avatarbench.methods.base.Method"
@@ -62,8 +66,8 @@ def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | No
                     "all" if task.fits_subjects else "none", seed, data.version, "")
         ctx = CellContext(cell, data, method_cls, None, Path(tmp) / "meshes", ("interpolation", "extrapolation"))
 
-        def observe_frame(ref, test):
-            return observe(data.load(ref), spec, seed, test=test)
+        def observe_frame(ref, test, view_index=None):
+            return observe(data.load(ref), spec, seed, test=test, view_index=view_index)
 
         probes = list(islice(task.probes(ctx, observe_frame), max_frames))
         fit_refs = set(data.split_frames(subject, "finetune")) if task.fits_subjects else set()
@@ -88,6 +92,7 @@ def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | No
 
         n_vertices = data.body_model.n_vertices
         first, second = fitted(), fitted()
+        extraction = first.params if owns_extraction(method_cls) else None
         for probe in probes:
             frame, query = probe.frame, probe.query
             assert isinstance(query, task.query_type), "internal error: the task made the wrong query type"
@@ -103,6 +108,8 @@ def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | No
                     offset = float(np.linalg.norm(_surface_centroid(pred) - _surface_centroid(frame.clothed)))
                 assert offset < 0.2, (f"{spec.name}: {stage} prediction for {frame.action}/{frame.index} is centred "
                                       f"{offset:.2f} m from the query's body; is the pose or translation applied?")
+            if extraction is not None:
+                _check_extraction(spec.name, first.extracted_mesh(query), extraction)
             again = _predicted_meshes(spec, first.predict(query), registration, n_vertices)
             assert all(np.array_equal(again[k].vertices, m.vertices) for k, m in meshes.items()), \
                 f"{spec.name}.predict is not pure: the same query gave a different mesh the second time"
@@ -134,3 +141,15 @@ def _surface_centroid(mesh) -> np.ndarray:
     box's centre."""
     areas = mesh.face_areas()
     return (mesh.triangles().mean(axis=1) * areas[:, None]).sum(axis=0) / max(float(areas.sum()), 1e-12)
+
+
+def _check_extraction(name: str, mesh, params) -> None:
+    """Assert that ``mesh`` (`Method.extracted_mesh`) lies on a lattice of ``params.spacing_cm``
+    on every axis, within 1%."""
+    from avatarbench.methods.nn.extraction import lattice_spacing
+
+    measured = lattice_spacing(mesh.vertices) * 100.0
+    assert np.allclose(measured, params.spacing_cm, rtol=0.01), (
+        f"{name}: the extracted mesh's grid spacing is {np.round(measured, 4).tolist()} cm along x, y, z, not the "
+        f"harness's spacing_cm={params.spacing_cm} on every axis; extract with spacing=params.spacing_m converted "
+        "to the SDF's own units")

@@ -116,7 +116,7 @@ def main(repeats: int = 5, quick: bool = False, out=sys.stdout) -> int:
     queries = {}
 
     def grid(coarse):
-        values, queries[coarse] = evaluate_grid(sdf, resolution=resolution, coarse=coarse)
+        values, queries[coarse] = evaluate_grid(sdf, shape=resolution, coarse=coarse)
         return values
 
     rows.append((label, "coarse-to-fine (coarse 8)", _median_seconds(lambda: grid(8), repeats), None, ""))

@@ -115,7 +115,8 @@ def expand_cells(suite: Suite, dataset, method_filter: list[str] | None = None) 
         if method_filter and m["name"] not in method_filter and m["label"] not in method_filter:
             continue
         cls = get_method(m["name"])
-        params = resolve_params(cls, m["preset"], m["params"])  # every value, defaults included: the key
+        # every value, defaults and the suite's extraction included: the key
+        params = resolve_params(cls, m["preset"], m["params"], extraction=suite.extraction)
         task = task_for(cls.spec)
         protocol = task.protocol_name(suite)
         if protocol is None:
@@ -227,8 +228,8 @@ def run_cell(cell: Cell, dataset_locator: dict, results_dir: str, suite_name: st
         method = cls(seed=cell.seed, device=device, **dict(cell.params))
         task = task_for(cls.spec)
 
-        def observe_frame(ref, test: bool):
-            return observe(dataset.load(ref), cls.spec, cell.seed, test=test)
+        def observe_frame(ref, test: bool, view_index: int | None = None):
+            return observe(dataset.load(ref), cls.spec, cell.seed, test=test, view_index=view_index)
 
         if cls.needs_prepare():
             _prepare(method, cell, dataset, Path(results_dir), timings)

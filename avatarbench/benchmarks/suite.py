@@ -14,7 +14,7 @@ __all__ = ["Suite", "SuiteEntry", "TableSpec", "load_suite", "load_suite_text", 
            "SuiteError", "default_label", "suite_entries"]
 
 _KNOWN_KEYS = {"name", "description", "dataset", "protocol", "methods", "budgets", "seeds", "eval_splits",
-               "eval_frame_stride", "tables", "registration"}
+               "eval_frame_stride", "tables", "registration", "extraction"}
 # registration methods (LVD, chamfer-fit): their protocol and every how-many-th frame of each
 # test subject they register (fitting every frame of a long sequence adds little)
 _REGISTRATION_DEFAULTS = {"protocol": "lvd-registration-v1", "frame_stride": 1}
@@ -41,6 +41,9 @@ class Suite:
     # avatar methods are scored on every how-many-th query frame of each split (1: all), so a
     # CPU-sized suite spends its time on more subjects and budgets rather than neighbouring frames
     eval_frame_stride: int = 1
+    # the mesh extraction of every implicit-surface method (keys of
+    # `avatarbench.methods.params.ExtractionParameters`; those left out take its defaults)
+    extraction: dict = field(default_factory=dict)
     text: str = ""  # the YAML as read, stored with every run
 
     @property
@@ -100,7 +103,8 @@ def suite_entries(suite: "Suite") -> list[SuiteEntry]:
     for m in suite.methods:
         try:
             cls = get_method(m["name"])
-            config, version, fits_on = resolve_params(cls, m["preset"], m["params"]), cls.spec.version, cls.spec.fits_on
+            config = resolve_params(cls, m["preset"], m["params"], extraction=suite.extraction)
+            version, fits_on = cls.spec.version, cls.spec.fits_on
         except (MethodNotFound, ParameterError):
             config = version = fits_on = None
         entries.append(SuiteEntry(m["label"], m["name"], m["preset"], config, version, fits_on))
@@ -205,6 +209,23 @@ def _label_entries(methods: list[dict], source: str) -> None:
         seen[m["label"]] = i
 
 
+def _check_extraction(extraction, source: str) -> dict:
+    """A suite's `extraction:` checked as `ExtractionParameters` checks it (known keys, types,
+    ranges); returns the keys as given (the others keep their defaults)."""
+    from types import SimpleNamespace
+
+    from avatarbench.methods.params import ExtractionParameters, ParameterError, build_params
+
+    if not isinstance(extraction, dict):
+        raise SuiteError(f"{source}: extraction is a mapping (spacing_cm, components, coarse), got {extraction!r}")
+    owner = SimpleNamespace(Parameters=ExtractionParameters, spec=SimpleNamespace(name="extraction", presets={}))
+    try:
+        build_params(owner, extraction)
+    except ParameterError as exc:
+        raise SuiteError(f"{source}: {exc}") from exc
+    return dict(extraction)
+
+
 def load_suite_text(text: str, source: str) -> Suite:
     """A suite from its YAML ``text``; ``source`` names it in errors and in stored runs."""
     try:
@@ -247,6 +268,7 @@ def load_suite_text(text: str, source: str) -> Suite:
             raise SuiteError(f"{source}: method {m['name']!r}: label is a non-empty string, got {m['label']!r}")
         methods.append({"preset": "smoke", "params": {}, **m})
     _label_entries(methods, source)
+    extraction = _check_extraction(data.get("extraction") or {}, source)
     tables = []
     for t in data.get("tables", []):
         try:
@@ -272,4 +294,4 @@ def load_suite_text(text: str, source: str) -> Suite:
                  seeds=tuple(int(s) for s in data.get("seeds", [0])),
                  eval_splits=tuple(data.get("eval_splits", ["interpolation", "extrapolation"])),
                  tables=tuple(tables), source=source, registration=registration, eval_frame_stride=eval_stride,
-                 text=text)
+                 extraction=extraction, text=text)

@@ -159,8 +159,9 @@ class Task(ABC):
 
     def fit(self, method, ctx: CellContext, observe_frame) -> int:
         """Per-subject fitting before the queries (tasks with ``fits_subjects``); returns the
-        number of frames given to ``method.fit``. ``observe_frame(ref, test)`` loads a frame
-        with the method's observations."""
+        number of frames given to ``method.fit``. ``observe_frame(ref, test, view_index=None)``
+        loads a frame with the method's observations (``view_index``: a fitting frame's depth
+        view, `avatarbench.methods.observations.observe`)."""
         raise NotImplementedError
 
     @abstractmethod
@@ -197,7 +198,9 @@ class AvatarTask(Task):
         refs = [r for r in dataset.split_frames(cell.subject, "finetune", cell.budget)
                 if r.cloth_type == cell.cloth_type]
         body, shape = dataset.subject_body(cell.subject)
-        frames = tuple(observe_frame(r, test=False) for r in refs)
+        # the k-th fitting frame's depth view turns 45 k degrees, as MetaAvatar's fine-tuning loader
+        # turns it (data/cape_corr.py:195-196)
+        frames = tuple(observe_frame(r, test=False, view_index=k) for k, r in enumerate(refs, start=1))
         method.fit(SubjectData(cell.subject, cell.cloth_type, body, shape, dataset.skinning_weights, dataset.faces,
                                frames))
         return len(refs)

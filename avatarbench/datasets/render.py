@@ -7,8 +7,9 @@ sequence is a new mesh; the rasteriser needs no acceleration structure and match
 hits pixel for pixel (depth to embree's float32 precision, tested).
 
 MetaAvatar's depth inputs: 250 x 250 pixels, focal length 250 px, principal point at the image
-centre, the camera 3 m from the body, the view yawing 45 degrees per test frame (a random yaw
-for training frames). The depth image is unprojected with kornia and resampled to exactly 5000
+centre, the camera 3 m from the body, the view yawing 45 degrees per test and fine-tuning frame;
+training frames are seen from a random rotation of the body, drawn anew on every visit by the
+method (`training_view_rotation`, `rotated_view_hits`). The depth image is unprojected with kornia and resampled to exactly 5000
 points, each with the normal of the triangle it hit.
 
 Camera convention (OpenCV): x right, y down, z forward; pixel (u, v) at column u, row v.
@@ -24,7 +25,8 @@ from avatarbench.geometry import Mesh
 
 __all__ = ["Camera", "DepthImage", "raycast", "rasterize", "render_depth", "depth_to_points", "depth_frame",
            "normal_image", "shaded_image", "metaavatar_camera",
-           "frame_with_depth", "DepthHits", "depth_frame_hits", "barycentric_coordinates"]
+           "frame_with_depth", "DepthHits", "depth_frame_hits", "barycentric_coordinates", "training_view_rotation",
+           "rotated_view_hits"]
 
 
 @dataclass(frozen=True)
@@ -351,10 +353,56 @@ def value_image(mesh: Mesh, values: np.ndarray, camera: Camera, *, vmax: float |
 
 def frame_with_depth(frame, *, view_index: int | None = None, seed: int | None = None, n_points: int = 5000):
     """``frame`` with MetaAvatar's depth observation of its clothed mesh attached
-    (``depth_points``, ``depth_normals``): a test frame's view yaws 45 degrees per
-    ``view_index``; a training frame's yaw is random from ``seed`` (see `metaavatar_camera`)."""
+    (``depth_points``, ``depth_normals``): with ``view_index`` (test and fine-tuning frames)
+    the view yaws 45 degrees per index; otherwise (training frames) the yaw is random from
+    ``seed`` (see `metaavatar_camera`). ``seed`` also draws the points among the hit pixels."""
     from dataclasses import replace
 
-    cam = metaavatar_camera(frame.clothed, view_index=view_index, seed=seed)
+    if view_index is None and seed is None:
+        raise ValueError("give view_index (test and fine-tuning frames) or seed (training frames)")
+    cam = metaavatar_camera(frame.clothed, view_index=view_index) if view_index is not None else \
+        metaavatar_camera(frame.clothed, seed=seed)
     points, normals = depth_frame(frame.clothed, cam, n_points=n_points, seed=0 if seed is None else seed)
     return replace(frame, depth_points=points, depth_normals=normals)
+
+
+def _axis_rotation(axis: int, degrees: float) -> np.ndarray:
+    c, s = np.cos(np.deg2rad(degrees)), np.sin(np.deg2rad(degrees))
+    i, j = [a for a in range(3) if a != axis]
+    r = np.eye(3)
+    r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
+    if axis == 1:  # about y the right-handed sense puts +s at (0, 2)
+        r = r.T
+    return r
+
+
+def training_view_rotation(rng: np.random.Generator, *, roll_deg: float = 10.0, turn_deg: float = 180.0,
+                           tilt_deg: float = 10.0, still_share: float = 0.6) -> np.ndarray:
+    """(3, 3) a random rotation of a training body before its depth render, as MetaAvatar's
+    training augmentation draws it (``augm_params`` of data/cape_corr.py:266-320, y up):
+    R = R_x(roll) R_y(turn) R_z(tilt), the roll about x and the tilt about z each normal with
+    standard deviation ``roll_deg`` / ``tilt_deg`` clipped to twice that, and each left out
+    (identity) with probability ``still_share``; the turn about the vertical axis uniform in
+    +-``turn_deg``."""
+    roll = float(np.clip(rng.standard_normal() * roll_deg, -2 * roll_deg, 2 * roll_deg))
+    r_x = np.eye(3) if rng.uniform() <= still_share else _axis_rotation(0, roll)
+    r_y = _axis_rotation(1, float((rng.random() * 2 - 1) * turn_deg))
+    tilt = float(np.clip(rng.standard_normal() * tilt_deg, -2 * tilt_deg, 2 * tilt_deg))
+    r_z = np.eye(3) if rng.uniform() <= still_share else _axis_rotation(2, tilt)
+    return r_x @ r_y @ r_z
+
+
+def rotated_view_hits(mesh: Mesh, rotation: np.ndarray, *, n_points: int = 5000, seed: int = 0) -> DepthHits:
+    """MetaAvatar's depth input of ``mesh`` turned by ``rotation`` (3, 3) about its vertex mean
+    and seen by the front camera (yaw 0), as the official training loader renders it, with the
+    points and normals turned back to the mesh's own frame: the same as a camera turned by the
+    inverse rotation. Faces and barycentric coordinates refer to ``mesh``."""
+    rotation = np.asarray(rotation, dtype=np.float64)
+    if rotation.shape != (3, 3):
+        raise ValueError(f"a view rotation is (3, 3), got shape {rotation.shape}")
+    centre = mesh.vertices.mean(axis=0)
+    turned = Mesh((mesh.vertices - centre) @ rotation.T + centre, mesh.faces, name=mesh.name)
+    cam = Camera(yaw_deg=0.0, target=tuple(float(c) for c in turned.bounds().mean(axis=0)))
+    hits = depth_frame_hits(turned, cam, n_points=n_points, seed=seed)
+    return DepthHits((hits.points - centre) @ rotation + centre, hits.normals @ rotation, hits.faces,
+                     hits.barycentric)

@@ -102,6 +102,7 @@ class ReportTable:
     row_order: tuple[str, ...]
     perceptual: dict | None = None
     fits_on: dict[str, str] | None = None  # row label -> what it fits on (tables whose rows are methods)
+    fit_seconds: dict[str, float] | None = None  # row label -> median fit seconds per cell (``fit_time``)
 
     def render(self, fmt: str = "md") -> str:
         """The table in Markdown, LaTeX, HTML or CSV (`tables.FORMATS`), with a ``ps`` column
@@ -110,7 +111,7 @@ class ReportTable:
         fits_on = {row: text for row, text in self.fits_on.items() if row in shown} if self.fits_on else None
         return render_table(self.aggregated, self.spec, fmt=fmt, ranked=set(self.ranked),
                             row_order=list(self.row_order), perceptual=self.perceptual, fits_on=fits_on,
-                            fits_on_note=_fits_on_note(fits_on))
+                            fits_on_note=_fits_on_note(fits_on), fit_seconds=self.fit_seconds)
 
     def render_reported(self, fmt: str = "md") -> str | None:
         """The paper's own numbers printed beside this table (``reported``), or None."""
@@ -377,6 +378,23 @@ def stored_perceptual(results_dir: str | Path, suite: str) -> tuple[dict | None,
     return None, []
 
 
+def fit_seconds_by_row(spec, runs: pd.DataFrame, timings: pd.DataFrame) -> dict[str, float]:
+    """Row label -> the median over its cells of `Method.fit`'s wall seconds, for a table
+    with ``fit_time``: the cells of ``runs`` (rows labelled by entry) that the table's
+    ``where`` keeps on the fields runs carry (budget, seed, ...; a split selects no cells)."""
+    if runs.empty or timings.empty or "stage" not in timings.columns:
+        return {}
+    cells = runs
+    for key, value in spec.where.items():
+        if key in cells.columns:
+            cells = cells[cells[key].astype(str) == str(value)]
+    fit = timings[(timings["stage"] == "fit") & timings["cell"].isin(cells["cell"])]
+    seconds = fit.groupby("cell")["wall_s"].sum()
+    label = cells.drop_duplicates("cell").set_index("cell")["method"]
+    by_row = seconds.groupby(label.reindex(seconds.index)).median()
+    return {str(k): float(v) for k, v in by_row.items()}
+
+
 def fits_on_labels(entries, runs: pd.DataFrame) -> dict[str, str]:
     """Per suite entry label, what its method fits a subject on, as the "fits on" column
     shows it (`avatarbench.methods.base.FIT_INPUTS`): from the method's spec (the entry's
@@ -444,7 +462,8 @@ def suite_report(results: StoredResults, suite: SuiteDefinition, *, suite_note: 
         rows = table_rows(spec, scores, runs, timings)
         tables.append(ReportTable(spec, rows, runs, aggregate(rows, spec), ranked, tuple(suite.order(spec.rows)),
                                   perceptual if spec.perceptual else None,
-                                  fits_on if spec.rows == "method" else None))
+                                  fits_on if spec.rows == "method" else None,
+                                  fit_seconds_by_row(spec, runs, timings) if spec.fit_time else None))
     notes = ([f"{suite_note}; the tables follow the file as it is now"] if suite_note else [])
     notes += perceptual_notes
     other_config = _other_config_runs(results.runs, listed, suite)

@@ -15,7 +15,7 @@ __all__ = ["TableSpec", "TableSpecError", "TABLE_FIELDS", "TABLE_KEYS", "TABLE_S
 TABLE_FIELDS = ("method", "subject", "cloth_type", "budget", "seed", "split", "stage", "iteration", "view", "action",
                 "frame", "device", "subject_cloth")
 TABLE_KEYS = ("name", "title", "rows", "columns", "metrics", "where", "source", "plot", "average", "reported",
-              "column_order", "perceptual", "paired")
+              "column_order", "perceptual", "paired", "fit_time")
 TABLE_SOURCES = ("scores", "timings")
 PLOTS = ("budget", "convergence", "bars")
 
@@ -52,7 +52,9 @@ class TableSpec:
     both have, with the 95% bootstrap interval of those differences and the number of subjects
     on which the method is the better one (``k/n``); METHOD's own row is left out. Subjects differ more from one another than
     two methods do on one subject, so a paired difference can be clear where the two
-    methods' own intervals overlap.
+    methods' own intervals overlap. ``fit_time: true`` (rows ``method`` on scores) adds a
+    column ``fit s``: the median over the row's cells (those ``where`` keeps) of the seconds
+    `Method.fit` took, so each score is read beside the compute that bought it.
 
     Making one checks it: a `TableSpecError` names an undeclared metric, an unknown field,
     source, plot or reported table.
@@ -71,6 +73,7 @@ class TableSpec:
     column_order: tuple[str, ...] = ()
     perceptual: bool = False
     paired: str | None = None
+    fit_time: bool = False
 
     def __post_init__(self) -> None:
         for key in self.metrics:
@@ -96,6 +99,9 @@ class TableSpec:
         if self.perceptual and (self.rows != "method" or self.source != "scores"):
             raise TableSpecError(f"table {self.name!r}: perceptual: true needs rows: method on scores (the perceptual "
                                  "score is a method's)")
+        if self.fit_time and (self.rows != "method" or self.source != "scores"):
+            raise TableSpecError(f"table {self.name!r}: fit_time: true needs rows: method on scores (the fit time "
+                                 "is a method's, per cell)")
         if self.paired is not None and (self.rows != "method" or self.source != "scores" or self.average
                                         or self.perceptual):
             raise TableSpecError(f"table {self.name!r}: paired: {self.paired} needs rows: method on scores, without "
@@ -141,6 +147,7 @@ class TableSpec:
                        average=bool(entry.get("average", False)), reported=entry.get("reported"),
                        column_order=tuple(str(c) for c in entry.get("column_order") or ()),
                        perceptual=bool(entry.get("perceptual", False)),
-                       paired=None if entry.get("paired") is None else str(entry["paired"]))
+                       paired=None if entry.get("paired") is None else str(entry["paired"]),
+                       fit_time=bool(entry.get("fit_time", False)))
         except (KeyError, TypeError) as exc:
             raise TableSpecError(f"{label}: {exc}") from exc

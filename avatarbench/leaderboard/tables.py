@@ -185,16 +185,19 @@ def perceptual_column(scores: dict) -> tuple[str, dict[str, str], str]:
 
 
 FITS_ON = "fits on"  # the column naming what each method row fits a subject on
+FIT_SECONDS = "fit s"  # the column of each method row's median fitting seconds per cell
 
 
 def render_table(agg: pd.DataFrame, spec: TableSpec, *, fmt: str = "md", ranked: set[str] | None = None,
                  digits: int = 3, row_order: list | None = None, perceptual: dict | None = None,
-                 fits_on: dict[str, str] | None = None, fits_on_note: str | None = None) -> str:
+                 fits_on: dict[str, str] | None = None, fits_on_note: str | None = None,
+                 fit_seconds: dict[str, float] | None = None) -> str:
     """Render an aggregated table; ``ranked`` names the rows that may be marked best;
     ``row_order`` (e.g. the suite's method order) orders the rows it names first;
     ``perceptual`` (a study's stored scores) adds the ``ps`` column (`perceptual_column`);
     ``fits_on`` (row -> what it fits on) adds the first column, "fits on", and
-    ``fits_on_note`` says what it means beneath."""
+    ``fits_on_note`` says what it means beneath; ``fit_seconds`` (row -> median fitting
+    seconds per cell) adds the column "fit s" before ``n``."""
     if fmt not in FORMATS:
         raise ValueError(f"unknown table format {fmt!r}; use one of {', '.join(FORMATS)}")
     if agg.empty:
@@ -204,6 +207,11 @@ def render_table(agg: pd.DataFrame, spec: TableSpec, *, fmt: str = "md", ranked:
     if fits_on is not None:
         text.insert(0, (FITS_ON, ""), [fits_on.get(str(r), "?") for r in text.index])
         best.insert(0, (FITS_ON, ""), False)
+    if fit_seconds is not None:  # before n, never bold: fewer seconds is no score
+        n_text = text.pop(("n", ""))
+        text[(FIT_SECONDS, "")] = [f"{fit_seconds[str(r)]:.1f}" if str(r) in fit_seconds else "-" for r in text.index]
+        text[("n", "")] = n_text
+        best = best.reindex(columns=text.columns, fill_value=False)
     ps_header, notes = None, [fits_on_note] if fits_on is not None and fits_on_note else []
     if perceptual is not None:  # before n; never bold, as the best-value marks are the metrics' own
         ps_header, ps_cells, ps_note = perceptual_column(perceptual)
@@ -214,7 +222,7 @@ def render_table(agg: pd.DataFrame, spec: TableSpec, *, fmt: str = "md", ranked:
         notes.append(ps_note)
     if spec.paired is not None:
         notes.append(paired_note(spec))
-    headers = [ps_header if m == "ps" else m if m in ("n", FITS_ON) else f"{m} {metric_info(m).arrow} {c}".strip()
+    headers = [ps_header if m == "ps" else m if m in ("n", FITS_ON, FIT_SECONDS) else f"{m} {metric_info(m).arrow} {c}".strip()
                for m, c in text.columns]
     if fmt == "csv":
         flat = text.copy()

@@ -14,7 +14,8 @@ import numpy as np
 
 from avatarbench.datasets.frame import Frame
 from avatarbench.geometry import Mesh
-from avatarbench.methods.params import NoParameters, build_params, check_parameters_class, training_keys
+from avatarbench.methods.params import (EXTRACTION_KEYS, NoParameters, build_params, check_parameters_class,
+                                        owns_extraction, training_keys)
 from avatarbench.methods.queries import AvatarQuery, ImageQuery, ScanQuery
 
 __all__ = ["MethodSpec", "Method", "SubjectData", "TrainData", "AvatarQuery", "ScanQuery", "ImageQuery",
@@ -208,6 +209,13 @@ class Method:
             raise TypeError(f"{cls.__qualname__}: prepare_keys is derived from Parameters; declare the keys "
                             "`prepare` reads with training(...) and the others with inference(...)")
         check_parameters_class(cls.Parameters)
+        spec = cls.__dict__.get("spec")
+        if spec is not None and owns_extraction(cls):  # the suite's `extraction:` sets these, never a preset
+            for preset, values in spec.presets.items():
+                set_here = sorted(set(values) & set(EXTRACTION_KEYS))
+                if set_here:
+                    raise TypeError(f"{cls.__qualname__}: preset {preset!r} sets {', '.join(set_here)}, which belong to "
+                                    "the harness's extraction (a suite's `extraction:`); remove them from the preset")
 
     @property
     def registration_stages(self) -> tuple[str, ...]:
@@ -250,3 +258,12 @@ class Method:
         """The posed mesh for a query frame (a `Registration` for registration methods). Must
         not change the method's state."""
         raise NotImplementedError
+
+    def extracted_mesh(self, query: AvatarQuery) -> Mesh:
+        """For a method whose surface the harness's extraction meshes
+        (`avatarbench.methods.params.owns_extraction`): the mesh as marching cubes made it, in
+        metres in the frame it was extracted in, before any posing. `check_method` measures its
+        grid spacing against the suite's. The default is `predict` (a method that extracts in
+        posed space); a method that extracts in a canonical space and then poses the mesh
+        returns the canonical one."""
+        return self.predict(query)

@@ -12,9 +12,8 @@
   their parents', `posing_transforms`).
 
 Canonical points are normalised per subject to the cube [-1, 1]^3 by the bounding box of the
-subject's rest (canonical, unclothed) body, padded by 25 % so that clothing and an
-imperfect SDF stay clear of the cube's border (MetaAvatar normalises by the registered body
-too). A subclass supplies the network (`build`, `field`, `adapt_groups`), may add a
+subject's rest (canonical, unclothed) body, its largest side padded by 10 % as the official
+code pads it (data/cape_corr.py:620-633, the registered minimal body's coordinate range x 1.1). A subclass supplies the network (`build`, `field`, `adapt_groups`), may add a
 regulariser to the losses of Alg. 2 and fine-tuning (`field_and_regulariser`) and may replace
 the meta-learning (`meta_learn`).
 """
@@ -32,7 +31,7 @@ import numpy as np
 from avatarbench.geometry import Mesh, NormalisingCube, sample_surface
 from avatarbench.methods.base import Method, SubjectData, TrainData
 from avatarbench.methods.nn.progress import progress
-from avatarbench.methods.params import inference, parameters, training
+from avatarbench.methods.params import ExtractionParameters, inference, parameters, training
 from avatarbench.methods.queries import AvatarQuery
 
 if TYPE_CHECKING:
@@ -53,11 +52,12 @@ def load_presets(method: str) -> dict[str, dict[str, Any]]:
 
 
 @parameters
-class CanonicalSDFParameters:
+class CanonicalSDFParameters(ExtractionParameters):
     """The keys MetaAvatar and its ablations share (``methods/presets/metaavatar.yaml`` says
     what each is). Training keys are those `CanonicalSDFAvatar.prepare` reads: the networks,
-    the skinning networks, the samples per frame and Alg. 2; the per-subject fine-tuning and
-    the mesh extraction are inference keys, so changing them reuses the checkpoint."""
+    the skinning networks, the samples per frame and Alg. 2; the per-subject fine-tuning is
+    inference keys, so changing it reuses the checkpoint. The mesh extraction
+    (`ExtractionParameters`) is the suite's."""
 
     sdf_width: int = training()
     sdf_hidden: int = training()
@@ -75,6 +75,9 @@ class CanonicalSDFParameters:
     n_surface: int = training()  # meta-learning reads them as well as fine-tuning
     n_off: int = training()
     meta_points: Literal["depth", "surface"] = training("depth")  # Alg. 1 / 2's data: `ground_truth_samples`
+    # with meta_points: depth, a new random view on every visit of a training frame (the official
+    # augmentation) or the frame's one seeded view: `_SubjectFrame`
+    training_views: Literal["per-visit", "fixed"] = training("per-visit")
     meta_epochs: int = training()
     inner_steps: int = training()
     inner_unit: Literal["passes", "steps"] = training()  # what inner_steps counts: see `inner_schedule`
@@ -87,10 +90,9 @@ class CanonicalSDFParameters:
     reprojection_threshold_m: float = inference()
     filtered_points: Literal["off_surface", "dropped"] = inference("off_surface")  # see `fit`
     extremity_transforms: Literal["parent", "own"] = inference("parent")  # see `posing_transforms`
-    resolution: int = inference()
-    coarse: int = inference()
 
     def __post_init__(self):
+        super().__post_init__()
         if self.meta_batch is None:
             object.__setattr__(self, "meta_batch", self.finetune_batch)
         check_selection_keys(self, "skinning")
@@ -128,7 +130,7 @@ class CanonicalBox(NormalisingCube):
     """Normalisation of a subject's canonical space: x_n = (x - centre) / half_size."""
 
     @classmethod
-    def of_body(cls, rest_vertices: np.ndarray, pad: float = 1.25) -> "CanonicalBox":
+    def of_body(cls, rest_vertices: np.ndarray, pad: float = 1.1) -> "CanonicalBox":
         """The cube around the rest body's bounding box, its largest side padded by ``pad``."""
         lo, hi = rest_vertices.min(0), rest_vertices.max(0)
         return cls(0.5 * (lo + hi), float(pad * 0.5 * (hi - lo).max()))
@@ -224,7 +226,9 @@ def grouped_epoch(group_sizes: Sequence[int], rng: np.random.Generator) -> list[
 class _SubjectFrame:
     """A frame as the SDF training sees it: the task it belongs to, its pose, the subject's
     normalised rest joints, the ground-truth canonical mesh, the subject's box, and (for
-    ``meta_points: depth``) its depth points on the canonical surface."""
+    ``meta_points: depth``) its posed clothed mesh, which each visit renders from a new view
+    (``training_views: per-visit``), or its one seeded view's depth points on the canonical
+    surface (``fixed``)."""
 
     task: str
     pose: np.ndarray
@@ -232,6 +236,7 @@ class _SubjectFrame:
     canonical: Mesh
     box: CanonicalBox
     depth: CanonicalDepth | None = None
+    posed: Mesh | None = None
 
 
 class CanonicalSDFAvatar(Method):
@@ -289,7 +294,10 @@ class CanonicalSDFAvatar(Method):
             box, joints = self._subject_frame_info(subject)
             task = f"{subject.subject_id}/{subject.cloth_type}"
             for f in subject.frames:
-                frames.append(_SubjectFrame(task, f.pose, joints, f.canonical, box, self._frame_depth(subject, f)))
+                per_visit = self.params.meta_points == "depth" and self.params.training_views == "per-visit"
+                frames.append(_SubjectFrame(task, f.pose, joints, f.canonical, box,
+                                            None if per_visit else self._frame_depth(subject, f),
+                                            f.clothed if per_visit else None))
         if not frames:
             raise ValueError(f"{self.spec.name}: no training frames")
         self.model = self.build().to(self.torch_device)
@@ -415,12 +423,13 @@ class CanonicalSDFAvatar(Method):
         on, normals = [], []
         for fr in frames:
             if self.params.meta_points == "depth":
-                if fr.depth is None:
+                depth = fr.depth if fr.posed is None else self._visit_depth(fr, rng)
+                if depth is None:
                     raise ValueError(f"{self.spec.name}: meta_points: depth, but a frame of {fr.task} has no depth "
                                      "points on its canonical mesh (`canonical_depth`)")
-                n = len(fr.depth.points)
+                n = len(depth.points)
                 pick = rng.choice(n, self.params.n_surface, replace=n < self.params.n_surface)
-                pts, nrm = fr.depth.points[pick], fr.depth.normals[pick]
+                pts, nrm = depth.points[pick], depth.normals[pick]
             else:
                 pts, face = sample_surface(fr.canonical, self.params.n_surface, seed=rng)
                 nrm = fr.canonical.face_normals()[face]
@@ -429,6 +438,18 @@ class CanonicalSDFAvatar(Method):
         x = np.concatenate([np.stack(on), self._off_surface(len(frames), rng)], axis=1)
         normals = np.concatenate([np.stack(normals), np.zeros((len(frames), self.params.n_off, 3))], axis=1)
         return x, normals
+
+    @staticmethod
+    def _visit_depth(frame: _SubjectFrame, rng: np.random.Generator) -> CanonicalDepth:
+        """A new depth view of a training frame (``training_views: per-visit``): its posed
+        clothed mesh turned by MetaAvatar's training augmentation
+        (`avatarbench.datasets.render.training_view_rotation`), rendered, and the points carried
+        to the canonical mesh through the triangles they hit."""
+        from avatarbench.datasets.render import rotated_view_hits, training_view_rotation
+
+        hits = rotated_view_hits(frame.posed, training_view_rotation(rng), seed=int(rng.integers(2 ** 31)))
+        points = np.einsum("nk,nkd->nd", hits.barycentric, frame.canonical.vertices[frame.canonical.faces[hits.faces]])
+        return CanonicalDepth(points, frame.canonical.face_normals()[hits.faces], hits.faces, hits.barycentric)
 
     def fixed_samples(self, frames: list[_SubjectFrame], rng: np.random.Generator
                       ) -> tuple[np.ndarray, np.ndarray] | None:
@@ -612,9 +633,15 @@ class CanonicalSDFAvatar(Method):
 
         with torch.no_grad():
             sdf = self.field(self._tensor(pose)[None], self._tensor(self.joints)[None])
-            mesh = extract_mesh(lambda x: sdf(x[None])[0], resolution=self.params.resolution, coarse=self.params.coarse,
+            # the normalised cube [-1, 1]^3, at the suite's spacing converted from metres
+            mesh = extract_mesh(lambda x: sdf(x[None])[0], spacing=self.params.spacing_m / self.box.half_size,
+                                coarse=self.params.coarse, components=self.params.components,
                                 device=self.torch_device, name=f"{self.spec.name} canonical")
         return Mesh(self.box.denormalise(mesh.vertices), mesh.faces, name=mesh.name)
+
+    def extracted_mesh(self, query: AvatarQuery) -> Mesh:
+        """The canonical surface as the grid extracts it for the query (metres)."""
+        return self.canonical_mesh(query.pose)
 
     def predict(self, query: AvatarQuery) -> Mesh:
         import torch

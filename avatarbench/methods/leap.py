@@ -32,7 +32,7 @@ import numpy as np
 from avatarbench.geometry import Mesh
 from avatarbench.methods.base import Method, MethodSpec, SubjectData, TrainData
 from avatarbench.methods.nn.progress import progress
-from avatarbench.methods.params import inference, parameters, training
+from avatarbench.methods.params import ExtractionParameters, inference, parameters, training
 from avatarbench.methods.presets import load_presets
 from avatarbench.methods.queries import AvatarQuery
 
@@ -46,7 +46,7 @@ CITATION = ("Mihajlovic, Zhang, Black, Tang. LEAP: Learning Articulated Occupanc
 
 
 @parameters
-class LEAPParameters:
+class LEAPParameters(ExtractionParameters):
     """LEAP's networks, sampling and schedules (presets/leap.yaml says what each key is)."""
 
     # skinning networks (official configurations/{fwd,inv}_lbs.yml)
@@ -79,13 +79,12 @@ class LEAPParameters:
     fit_steps: int = inference()
     fit_batch: int = inference(30)
     fit_lr: float = inference(1e-4)
-    # extraction
-    resolution: int = inference(128)
-    coarse: int = inference(4)
+    # the extraction box (the grid is the suite's: `ExtractionParameters`)
     box_padding_m: float = inference(0.08)
     threshold: float = inference(0.5)
 
     def __post_init__(self):
+        super().__post_init__()
         for key in ("lbs_steps", "occ_steps", "fit_steps", "bn_recalibration"):
             if getattr(self, key) < 0:
                 raise ValueError(f"{key} must be >= 0, got {getattr(self, key)}")
@@ -577,5 +576,5 @@ class LEAP(Method):
         occupancy = self.occupancy_function(query)
         body = self._subject.posed_body(query).vertices
         return extract_mesh(lambda x: p.threshold - occupancy(x), lo=body.min(0) - p.box_padding_m,
-                            hi=body.max(0) + p.box_padding_m, resolution=p.resolution, coarse=p.coarse,
-                            device=self.device, name=self.spec.name)
+                            hi=body.max(0) + p.box_padding_m, spacing=p.spacing_m, coarse=p.coarse,
+                            components=p.components, device=self.device, name=self.spec.name)

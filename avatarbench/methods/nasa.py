@@ -41,7 +41,7 @@ import numpy as np
 from avatarbench.geometry import Mesh
 from avatarbench.methods.base import Method, MethodSpec, SubjectData
 from avatarbench.methods.nn.progress import progress
-from avatarbench.methods.params import inference, parameters
+from avatarbench.methods.params import ExtractionParameters, inference, parameters
 from avatarbench.methods.presets import load_presets
 from avatarbench.methods.queries import AvatarQuery
 
@@ -56,7 +56,7 @@ N_PARTS = 24
 
 
 @parameters
-class NASAParameters:
+class NASAParameters(ExtractionParameters):
     """NASA's keys (``methods/presets/nasa.yaml`` says what each is and where it comes from).
     All are inference keys: NASA has no `prepare`, so no checkpoint depends on them."""
 
@@ -78,15 +78,12 @@ class NASAParameters:
     pool_label: int = inference(8192)  # surface samples per frame with label_points: surface
     label_weight: float = inference(0.5)
     minimal_weight: float = inference(0.05)
-    resolution: int = inference()
-    coarse: int = inference(4)
     box_margin_m: float = inference(0.03)
-    # the official extraction keeps every component of the marching-cubes surface (utils.py:141-158)
-    largest_component: bool = inference(False)
 
     def __post_init__(self):
+        super().__post_init__()
         for key in ("steps", "batch", "n_uniform", "n_near", "n_label", "pool_uniform", "pool_near", "pool_label",
-                    "width", "resolution"):
+                    "width"):
             if getattr(self, key) <= 0:
                 raise ValueError(f"{key} must be positive, got {getattr(self, key)}")
         if self.soft_blend < 0:
@@ -228,5 +225,5 @@ class NASA(Method):
         lo, hi = self._subject.posed_body(query).bounds()
         grow = self._reach + p.box_margin_m
         return extract_mesh(lambda x: 0.5 - self.occupancy(x, query), lo=lo - grow, hi=hi + grow,
-                            resolution=p.resolution, coarse=p.coarse, keep_largest=p.largest_component,
-                            device=self.device, name="nasa")
+                            spacing=p.spacing_m, coarse=p.coarse, components=p.components, device=self.device,
+                            name="nasa")

@@ -32,7 +32,7 @@ from typing import Any, Literal, Mapping, Union, get_args, get_origin
 
 __all__ = ["ParameterError", "parameters", "training", "inference", "TRAINING", "INFERENCE", "NoParameters",
            "check_parameters_class", "parameter_types", "training_keys", "inference_keys", "build_params",
-           "resolve_params"]
+           "resolve_params", "ExtractionParameters", "EXTRACTION_KEYS", "owns_extraction"]
 
 TRAINING, INFERENCE = "training", "inference"
 _KIND = "avatarbench.kind"  # the field metadata key holding TRAINING or INFERENCE
@@ -256,19 +256,69 @@ def build_params(method_cls: type, params: Mapping[str, Any], *, where: str = ""
         raise ParameterError(f"{name}: {exc}") from None
 
 
-def resolve_params(method_cls: type, preset: str, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+def resolve_params(method_cls: type, preset: str, overrides: Mapping[str, Any] | None = None, *,
+                   extraction: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """A suite's parameters of a method: preset ``preset`` of ``method_cls.spec.presets`` with
     ``overrides`` on top, validated as `build_params` does. Returns every parameter's value,
     the declared defaults included (tuples as lists, as YAML writes them): a cell key hashed
-    from them changes when a default does, so a changed default is never a stored result."""
+    from them changes when a default does, so a changed default is never a stored result.
+
+    For a method whose surface the harness extracts (`owns_extraction`), ``extraction`` (the
+    suite's `extraction:`, keys of `ExtractionParameters`) sets the extraction keys, and
+    neither the preset nor ``overrides`` may: every such method of a suite extracts alike."""
     presets = method_cls.spec.presets
     if preset not in presets:
         raise ParameterError(f"method {method_cls.spec.name!r} has no preset {preset!r}; "
                              f"presets: {', '.join(presets)}")
     merged = {**presets[preset], **(overrides or {})}
+    if owns_extraction(method_cls):
+        for where, given in ((f"preset {preset!r}", presets[preset]), ("the suite's params", overrides or {})):
+            set_here = sorted(set(given) & set(EXTRACTION_KEYS))
+            if set_here:
+                raise ParameterError(f"method {method_cls.spec.name!r} ({where}): {', '.join(set_here)} belong to the "
+                                     "harness's extraction; set them in the suite's `extraction:`, which every "
+                                     "implicit-surface method of the suite shares")
+        merged.update(extraction or {})
     built = build_params(method_cls, merged, where=f"preset {preset!r}" + (" with the suite's params" if overrides
                                                                           else ""))
     return {f.name: _as_yaml(getattr(built, f.name)) for f in dataclasses.fields(built)}
+
+
+@parameters
+class ExtractionParameters:
+    """The mesh extraction of an implicit-surface method, which the harness owns so that every
+    method's mesh has the same resolution: a suite's `extraction:` sets these keys for all its
+    implicit methods (presets may not), and the values here are the default.
+
+    ``spacing_cm``: the side of the grid's cubic cells in world units (the method converts its
+    own normalisation); ``components``: ``all`` (every connected component, as the official
+    NASA, LEAP and SCANimate code) or ``largest``
+    (`avatarbench.methods.nn.extraction.select_components`); ``coarse``: the coarse-to-fine
+    factor (the first grid is ``coarse`` times coarser)."""
+
+    spacing_cm: float = inference(1.7)
+    components: Literal["all", "largest"] = inference("all")
+    coarse: int = inference(4)
+
+    def __post_init__(self):
+        if not self.spacing_cm > 0:
+            raise ValueError(f"spacing_cm must be positive, got {self.spacing_cm}")
+        if self.coarse < 1:
+            raise ValueError(f"coarse must be >= 1, got {self.coarse}")
+
+    @property
+    def spacing_m(self) -> float:
+        return self.spacing_cm / 100.0
+
+
+EXTRACTION_KEYS = tuple(f.name for f in dataclasses.fields(ExtractionParameters))
+
+
+def owns_extraction(method_cls: type) -> bool:
+    """Whether the harness sets the method's mesh extraction (its ``Parameters`` derive from
+    `ExtractionParameters`)."""
+    cls = getattr(method_cls, "Parameters", None)
+    return isinstance(cls, type) and issubclass(cls, ExtractionParameters)
 
 
 def _as_yaml(value: Any) -> Any:

@@ -40,7 +40,7 @@ import numpy as np
 from avatarbench.geometry import Mesh
 from avatarbench.methods.base import Method, MethodSpec, SubjectData
 from avatarbench.methods.nn.progress import progress
-from avatarbench.methods.params import inference, parameters
+from avatarbench.methods.params import ExtractionParameters, inference, parameters
 from avatarbench.methods.presets import load_presets
 from avatarbench.methods.queries import AvatarQuery
 
@@ -61,7 +61,7 @@ WRISTS, ANKLES = (20, 21), (7, 8)
 
 
 @parameters
-class SCANimateParameters:
+class SCANimateParameters(ExtractionParameters):
     """SCANimate's keys (``methods/presets/scanimate.yaml`` says what each is). All are read by
     `fit` / `predict` (there is no `prepare`)."""
 
@@ -90,11 +90,10 @@ class SCANimateParameters:
     max_stretch: float = inference(2.0)
     replace_hands_feet: bool = inference(True)
     test_pose_filter: bool = inference(True)
-    resolution: int = inference(256)
-    coarse: int = inference(8)
 
     def __post_init__(self):
-        for key in ("n_surface", "batch", "skin_width", "sdf_width", "resolution"):
+        super().__post_init__()
+        for key in ("n_surface", "batch", "skin_width", "sdf_width"):
             if getattr(self, key) < 1:
                 raise ValueError(f"{key} must be >= 1, got {getattr(self, key)}")
         if self.max_stretch <= 1.0:
@@ -499,8 +498,20 @@ class SCANimate(Method):
         pose_f = pose_features(self._t(pose)[None])
         with torch.no_grad():
             return extract_mesh(lambda x: self._field(x[None], pose_f)[0], lo=self.box_lo_np, hi=self.box_hi_np,
-                                resolution=self.params.resolution, coarse=self.params.coarse, device=self.device,
-                                name="scanimate canonical")
+                                spacing=self.params.spacing_m, coarse=self.params.coarse,
+                                components=self.params.components, device=self.device, name="scanimate canonical")
+
+    def _query_pose(self, query: AvatarQuery) -> np.ndarray:
+        """The (24, 3) pose the SDF is conditioned on: the query's, filtered when
+        ``test_pose_filter`` is on."""
+        pose = np.asarray(query.pose, dtype=np.float64)
+        return filter_pose(pose) if self.params.test_pose_filter else pose
+
+    def extracted_mesh(self, query: AvatarQuery) -> Mesh:
+        """The canonical surface as the grid extracts it for the query (metres)."""
+        if self.sdf is None:
+            raise RuntimeError("scanimate: predict before fit")
+        return self.canonical_mesh(self._query_pose(query))
 
     def predict(self, query: AvatarQuery) -> Mesh:
         """The canonical SDF's surface for the query pose, posed by the forward weights."""
@@ -510,10 +521,9 @@ class SCANimate(Method):
 
         if self.sdf is None:
             raise RuntimeError("scanimate: predict before fit")
-        pose = np.asarray(query.pose, dtype=np.float64)
+        pose = self._query_pose(query)
         transforms = np.asarray(query.bone_transforms, dtype=np.float64)
         if self.params.test_pose_filter:
-            pose = filter_pose(pose)
             with torch.no_grad():  # the filtered pose's bones, placed as the query's root
                 posed = self.subject.body.pose(torch.as_tensor(self.subject.shape), torch.as_tensor(pose)[None],
                                                torch.as_tensor(np.asarray(query.transl, dtype=np.float64))[None])

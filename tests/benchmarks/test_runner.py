@@ -781,3 +781,44 @@ def test_unscorable_predictions_are_failed_frames_and_an_all_failed_cell_is_a_fa
         write_baseline(tmp_path / "res", tmp_path / "b.json", suite=str(ok_only))
     path = write_baseline(tmp_path / "res", tmp_path / "b.json", suite=str(suite_path), allow_failed=True)
     assert compare(tmp_path / "res", path, suite=str(suite_path)).passed  # the failures it was written with
+
+
+def test_the_suite_owns_every_implicit_methods_extraction(tmp_path):
+    from avatarbench.benchmarks.suite import suite_entries
+    from avatarbench.methods.params import EXTRACTION_KEYS, ParameterError, owns_extraction
+
+    implicit = {"metaavatar", "mlp", "posenc", "siren", "nasa", "leap", "scanimate", "gt-remeshed"}
+    assert {name for name in method_table() if owns_extraction(get_method(name))} == implicit
+    for name in implicit:  # no preset sets the grid
+        for values in get_method(name).spec.presets.values():
+            assert not set(values) & set(EXTRACTION_KEYS), name
+    # a suite's extraction reaches every implicit entry's configuration, hence its cell key and its rows
+    base = ("name: x\nprotocol: metaavatar-cape-v1\ndataset: {name: synthetic-cape}\n"
+            "methods: [{name: nasa}, {name: gt-remeshed}, {name: body-lbs}]\n")
+    path = tmp_path / "x.yaml"
+    path.write_text(base + "extraction: {spacing_cm: 2.5, components: largest}\n")
+    entries = {e.name: e.config for e in suite_entries(load_suite(path))}
+    assert entries["nasa"]["spacing_cm"] == entries["gt-remeshed"]["spacing_cm"] == 2.5
+    assert entries["nasa"]["components"] == "largest" and entries["nasa"]["coarse"] == 4  # the default
+    assert "spacing_cm" not in entries["body-lbs"]
+    path.write_text(base)  # no extraction: the harness's default, the same for both
+    defaults = {e.name: e.config for e in suite_entries(load_suite(path))}
+    assert defaults["nasa"]["spacing_cm"] == defaults["gt-remeshed"]["spacing_cm"] == 1.7
+    assert defaults["nasa"]["components"] == "all"
+    # an entry may not set its own grid, and a bad extraction is named
+    path.write_text(base.replace("{name: nasa}", "{name: nasa, params: {spacing_cm: 1.0}}"))
+    with pytest.raises(ParameterError, match="spacing_cm belong to the harness's extraction"):
+        expand_cells(load_suite(path), None)
+    for bad, message in (("{spacing: 1.0}", "unknown parameter.*'spacing'"), ("{spacing_cm: 0}", "must be positive"),
+                         ("{components: biggest}", "components must be one of 'all', 'largest'"),
+                         ("[1.7]", "extraction is a mapping")):
+        path.write_text(base + f"extraction: {bad}\n")
+        with pytest.raises(SuiteError, match=message):
+            load_suite(path)
+    # every shipped suite with an implicit method declares its grid
+    from avatarbench.benchmarks.suite import list_suites
+
+    for name in list_suites():
+        suite = load_suite(name)
+        if any(m["name"] in implicit for m in suite.methods):
+            assert "spacing_cm" in suite.extraction, name

@@ -316,3 +316,58 @@ def test_metaavatar_cameras_turn_45_degrees_per_test_frame(dataset):
     assert metaavatar_camera(mesh, seed=3).yaw_deg != metaavatar_camera(mesh, seed=4).yaw_deg
     with pytest.raises(ValueError, match="exactly one"):
         metaavatar_camera(mesh)
+
+
+def test_training_view_rotations_follow_metaavatars_augmentation():
+    from avatarbench.datasets.render import training_view_rotation
+
+    rng = np.random.default_rng(0)
+    draws = [training_view_rotation(rng) for _ in range(4000)]
+    for r in draws[:50]:
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(r) == pytest.approx(1.0)
+    up = np.array([r[:, 1] for r in draws])  # where the body's vertical axis goes
+    upright = np.isclose(up[:, 1], 1.0)
+    # no roll and no tilt with probability 0.6 x 0.6; the vertical axis never leans past 20 + 20
+    # degrees (each clipped at twice its 10-degree deviation; the turn between them can align them)
+    lean = np.degrees(np.arccos(np.clip(up[:, 1], -1, 1)))
+    assert upright.mean() == pytest.approx(0.36, abs=0.03)
+    assert lean.max() <= 40.0 + 1e-9 and lean.max() > 20.0
+    # the turn about the vertical axis is uniform in +-180 degrees: mean |turn| 90
+    still = [training_view_rotation(rng, still_share=1.0) for _ in range(4000)]
+    turns = np.degrees(np.arctan2([r[0, 2] for r in still], [r[2, 2] for r in still]))
+    assert all(np.allclose(r[:, 1], [0, 1, 0]) for r in still)
+    assert np.abs(turns).mean() == pytest.approx(90.0, abs=3.0)
+    assert (turns < -150).any() and (turns > 150).any()
+
+
+def test_a_rotated_view_sees_the_side_the_inverse_rotation_faces_and_stays_on_the_mesh():
+    from avatarbench.datasets.render import _axis_rotation, rotated_view_hits
+
+    centre = np.array([0.2, 1.0, -0.3])
+    sphere = icosphere(0.4, 4, center=centre)
+    for turn in (0.0, 90.0, -135.0):
+        r = _axis_rotation(1, turn)
+        hits = rotated_view_hits(sphere, r, n_points=2000, seed=1)
+        # every point on the sphere, in its own frame, and where its triangle and barycentrics say
+        np.testing.assert_allclose(np.linalg.norm(hits.points - centre, axis=1), 0.4, atol=2e-3)
+        np.testing.assert_allclose(np.einsum("nk,nkd->nd", hits.barycentric, sphere.vertices[sphere.faces[hits.faces]]),
+                                   hits.points, atol=1e-9)
+        # the front camera (+Z side) of the turned sphere sees, in the sphere's frame, the side R^T e_z
+        seen = hits.points.mean(0) - centre
+        np.testing.assert_allclose(seen / np.linalg.norm(seen), r.T @ [0.0, 0.0, 1.0], atol=0.02)
+        assert (np.einsum("nd,nd->n", hits.normals, hits.points - centre) > 0).all()  # outward normals turned back
+
+
+def test_fitting_frames_views_turn_45_degrees_each(dataset):
+    from avatarbench.methods.metaavatar import MetaAvatar
+    from avatarbench.methods.observations import observe
+
+    frame = dataset.load(next(dataset.frame_refs()))
+    seen = {k: observe(frame, MetaAvatar.spec, 0, test=False, view_index=k).depth_points.mean(0) for k in range(8)}
+    # the camera circles the body: at 90 degrees (k = 2) it sees the +X side, at 270 the -X side,
+    # at 0 the front (+Z), at 180 the back
+    assert seen[2][0] - seen[6][0] > 0.05 and seen[0][2] - seen[4][2] > 0.05
+    np.testing.assert_allclose(observe(frame, MetaAvatar.spec, 0, test=False, view_index=8).depth_points.mean(0), seen[0])  # 360
+    seeded = observe(frame, MetaAvatar.spec, 0, test=False)
+    assert not np.allclose(seeded.depth_points, observe(frame, MetaAvatar.spec, 0, test=False, view_index=2).depth_points)

@@ -252,3 +252,19 @@ def load_suite_text_of(text):
     from avatarbench.benchmarks.suite import load_suite_text
 
     return load_suite_text(text, "test")
+
+
+def test_fit_time_puts_each_rows_median_fitting_seconds_beside_its_scores(store, tmp_path):
+    _, results = store
+    path = tmp_path / "report.yaml"
+    path.write_text(SUITE.replace("metrics: [chamfer_cm, iou]}", "metrics: [chamfer_cm, iou], fit_time: true}"))
+    report = suite_report(read_results(results), load_suite(path))
+    main = _cells(report.tables[0].render(), "Main")
+    # body-lbs: cells of 2 s and 4 s (the stale 9 s cell is not the suite's); nearest-frame 1 s and 1 s
+    assert {row: main[(row, "fit s")] for row in ("gt-oracle", "body-lbs", "nearest-frame", "ghost-method")} == {
+        "gt-oracle": "0.1", "body-lbs": "3.0", "nearest-frame": "1.0", "ghost-method": "3.0"}
+    headers = report.tables[0].render().split("**Main**")[1].strip().splitlines()[0]
+    assert headers.rstrip(" |").endswith("fit s | n")  # beside the scores, n still last
+    path.write_text(SUITE.replace("source: timings, rows: method", "source: timings, fit_time: true, rows: method"))
+    with pytest.raises(SuiteError, match="fit_time: true needs rows: method on scores"):
+        load_suite(path)

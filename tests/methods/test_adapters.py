@@ -15,12 +15,12 @@ pytestmark = pytest.mark.slow  # runs real pipelines end to end; `pytest -m "not
 
 # enough steps for a surface near the body, few enough for CI
 TINY_TRAINING = {"skinning_steps": 20, "static_iterations": 10, "meta_epochs": 2, "finetune_epochs": 2,
-                 "n_surface": 400, "n_off": 400, "resolution": 49}
+                 "n_surface": 400, "n_off": 400, "spacing_cm": 4.7}
 
 
 # the ablations learn from scratch: they keep their smoke meta-learning schedule
 # (the SIREN ablation, the least stable, for longer: the tiny data make short epochs)
-SMOKE_SCHEDULE = {"skinning_steps": 20, "n_surface": 400, "n_off": 400, "resolution": 65, "finetune_epochs": 8}
+SMOKE_SCHEDULE = {"skinning_steps": 20, "n_surface": 400, "n_off": 400, "spacing_cm": 3.5, "finetune_epochs": 8}
 
 
 @pytest.mark.parametrize("cls, overrides", [(MetaAvatar, TINY_TRAINING), (PoseMLP, SMOKE_SCHEDULE),

@@ -60,6 +60,11 @@ def test_without_the_ground_truth_or_with_a_bad_spacing_it_says_so():
         method.predict(_query(None))
     with pytest.raises((ValueError, ParameterError), match="spacing_cm must be positive"):
         GroundTruthRemeshed(spacing_cm=0.0)
-    with pytest.raises((ValueError, ParameterError), match="at least two grid steps"):
-        GroundTruthRemeshed(spacing_cm=3.0, margin_cm=5.0)
+    with pytest.raises((ValueError, ParameterError), match="margin_cm must be >= 0"):
+        GroundTruthRemeshed(margin_cm=-1.0)
+    # a margin under two cells grows to two: the border clamp does not cut the sphere
+    gt = icosphere(RADIUS, subdivisions=4, center=CENTRE)
+    tight = GroundTruthRemeshed(spacing_cm=4.0, margin_cm=0.0).predict(_query(gt))
+    assert tight.validate().is_watertight
+    assert mesh_volume(tight) == pytest.approx(mesh_volume(gt), rel=0.05)
     assert not GroundTruthRemeshed.spec.ranked  # it reads the ground truth

@@ -83,7 +83,7 @@ def fitted(tiny):
 @pytest.mark.slow
 def test_leap_passes_the_contract_check(data_dir):
     check_method(LEAP, data_dir=data_dir, overrides={"lbs_steps": 20, "occ_steps": 20, "fit_steps": 5,
-                                                     "resolution": 33, "bn_recalibration": 4})
+                                                     "spacing_cm": 6.0, "bn_recalibration": 4})
 
 
 @pytest.mark.slow

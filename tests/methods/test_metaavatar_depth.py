@@ -348,7 +348,7 @@ def _sphere_avatar(mode: str):
     """The MLP ablation at IGR's sphere initialisation (the SDF of a sphere of radius 0.5 in the
     normalised cube for every pose) with untrained skinning networks, set up as after `fit`."""
     torch.manual_seed(0)
-    method = PoseMLP(**{**PoseMLP.spec.presets["smoke"], "sdf_width": 128, "sdf_hidden": 1, "resolution": 33,
+    method = PoseMLP(**{**PoseMLP.spec.presets["smoke"], "sdf_width": 128, "sdf_hidden": 1, "spacing_cm": 6.25,
                         "coarse": 1, "skinning_body_prior": False, "extremity_transforms": mode})
     method.model = method.build()
     method.skinning = method._new_skinning()
@@ -398,3 +398,23 @@ def test_fine_tuning_counts_filtered_points_as_the_official_code_by_default():
         for name in ("paper", "smoke"):
             params = cls(**cls.spec.presets[name]).params
             assert params.filtered_points == "off_surface" and params.extremity_transforms == "parent"
+
+
+def test_per_visit_views_render_each_training_frame_anew_and_land_on_its_canonical_surface():
+    data = _depth_frames(3)
+    # frames as prepare builds them with training_views: per-visit: the posed mesh, no fixed depth
+    frames = [_SubjectFrame(fr.task, fr.pose, fr.joints, fr.canonical, fr.box, None, posed) for fr, posed, _ in data]
+    method = _method(Recording, meta_points="depth", inner_steps=1, inner_unit="passes", meta_batch=1)
+    assert method.params.training_views == "per-visit"  # the official augmentation is the default
+    method.modified_reptile(frames, np.random.default_rng(0), epochs=3, inner_lr=1e-5, outer_lr=1e-5)
+    n_on = method.params.n_surface
+    visits = {}
+    for ids, x, _, _ in method.calls:
+        fr = frames[ids[0]]
+        on = fr.box.denormalise(x[0, :n_on])
+        assert _distance_to(fr.canonical, on).max() < 1e-9  # carried to the canonical surface
+        visits.setdefault(ids[0], []).append(on)
+    assert sorted(visits) == [0, 1, 2] and all(len(v) == 3 for v in visits.values())
+    for views in visits.values():  # three epochs, three views: the points' mean moves between visits
+        means = np.array([v.mean(0) for v in views])
+        assert np.linalg.norm(means - means.mean(0), axis=1).max() > 0.01

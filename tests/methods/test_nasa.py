@@ -83,8 +83,8 @@ def test_presets_and_bad_parameters():
         (1e-4, 12, 200_000, 1024, 1024, 2048)
     assert (paper["variant"], paper["blend"], paper["soft_blend"], paper["width"], paper["label_weight"],
             paper["minimal_weight"]) == ("deformable", "softmax", 5.0, 40, 0.5, 0.05)
-    for preset in NASA.spec.presets.values():  # every component kept, as the official extraction
-        assert NASA(**preset).params.largest_component is False
+    for preset in NASA.spec.presets.values():  # every component kept by default, as the official extraction
+        assert NASA(**preset).params.components == "all"
     with pytest.raises(ParameterError, match="blend must be one of"):
         NASA(**{**paper, "blend": "mean"})
     with pytest.raises(ParameterError, match="steps must be positive"):
@@ -106,7 +106,7 @@ def test_nasa_passes_the_contract_check(data_dir, tiny):
     from avatarbench.testing import check_method
 
     # fewer steps and a coarser grid: the check is about the contract, not the quality
-    check_method(NASA, data_dir=data_dir, overrides={"steps": 250, "resolution": 33})
+    check_method(NASA, data_dir=data_dir, overrides={"steps": 250, "spacing_cm": 6.0})
 
 
 def _ellipsoid_of_box(mesh):

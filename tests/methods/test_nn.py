@@ -8,7 +8,7 @@ import torch
 from avatarbench.datasets.skeleton import SMPL_PARENTS
 from avatarbench.geometry import icosphere, sample_surface
 from avatarbench.methods.nn.encoding import encoded_size, positional_encoding
-from avatarbench.methods.nn.extraction import ExtractionError, extract_mesh, evaluate_grid
+from avatarbench.methods.nn.extraction import ExtractionError, evaluate_grid, extract_mesh, grid_box, lattice_spacing
 from avatarbench.methods.nn.hypernetwork import HyperNetwork
 from avatarbench.methods.nn.pose import HierarchicalPoseEncoder, relative_quaternions
 from avatarbench.methods.nn.reptile import modified_reptile_step, reptile_step
@@ -142,7 +142,7 @@ def test_siren_fits_a_sphere_sdf_to_a_millimetre():
         opt.zero_grad()
         loss.backward()
         opt.step()
-    mesh = extract_mesh(net, resolution=129, coarse=4)
+    mesh = extract_mesh(net, spacing=1 / 64, coarse=4, components="largest")  # 400 steps leave floaters far out
     assert mesh.validate().is_watertight
     err = point_to_surface(mesh.vertices, sphere)  # the icosphere is within 0.2 mm of the exact sphere
     assert err.mean() < 1e-3
@@ -185,34 +185,35 @@ def test_extraction_of_an_analytic_sdf_is_watertight_and_in_place():
         return torch.minimum(main, blob)
 
     for backend in ("vtk", "igl"):
-        mesh = extract_mesh(sdf, resolution=129, coarse=4, backend=backend)
+        mesh = extract_mesh(sdf, spacing=1 / 64, coarse=4, backend=backend, components="largest")
         assert mesh.validate().is_watertight
         centre = mesh.vertices.mean(0)
         np.testing.assert_allclose(centre, [0.2, -0.1, 0.05], atol=2e-3)  # the blob was dropped
         assert mesh_volume(mesh) == pytest.approx(4 / 3 * math.pi * 0.4 ** 3, rel=0.01)  # outward faces
         radii = np.linalg.norm(mesh.vertices - [0.2, -0.1, 0.05], axis=1)
         assert np.abs(radii - 0.4).max() < 2e-3
-        # keep_largest=False (NASA's official extraction) keeps the blob as a second closed piece
-        both = extract_mesh(sdf, resolution=129, coarse=4, backend=backend, keep_largest=False)
+        # components="all" (the official NASA, LEAP and SCANimate extraction) keeps the blob as a
+        # second closed piece
+        both = extract_mesh(sdf, spacing=1 / 64, coarse=4, backend=backend, components="all")
         assert both.validate().is_watertight
         assert mesh_volume(both) == pytest.approx(4 / 3 * math.pi * (0.4 ** 3 + 0.08 ** 3), rel=0.01)
         near_blob = np.linalg.norm(both.vertices - [-0.8, 0.8, 0.8], axis=1) < 0.1
         assert near_blob.any() and len(both.vertices) == len(mesh.vertices) + near_blob.sum()
     # coarse-to-fine matches dense evaluation and saves queries
-    dense, n_dense = evaluate_grid(sdf, resolution=65, coarse=1)
-    sparse, n_sparse = evaluate_grid(sdf, resolution=65, coarse=4)
+    dense, n_dense = evaluate_grid(sdf, shape=65, coarse=1)
+    sparse, n_sparse = evaluate_grid(sdf, shape=65, coarse=4)
     np.testing.assert_array_equal(np.sign(dense), np.sign(sparse))
     assert n_sparse < 0.5 * n_dense
     # a learned SDF negative at the box's edge closes against the border into a larger surface: the object wins
     corner = torch.tensor([1.0, 1.0, 1.0])
     shelled = extract_mesh(lambda x: torch.minimum(x.norm(dim=-1) - 0.4, (x - corner).norm(dim=-1) - 0.9),
-                           resolution=65)
+                           spacing=1 / 32)
     assert np.abs(np.linalg.norm(shelled.vertices, axis=1) - 0.4).max() < 5e-3
     # ... while a surface that merely grazes the border is kept
-    grazing = extract_mesh(lambda x: (x - torch.tensor([0.0, 0.0, 0.5])).norm(dim=-1) - 0.55, resolution=65)
+    grazing = extract_mesh(lambda x: (x - torch.tensor([0.0, 0.0, 0.5])).norm(dim=-1) - 0.55, spacing=1 / 32)
     assert grazing.vertices[:, 2].max() > 0.97 and grazing.validate().is_watertight
     with pytest.raises(ExtractionError, match="no zero crossing"):
-        extract_mesh(lambda x: x.norm(dim=-1) + 1.0, resolution=17)
+        extract_mesh(lambda x: x.norm(dim=-1) + 1.0, spacing=1 / 8)
 
 
 def test_coarse_to_fine_keeps_parts_thinner_than_a_coarse_cell():
@@ -226,11 +227,46 @@ def test_coarse_to_fine_keeps_parts_thinner_than_a_coarse_cell():
         finger = (x - axis).norm(dim=-1) - 0.02
         return torch.minimum(ball, finger)
 
-    dense, n_dense = evaluate_grid(sdf, resolution=129, coarse=1)
+    dense, n_dense = evaluate_grid(sdf, shape=129, coarse=1)
     for coarse in (4, 8):
-        sparse, n_sparse = evaluate_grid(sdf, resolution=129, coarse=coarse)
+        sparse, n_sparse = evaluate_grid(sdf, shape=129, coarse=coarse)
         np.testing.assert_array_equal(np.sign(dense), np.sign(sparse))
         assert n_sparse < 0.2 * n_dense
-    mesh = extract_mesh(sdf, resolution=129, coarse=8)
+    mesh = extract_mesh(sdf, spacing=1 / 64, coarse=8)
     assert mesh.validate().is_watertight
     assert mesh.vertices[:, 0].max() == pytest.approx(0.82, abs=0.01)  # the finger's tip
+
+
+def test_grid_box_gives_cubic_cells_of_the_spacing_on_every_axis():
+    # a standing body's box: 0.6 x 0.3 x 1.8 m at 1.7 cm, coarse 4
+    lo, hi, shape = grid_box([-0.3, -0.15, 0.0], [0.3, 0.15, 1.8], 0.017, coarse=4)
+    steps = (hi - lo) / (np.array(shape) - 1)
+    np.testing.assert_allclose(steps, 0.017, rtol=1e-12)
+    assert all((n - 1) % 4 == 0 for n in shape)
+    assert (lo <= [-0.3, -0.15, 0.0]).all() and (hi >= [0.3, 0.15, 1.8]).all()
+    assert ((hi - lo) - [0.6, 0.3, 1.8] < 4 * 0.017 + 1e-12).all()  # grown by less than one coarse cell
+    np.testing.assert_allclose(0.5 * (lo + hi), [0.0, 0.0, 0.9])  # about the same centre
+    with pytest.raises(ValueError, match="spacing must be positive"):
+        grid_box([0, 0, 0], [1, 1, 1], 0.0)
+    with pytest.raises(ValueError, match="lo < hi"):
+        grid_box([0, 0, 0], [1, 0, 1], 0.1)
+
+
+def test_extraction_on_a_box_that_is_not_a_cube_keeps_the_spacing_and_the_shape():
+    # an axis-aligned ellipsoid with semi-axes (0.1, 0.2, 0.5) in a box of its own proportions:
+    # the volume is 4/3 pi abc and marching-cubes vertices lie on the 1 cm lattice
+    axes = torch.tensor([0.1, 0.2, 0.5], dtype=torch.float64)
+
+    def sdf(x):  # negative inside, zero exactly on the ellipsoid, a distance-like scale
+        return ((x / axes).norm(dim=-1) - 1.0) * 0.1
+
+    for spacing in (0.01, 0.015):
+        mesh = extract_mesh(sdf, lo=[-0.15, -0.25, -0.55], hi=[0.15, 0.25, 0.55], spacing=spacing, coarse=4)
+        assert mesh.validate().is_watertight
+        assert mesh_volume(mesh) == pytest.approx(4 / 3 * math.pi * 0.1 * 0.2 * 0.5, rel=0.02)
+        np.testing.assert_allclose(lattice_spacing(mesh.vertices), spacing, rtol=0.01)
+
+
+def test_component_policy_is_checked():
+    with pytest.raises(ValueError, match="unknown component policy 'biggest'"):
+        extract_mesh(lambda x: x.norm(dim=-1) - 0.5, spacing=0.1, components="biggest")

@@ -215,8 +215,8 @@ def test_parameter_values_and_defaults_of_the_families():
 
 # ----- training and inference keys ----------------------------------------------------------
 
-CANONICAL_INFERENCE = {"finetune_epochs", "finetune_lr", "reprojection_threshold_m", "resolution", "coarse",
-                       "filtered_points", "extremity_transforms"}
+CANONICAL_INFERENCE = {"finetune_epochs", "finetune_lr", "reprojection_threshold_m", "spacing_cm", "components",
+                       "coarse", "filtered_points", "extremity_transforms"}
 # training-data augmentation and the training points' and Adam's official-code options (issue 18)
 AUGMENTATION = {"augment_variants", "augment_pose_noise_rad", "near_points_around", "uniform_extent", "adam_beta1"}
 VERTEX_DESCENT_INFERENCE = {"init", "tolerance_m", "max_iterations", "fit", "fit_vertices_steps",
@@ -279,7 +279,7 @@ def test_a_checkpoint_is_reused_when_only_inference_keys_change(tmp_path, monkey
 
     assert prepare() == "prepare"
     assert prepare() == "load"
-    assert prepare(resolution=129, coarse=4, finetune_epochs=2, finetune_lr=1e-4,
+    assert prepare(spacing_cm=1.0, components="largest", coarse=8, finetune_epochs=2, finetune_lr=1e-4,
                    reprojection_threshold_m=0.05) == "load"
     assert prepare(sdf_width=32) == "prepare"
     assert prepare(finetune_batch=6) == "prepare"  # Alg. 2's batch: MetaAvatar's presets set no meta_batch

@@ -115,7 +115,7 @@ def test_bad_input_is_named():
 # ----- end to end (slow) ---------------------------------------------------------------------
 
 # enough skinning steps (cheap) for weights that canonicalise; few SDF steps (the costly part)
-TINY_TRAINING = {"max_steps": [150, 40, 60], "resolution": 33}
+TINY_TRAINING = {"max_steps": [150, 40, 60], "spacing_cm": 6.0}
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -15,6 +15,7 @@ description: Reference baselines, SIREN and Chamfer fitting at their smoke prese
 # methods, not what another machine's cloth simulation made (docs/reproducibility.md).
 dataset: {name: synthetic-cape, preset: smoke, seed: 0, source: shipped}
 protocol: metaavatar-cape-v1
+extraction: {spacing_cm: 1.7, components: all, coarse: 4}  # SIREN's grid: cubic cells of 1.7 cm, every component
 methods:
   - {name: gt-oracle, preset: smoke}
   - {name: body-lbs, preset: smoke}

@@ -11,6 +11,9 @@ name: metaavatar-cpu
 description: MetaAvatar vs its ablations, NASA-, LEAP- and SCANimate-style baselines and reference baselines at CPU scale, by data budget.
 dataset: {name: synthetic-cape, preset: default, seed: 0}
 protocol: metaavatar-cape-v1
+# every implicit-surface method meshes its surface on cubic cells of this side in world units,
+# keeping every component (as the official NASA, LEAP and SCANimate code)
+extraction: {spacing_cm: 1.7, components: all, coarse: 4}
 methods:
   - {name: metaavatar, preset: cpu}
   - {name: mlp, preset: cpu}
@@ -22,8 +25,8 @@ methods:
   - {name: body-lbs, preset: paper}
   - {name: nearest-frame, preset: paper}
   - {name: gt-oracle, preset: paper}
-  # the ground truth extracted by marching cubes at the 1.7 cm every `cpu` preset extracts at:
-  # the floor of Chamfer (to the nearest predicted vertex) that the grid alone sets
+  # the ground truth extracted by marching cubes on the suite's grid: the floor of Chamfer (to
+  # the nearest predicted vertex) that the grid alone sets
   - {name: gt-remeshed, preset: cpu}
 budgets: [all, every-5, one-per-sequence]
 seeds: [0]
@@ -37,6 +40,7 @@ tables:
     metrics: [chamfer_cm, p2s_cm, normal_consistency, iou]
     where: {budget: all}
     perceptual: true  # a PS column once `avatarbench study score` stored a study of this suite
+    fit_time: true    # each row's median fitting seconds per cell, beside its scores
   - name: paired-metaavatar
     title: Every method minus MetaAvatar, per subject (fine-tuning on every frame)
     rows: method

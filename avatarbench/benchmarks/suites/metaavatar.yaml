@@ -9,6 +9,10 @@ name: metaavatar
 description: MetaAvatar vs its MLP / PosEnc / SIREN ablations, NASA-, LEAP- and SCANimate-style baselines and reference baselines, by data budget.
 dataset: {name: synthetic-cape, preset: default, seed: 0}
 protocol: metaavatar-cape-v1
+# every implicit-surface method (the MetaAvatar family, NASA, LEAP, SCANimate, gt-remeshed) meshes
+# its surface on cubic cells of this side in world units, keeping every component: the official
+# reconstruction grid of MetaAvatar and SCANimate is 256 samples a side over about 2.2 m
+extraction: {spacing_cm: 0.85, components: all, coarse: 8}
 methods:
   - {name: metaavatar, preset: paper}
   - {name: mlp, preset: paper}
@@ -31,6 +35,7 @@ tables:
     metrics: [chamfer_cm, p2s_cm, normal_consistency, iou]
     where: {budget: all}
     perceptual: true  # a PS column once `avatarbench study score` stored a study of this suite
+    fit_time: true    # each row's median fitting seconds per cell, beside its scores
   - name: budgets-interpolation
     title: Data budget (which fine-tuning frames are kept), interpolation
     rows: method

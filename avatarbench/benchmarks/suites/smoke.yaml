@@ -12,6 +12,9 @@ description: Reference baselines, MetaAvatar, its MLP / PosEnc / SIREN ablations
 # every machine, so the tables below reproduce to the digit (docs/reproducibility.md).
 dataset: {name: synthetic-cape, preset: smoke, seed: 0, source: shipped}
 protocol: metaavatar-cape-v1
+# every implicit-surface method meshes its surface on cubic cells of this side in world units,
+# keeping every component (as the official NASA, LEAP and SCANimate code)
+extraction: {spacing_cm: 1.7, components: all, coarse: 4}
 methods:
   - {name: gt-oracle, preset: smoke}
   - {name: body-lbs, preset: smoke}
@@ -38,6 +41,7 @@ tables:
     metrics: [chamfer_cm, p2s_cm, normal_consistency, iou]
     where: {budget: all}
     perceptual: true  # a PS column once `avatarbench study score` stored a study of this suite
+    fit_time: true    # each row's median fitting seconds per cell, beside its scores
   - name: timing
     title: Fine-tuning time (s) per subject/cloth type, every frame
     source: timings

@@ -17,9 +17,10 @@
 #
 # `cpu`: the `metaavatar` suite on the default data (10 training subjects, 13,348-vertex meshes) on
 # a 2-core CPU, aiming at prepare about 10 minutes, fit under a minute, predict about 1 s a frame
-# (113^3 grid, coarse to fine). Narrower networks, 512 body vertices for the PointNets, 200
+# (at the suite's 1.7 cm grid). Narrower networks, 512 body vertices for the PointNets, 200
 # training frames. Sized from step times measured on the smoke data (0.25 s a skinning or
-# occupancy step at these sizes, one thread on a loaded machine); not yet run on the default data.
+# occupancy step at these sizes, one thread on a loaded machine); run on the default data in
+# `metaavatar-cpu` (docs/results/metaavatar.md).
 #
 # `smoke`: the smoke suite (about 30 s of CPU for prepare, a few s fit, about 0.5 s a frame): a
 # check that the pipeline learns, not a reproduction. Learning rates are raised (1e-3 for the
@@ -44,8 +45,8 @@
 #                                           trained networks (0: none, as the official code; their running
 #                                           averages lag the weights after few steps at a high rate)
 #   fit_steps, fit_batch, fit_lr            per-subject fine-tuning of the occupancy network
-#   resolution, coarse                      extraction grid (samples a side) and coarse-to-fine factor
-#   box_padding_m                           grid box: the posed body's box padded by this (metres)
+#   box_padding_m                           grid box: the posed body's box padded by this (metres);
+#                                           the grid itself is the suite's `extraction:`
 #   threshold                               occupancy level of the surface (official 0.5)
 leap:
   paper:
@@ -75,8 +76,6 @@ leap:
     fit_steps: 2000
     fit_batch: 30
     fit_lr: 1.0e-4
-    resolution: 257
-    coarse: 8
     box_padding_m: 0.08
     threshold: 0.5
   cpu:
@@ -106,8 +105,6 @@ leap:
     fit_steps: 200
     fit_batch: 8
     fit_lr: 1.0e-3
-    resolution: 113      # about 1.7 cm over the posed body's box, the spacing every `cpu` preset extracts at
-    coarse: 4
     box_padding_m: 0.08
     threshold: 0.5
   smoke:
@@ -137,7 +134,5 @@ leap:
     fit_steps: 60
     fit_batch: 4
     fit_lr: 1.0e-3
-    resolution: 49
-    coarse: 4
     box_padding_m: 0.08
     threshold: 0.5

@@ -67,7 +67,8 @@
 #   extremity_transforms        parent (default, the official code's: hands and feet posed with the
 #                               wrists' and ankles' transforms, as CAPE registers them poorly) or own
 #                               (every bone its own transform)
-#   resolution, coarse          extraction grid over the normalised canonical cube, coarse-to-fine factor
+# The extraction grid (spacing in world cm, components, coarse to fine) is the suite's
+# `extraction:`, the same for every implicit-surface method.
 # MetaAvatar only:
 #   static_iterations, static_batch, static_inner_steps, static_inner_lr, static_outer_lr   Alg. 1
 #   static_validation           none (default: the last phi) or subjects (keep the phi of lowest
@@ -81,8 +82,8 @@
 #                               inner step of Alg. 2 and every fine-tuning step; theta: a frame's
 #                               predicted SIREN weight matrices (biases excluded), n their count
 #
-# finetune_epochs, finetune_lr, reprojection_threshold_m, filtered_points, extremity_transforms,
-# resolution and coarse are inference keys: changing only them reuses the prepared checkpoint
+# finetune_epochs, finetune_lr, reprojection_threshold_m, filtered_points, extremity_transforms
+# and the extraction are inference keys: changing only them reuses the prepared checkpoint
 # (`canonical_sdf.CanonicalSDFParameters`).
 
 common:
@@ -102,8 +103,6 @@ common:
     finetune_epochs: 256
     finetune_batch: 12
     reprojection_threshold_m: 0.02
-    resolution: 257
-    coarse: 8
   official_skinning: &official_skinning   # merged into the `official` presets below
     skinning_validation: subjects
     skinning_eval_every: 20000   # validate_every of *_stage0-separate-skinning_1gpus.yaml
@@ -120,13 +119,10 @@ common:
     finetune_epochs: 24
     finetune_batch: 12
     reprojection_threshold_m: 0.02
-    resolution: 257      # as paper: Chamfer is vertex to vertex, so the grid's spacing adds to it
-    coarse: 8
   cpu: &common_cpu
     <<: *common_smoke
     skinning_steps: 2000   # 10 training subjects: more frames to cover than smoke's two
     finetune_epochs: 16    # every frame of `default` is 108 fine-tuning frames: 9 steps an epoch
-    resolution: 129        # about 1.7 cm over the canonical cube, the spacing every `cpu` preset extracts at
 
 metaavatar:
   paper: &metaavatar_paper

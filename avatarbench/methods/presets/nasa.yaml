@@ -44,13 +44,10 @@
 #                      (area-uniform samples, pool_label per frame, labelled by their nearest
 #                      triangle corner: the supplementary's wording "sampled on the surface")
 #   label_weight, minimal_weight   weights of the part term and of the small-parts term
-#   resolution, coarse extraction grid samples per axis and coarse-to-fine factor
 #   box_margin_m       extraction box: the query's posed body box, grown by how far the fitting
 #                      frames' clothing reached past their bodies, plus this margin
-#   largest_component  keep only the largest connected component of the extracted surface; false
-#                      (the default) keeps all, as the official extraction does (utils.py:141-158):
-#                      in unseen poses part networks can part at a joint, and keeping the largest
-#                      piece then drops a whole limb
+# The extraction grid (spacing, components, coarse to fine) is the suite's `extraction:`, the same
+# for every implicit-surface method (docs/metrics.md, "Extraction").
 nasa:
   smoke:
     variant: deformable
@@ -70,8 +67,6 @@ nasa:
     label_points: vertices
     label_weight: 0.5
     minimal_weight: 0.05
-    resolution: 49
-    coarse: 4
     box_margin_m: 0.03
   cpu:
     variant: deformable
@@ -91,8 +86,6 @@ nasa:
     label_points: vertices
     label_weight: 0.5
     minimal_weight: 0.05
-    resolution: 113      # about 1.7 cm over the posed body's box, the spacing every `cpu` preset extracts at
-    coarse: 4
     box_margin_m: 0.03
   paper:
     variant: deformable
@@ -112,6 +105,4 @@ nasa:
     label_points: vertices
     label_weight: 0.5
     minimal_weight: 0.05
-    resolution: 257
-    coarse: 8
     box_margin_m: 0.03

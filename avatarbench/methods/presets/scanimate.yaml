@@ -13,9 +13,8 @@
 # official reconstruction grid 256^3 (octree there, coarse to fine here). Not run on CPU.
 # `cpu`: the `metaavatar` suite on the default data on 2 cores (fit <= 60 s a subject, predict
 # <= 1 s a frame): narrower fields, fewer points and steps (capped per stage by max_steps;
-# the skinning steps are cheap, the SDF's with their second derivatives are not), a 129^3 grid;
-# not yet run on the default data.
-# `smoke`: the smoke suite (fit about 15 s, predict about 0.1 s a frame on a 41^3 grid): a check
+# the skinning steps are cheap, the SDF's with their second derivatives are not).
+# `smoke`: the smoke suite (fit about 15 s, predict about 0.1 s a frame): a check
 # that the pipeline learns, not a reproduction.
 #
 # Keys:
@@ -43,7 +42,8 @@
 #                             by the rest body's (official replace_hands_feet)
 #   test_pose_filter          predict with the hands and feet unposed and wrists / ankles clipped
 #                             (official filter_smpl_pose of its test loader)
-#   resolution, coarse        extraction grid and coarse-to-fine factor
+# The extraction grid (spacing, components, coarse to fine) is the suite's `extraction:`, the same
+# for every implicit-surface method.
 scanimate:
   paper:
     skin_width: 256
@@ -71,8 +71,6 @@ scanimate:
     max_stretch: 2.0
     replace_hands_feet: true
     test_pose_filter: true
-    resolution: 256
-    coarse: 8
   cpu:
     skin_width: 64
     skin_frequencies: 4
@@ -99,8 +97,6 @@ scanimate:
     max_stretch: 2.0
     replace_hands_feet: true
     test_pose_filter: true
-    resolution: 129      # about 1.7 cm over the canonical box, the spacing every `cpu` preset extracts at
-    coarse: 4
   smoke:
     skin_width: 64
     skin_frequencies: 4
@@ -127,5 +123,3 @@ scanimate:
     max_stretch: 2.0
     replace_hands_feet: true
     test_pose_filter: true
-    resolution: 41
-    coarse: 4
