@@ -110,18 +110,22 @@ def expand_cells(suite: Suite, dataset, method_filter: list[str] | None = None) 
         if unknown:
             raise ValueError(f"method(s) {unknown} are not in suite {suite.name!r}")
     suite_entries(suite)  # two entries of one configuration are refused
+    subjects = None
     cells = []
     for m in suite.methods:
         if method_filter and m["name"] not in method_filter and m["label"] not in method_filter:
             continue
         cls = get_method(m["name"])
         # every value, defaults and the suite's extraction included: the key
-        params = resolve_params(cls, m["preset"], m["params"], extraction=suite.extraction)
+        params = resolve_params(cls, m["preset"], m["params"], extraction=suite.extraction,
+                                compute=suite.entry_compute(m))
         task = task_for(cls.spec)
         protocol = task.protocol_name(suite)
         if protocol is None:
             raise SuiteError(f"suite {suite.name!r}: method {m['name']!r} needs the suite's protocol")
-        for subject in dataset.test_subjects:
+        if subjects is None:
+            subjects = suite_test_subjects(suite, dataset)
+        for subject in subjects:
             for cloth in dataset.cloth_types(subject):
                 for budget in task.budgets(suite):
                     for seed in suite.seeds:
@@ -129,6 +133,21 @@ def expand_cells(suite: Suite, dataset, method_filter: list[str] | None = None) 
                                           budget, seed, dataset.version, protocol, task.frame_stride(suite),
                                           str(cls.spec.version)))
     return cells
+
+
+def suite_test_subjects(suite: Suite, dataset) -> list[str]:
+    """The held-out subjects whose cells ``suite`` runs: its ``test_subjects`` (checked against
+    the data's), else every test subject of ``dataset``."""
+    from avatarbench.benchmarks.suite import SuiteError
+
+    subjects = list(dataset.test_subjects)
+    if suite.test_subjects is None:
+        return subjects
+    unknown = sorted(set(suite.test_subjects) - set(subjects))
+    if unknown:
+        raise SuiteError(f"suite {suite.name!r}: test_subjects {unknown} are not test subjects of the data "
+                         f"({', '.join(subjects)})")
+    return [s for s in subjects if s in suite.test_subjects]
 
 
 def _peak_memory_mb() -> float:

@@ -14,11 +14,11 @@ __all__ = ["Suite", "SuiteEntry", "TableSpec", "load_suite", "load_suite_text", 
            "SuiteError", "default_label", "suite_entries"]
 
 _KNOWN_KEYS = {"name", "description", "dataset", "protocol", "methods", "budgets", "seeds", "eval_splits",
-               "eval_frame_stride", "tables", "registration", "extraction"}
+               "eval_frame_stride", "tables", "registration", "extraction", "compute", "test_subjects"}
 # registration methods (LVD, chamfer-fit): their protocol and every how-many-th frame of each
 # test subject they register (fitting every frame of a long sequence adds little)
 _REGISTRATION_DEFAULTS = {"protocol": "lvd-registration-v1", "frame_stride": 1}
-_METHOD_KEYS = ("name", "preset", "params", "label")
+_METHOD_KEYS = ("name", "preset", "params", "label", "compute")
 
 
 class SuiteError(ValueError):
@@ -31,7 +31,8 @@ class Suite:
     description: str
     dataset: dict
     protocol: str | None  # of avatar methods; registration methods use registration["protocol"]
-    methods: tuple[dict, ...]  # each {name, preset, params (the suite's overrides), label (its row)}
+    # each {name, preset, params (the suite's overrides), label (its row), compute (its factor)}
+    methods: tuple[dict, ...]
     budgets: tuple
     seeds: tuple[int, ...]
     eval_splits: tuple[str, ...]
@@ -44,6 +45,12 @@ class Suite:
     # the mesh extraction of every implicit-surface method (keys of
     # `avatarbench.methods.params.ExtractionParameters`; those left out take its defaults)
     extraction: dict = field(default_factory=dict)
+    # the factor on every learned method's schedule (`avatarbench.methods.params.scale_schedule`);
+    # an entry's own ``compute`` multiplies it
+    compute: float = 1.0
+    # the held-out subjects whose cells run (None: every test subject of the dataset), so a
+    # suite of many configurations can run them on a few subjects
+    test_subjects: tuple[str, ...] | None = None
     text: str = ""  # the YAML as read, stored with every run
 
     @property
@@ -59,6 +66,11 @@ class Suite:
         import hashlib
 
         return hashlib.sha256(self.text.encode()).hexdigest()
+
+    def entry_compute(self, entry: dict) -> float:
+        """The compute factor of one of the suite's method entries: the suite's times the
+        entry's own."""
+        return float(self.compute) * float(entry.get("compute", 1.0))
 
     def order(self, field_name: str) -> list[str]:
         """The suite's own order of a table field's values (methods, budgets, splits), for
@@ -103,7 +115,8 @@ def suite_entries(suite: "Suite") -> list[SuiteEntry]:
     for m in suite.methods:
         try:
             cls = get_method(m["name"])
-            config = resolve_params(cls, m["preset"], m["params"], extraction=suite.extraction)
+            config = resolve_params(cls, m["preset"], m["params"], extraction=suite.extraction,
+                                    compute=suite.entry_compute(m))
             version, fits_on = cls.spec.version, cls.spec.fits_on
         except (MethodNotFound, ParameterError):
             config = version = fits_on = None
@@ -190,6 +203,8 @@ def default_label(entry: dict, others: list[dict]) -> str:
     parts = []
     if len({o["preset"] for o in same}) > 1:
         parts.append(f"preset={entry['preset']}")
+    if len({o.get("compute", 1.0) for o in same}) > 1:
+        parts.append(f"compute={_yaml_value(entry.get('compute', 1.0))}")
     for key, value in entry["params"].items():
         if any(key not in o["params"] or o["params"][key] != value for o in same):
             parts.append(f"{key}={_yaml_value(value)}")
@@ -224,6 +239,13 @@ def _check_extraction(extraction, source: str) -> dict:
     except ParameterError as exc:
         raise SuiteError(f"{source}: {exc}") from exc
     return dict(extraction)
+
+
+def _check_compute(value, where: str) -> float:
+    """A compute factor: a positive number."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+        raise SuiteError(f"{where}: compute is a positive factor on the schedules (1: the presets'), got {value!r}")
+    return float(value)
 
 
 def load_suite_text(text: str, source: str) -> Suite:
@@ -266,9 +288,15 @@ def load_suite_text(text: str, source: str) -> Suite:
             raise SuiteError(f"{source}: method {m['name']!r}: params is a mapping, got {m['params']!r}")
         if "label" in m and (not isinstance(m["label"], str) or not m["label"].strip()):
             raise SuiteError(f"{source}: method {m['name']!r}: label is a non-empty string, got {m['label']!r}")
-        methods.append({"preset": "smoke", "params": {}, **m})
+        _check_compute(m.get("compute", 1.0), f"{source}: method {m['name']!r}")
+        methods.append({"preset": "smoke", "params": {}, "compute": 1.0, **m})
     _label_entries(methods, source)
     extraction = _check_extraction(data.get("extraction") or {}, source)
+    compute = _check_compute(data.get("compute", 1.0), source)
+    subjects = data.get("test_subjects")
+    if subjects is not None and (not isinstance(subjects, list) or not subjects
+                                 or not all(isinstance(x, str) for x in subjects)):
+        raise SuiteError(f"{source}: test_subjects is a non-empty list of subject ids, got {subjects!r}")
     tables = []
     for t in data.get("tables", []):
         try:
@@ -294,4 +322,5 @@ def load_suite_text(text: str, source: str) -> Suite:
                  seeds=tuple(int(s) for s in data.get("seeds", [0])),
                  eval_splits=tuple(data.get("eval_splits", ["interpolation", "extrapolation"])),
                  tables=tuple(tables), source=source, registration=registration, eval_frame_stride=eval_stride,
-                 extraction=extraction, text=text)
+                 extraction=extraction, compute=compute,
+                 test_subjects=None if subjects is None else tuple(subjects), text=text)

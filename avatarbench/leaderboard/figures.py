@@ -1,5 +1,6 @@
 """Matplotlib figures for tables and the site, rendered off-screen to PNG bytes: a table's
-plots (`table_plots`: metric against the fitting frames, convergence of a descent, bars) and
+plots (`table_plots`: metric against the fitting frames, convergence of a descent, bars,
+metric against fitting seconds) and
 the helpers that lay them out. Units come from the metrics' declarations
 (`avatarbench.metrics.declarations`)."""
 from __future__ import annotations
@@ -10,7 +11,8 @@ import pandas as pd
 from avatarbench.leaderboard.table_spec import TableSpec
 from avatarbench.metrics.declarations import metric_info
 
-__all__ = ["new_figure", "figure_png", "budget_curve", "budget_plot", "convergence_plot", "bar_plot", "table_plots"]
+__all__ = ["new_figure", "figure_png", "budget_curve", "budget_plot", "convergence_plot", "bar_plot", "compute_curve",
+           "compute_plot", "table_plots"]
 
 
 def new_figure(width: float, height: float, ncols: int = 1):
@@ -135,14 +137,57 @@ def bar_plot(agg: pd.DataFrame, metric: str, title: str) -> bytes:
     return figure_png(fig, ax, f"{metric}" + (f" [{unit}]" if unit else ""), title)
 
 
-def table_plots(spec: TableSpec, rows: pd.DataFrame, runs: pd.DataFrame) -> list[tuple[str, bytes]]:
+def compute_curve(aggregated: pd.DataFrame, runs: pd.DataFrame, fit_seconds: dict[str, float], metric: str,
+                  column) -> pd.DataFrame:
+    """The points of a compute plot: one row per table row (a suite entry) with its method's
+    registered name (``method``, from the runs' ``method_name``), ``seconds`` (its median
+    fitting seconds per cell, `report.fit_seconds_by_row`) and ``value`` (the table's mean of
+    ``metric`` in ``column``); rows without fitting seconds are left out."""
+    d = aggregated[(aggregated["metric"] == metric) & (aggregated["column"].astype(str) == str(column))]
+    names = (runs.drop_duplicates("method").set_index("method")["method_name"]
+             if "method_name" in runs.columns else pd.Series(dtype=str))
+    out = pd.DataFrame({"row": d["row"].astype(str), "value": d["mean"].to_numpy()})
+    out["method"] = [str(names.get(r, r)) for r in out["row"]]
+    out["seconds"] = [fit_seconds.get(r, np.nan) for r in out["row"]]
+    return out.dropna(subset=["seconds", "value"])
+
+
+def compute_plot(aggregated: pd.DataFrame, runs: pd.DataFrame, fit_seconds: dict[str, float], spec: TableSpec,
+                 metric: str, column) -> bytes:
+    """PNG: ``metric`` (the table's mean over subjects) in ``column`` against the median
+    fitting seconds per cell, one point per suite entry and one line per method through its
+    entries in order of seconds (ann-benchmarks' quality-against-speed view); log seconds."""
+    curve = compute_curve(aggregated, runs, fit_seconds, metric, column)
+    if curve.empty:
+        raise ValueError(f"{spec.name}: no {metric!r} values with fitting seconds to plot")
+    fig, ax = new_figure(6, 3.6)
+    markers = "os^Dv"
+    for i, (method, g) in enumerate(curve.groupby("method", sort=False)):
+        g = g.sort_values("seconds")
+        ax.plot(g["seconds"], g["value"], marker=markers[i // 10 % len(markers)], color=f"C{i % 10}", label=method)
+    ax.set_xscale("log")
+    ax.set_xlabel("fitting seconds per cell (median)")
+    unit = metric_info(metric).unit
+    label = f"{metric} [{unit}]" if unit else metric
+    return figure_png(fig, ax, f"{label} {metric_info(metric).arrow} {column}", spec.title, title_size=9)
+
+
+def table_plots(spec: TableSpec, rows: pd.DataFrame, runs: pd.DataFrame, *, aggregated: pd.DataFrame | None = None,
+                fit_seconds: dict[str, float] | None = None) -> list[tuple[str, bytes]]:
     """The plots a table asks for, from the rows it aggregates (`tables.table_rows`) and the
     runs, as (name, PNG bytes): one per metric for ``plot: budget`` and ``plot: bars`` (the
-    table's values as bars), one for ``plot: convergence``; none without a plot or rows."""
+    table's values as bars), one for ``plot: convergence``, one per metric and column for
+    ``plot: compute`` (with the ``aggregated`` table and each row's ``fit_seconds``); none
+    without a plot or rows."""
     from avatarbench.leaderboard.tables import aggregate
 
     if spec.plot is None or rows.empty:
         return []
+    if spec.plot == "compute":
+        agg = aggregate(rows, spec) if aggregated is None else aggregated
+        columns = list(dict.fromkeys(agg["column"]))
+        return [(f"{spec.name}-{m}-{c}", compute_plot(agg, runs, fit_seconds or {}, spec, m, c))
+                for m in spec.metrics for c in columns if ((agg["metric"] == m) & (agg["column"] == c)).any()]
     if spec.plot == "bars":
         agg = aggregate(rows, spec)
         return [(f"{spec.name}-{m}", bar_plot(agg, m, spec.title)) for m in spec.metrics if (agg["metric"] == m).any()]

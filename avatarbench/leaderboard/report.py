@@ -111,7 +111,8 @@ class ReportTable:
         fits_on = {row: text for row, text in self.fits_on.items() if row in shown} if self.fits_on else None
         return render_table(self.aggregated, self.spec, fmt=fmt, ranked=set(self.ranked),
                             row_order=list(self.row_order), perceptual=self.perceptual, fits_on=fits_on,
-                            fits_on_note=_fits_on_note(fits_on), fit_seconds=self.fit_seconds)
+                            fits_on_note=_fits_on_note(fits_on),
+                            fit_seconds=self.fit_seconds if self.spec.fit_time else None)
 
     def render_reported(self, fmt: str = "md") -> str | None:
         """The paper's own numbers printed beside this table (``reported``), or None."""
@@ -125,7 +126,7 @@ class ReportTable:
         """The plots the table asks for (`figures.table_plots`), as (name, PNG bytes)."""
         from avatarbench.leaderboard.figures import table_plots
 
-        return table_plots(self.spec, self.rows, self.runs)
+        return table_plots(self.spec, self.rows, self.runs, aggregated=self.aggregated, fit_seconds=self.fit_seconds)
 
 
 @dataclass(frozen=True)
@@ -463,7 +464,8 @@ def suite_report(results: StoredResults, suite: SuiteDefinition, *, suite_note: 
         tables.append(ReportTable(spec, rows, runs, aggregate(rows, spec), ranked, tuple(suite.order(spec.rows)),
                                   perceptual if spec.perceptual else None,
                                   fits_on if spec.rows == "method" else None,
-                                  fit_seconds_by_row(spec, runs, timings) if spec.fit_time else None))
+                                  fit_seconds_by_row(spec, runs, timings) if spec.fit_time or spec.plot == "compute"
+                                  else None))
     notes = ([f"{suite_note}; the tables follow the file as it is now"] if suite_note else [])
     notes += perceptual_notes
     other_config = _other_config_runs(results.runs, listed, suite)

@@ -17,7 +17,7 @@ TABLE_FIELDS = ("method", "subject", "cloth_type", "budget", "seed", "split", "s
 TABLE_KEYS = ("name", "title", "rows", "columns", "metrics", "where", "source", "plot", "average", "reported",
               "column_order", "perceptual", "paired", "fit_time")
 TABLE_SOURCES = ("scores", "timings")
-PLOTS = ("budget", "convergence", "bars")
+PLOTS = ("budget", "convergence", "bars", "compute")
 
 
 class TableSpecError(ValueError):
@@ -35,7 +35,10 @@ class TableSpec:
     MetaAvatar's per-subject fine-tuning-time table. ``plot: budget`` also draws each metric
     against the number of fitting frames, one line per method; ``plot: convergence`` each
     metric against the descent iteration and the seconds (LVD's convergence figure); ``plot:
-    bars`` each metric as bars per row (`avatarbench table --plots`). ``average: true`` adds
+    bars`` each metric as bars per row; ``plot: compute`` (rows ``method`` on scores) each
+    metric per column against each row's median fitting seconds per cell, one line per method
+    through its entries (a method listed at several compute factors), the quality-against-
+    compute view (`avatarbench table --plots`). ``average: true`` adds
     a column ``avg``: per subject the mean over the other columns (LVD Table 1's average over
     viewing angles). ``reported``
     names a table of `avatarbench.leaderboard.reported` printed beside this one (the paper's
@@ -99,6 +102,9 @@ class TableSpec:
         if self.perceptual and (self.rows != "method" or self.source != "scores"):
             raise TableSpecError(f"table {self.name!r}: perceptual: true needs rows: method on scores (the perceptual "
                                  "score is a method's)")
+        if self.plot == "compute" and (self.rows != "method" or self.source != "scores"):
+            raise TableSpecError(f"table {self.name!r}: plot: compute needs rows: method on scores (a method's "
+                                 "score against its fitting seconds)")
         if self.fit_time and (self.rows != "method" or self.source != "scores"):
             raise TableSpecError(f"table {self.name!r}: fit_time: true needs rows: method on scores (the fit time "
                                  "is a method's, per cell)")

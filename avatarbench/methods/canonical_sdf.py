@@ -62,7 +62,7 @@ class CanonicalSDFParameters(ExtractionParameters):
     sdf_width: int = training()
     sdf_hidden: int = training()
     skinning_width: int = training()
-    skinning_steps: int = training()
+    skinning_steps: int = training(schedule=True)
     skinning_batch: int = training()
     skinning_points: int = training()
     skinning_lr: float = training()
@@ -70,7 +70,7 @@ class CanonicalSDFParameters(ExtractionParameters):
     skinning_max_frames: int | None = training(400)  # training frames sampled for them; None: every one
     skinning_validation: Literal["none", "subjects"] = training("none")  # model selection: `_skinning_for`
     skinning_val_share: float = training(0.2)  # share of the training subjects held out for it
-    skinning_eval_every: int = training(1000)  # Adam steps between validations
+    skinning_eval_every: int = training(1000, schedule=True)  # Adam steps between validations
     skinning_val_frames: int = training(48)  # held-out frames in the fixed validation batch
     n_surface: int = training()  # meta-learning reads them as well as fine-tuning
     n_off: int = training()
@@ -78,14 +78,14 @@ class CanonicalSDFParameters(ExtractionParameters):
     # with meta_points: depth, a new random view on every visit of a training frame (the official
     # augmentation) or the frame's one seeded view: `_SubjectFrame`
     training_views: Literal["per-visit", "fixed"] = training("per-visit")
-    meta_epochs: int = training()
+    meta_epochs: int = training(schedule=True)
     inner_steps: int = training()
     inner_unit: Literal["passes", "steps"] = training()  # what inner_steps counts: see `inner_schedule`
     inner_lr: float = training()
     outer_lr: float = training()
     meta_batch: int | None = training(None)  # None: finetune_batch
     finetune_batch: int = training()  # training: Alg. 2's frames per inner step unless meta_batch is given
-    finetune_epochs: int = inference()
+    finetune_epochs: int = inference(schedule=True)
     finetune_lr: float = inference()
     reprojection_threshold_m: float = inference()
     filtered_points: Literal["off_surface", "dropped"] = inference("off_surface")  # see `fit`

@@ -53,7 +53,7 @@ class LEAPParameters(ExtractionParameters):
     lbs_hidden: int = training(200)
     lbs_pn_dim: int = training(100)
     lbs_trans_dim: int = training(80)
-    lbs_steps: int = training()
+    lbs_steps: int = training(schedule=True)
     lbs_batch: int = training(30)
     lbs_lr: float = training(1e-4)
     # occupancy network (configurations/leap_model.yml)
@@ -62,7 +62,7 @@ class LEAPParameters(ExtractionParameters):
     structure_dim: int = training(6)
     feature_len: int = training(120)
     onet_hidden: int = training(256)
-    occ_steps: int = training()
+    occ_steps: int = training(schedule=True)
     occ_batch: int = training(30)
     occ_lr: float = training(1e-4)
     # training points per frame and step (half uniform in the padded box, half near the surface)
@@ -76,7 +76,7 @@ class LEAPParameters(ExtractionParameters):
     max_frames: int | None = training(None)  # training frames prepare samples (None: all)
     bn_recalibration: int = training(0)  # batches re-estimating batch-norm statistics after training
     # per-subject fine-tuning of the occupancy network
-    fit_steps: int = inference()
+    fit_steps: int = inference(schedule=True)
     fit_batch: int = inference(30)
     fit_lr: float = inference(1e-4)
     # the extraction box (the grid is the suite's: `ExtractionParameters`)

@@ -58,8 +58,8 @@ class VertexDescentParameters:
     restarts and the body fit (inference keys: changing them reuses the checkpoint)."""
 
     width: int = training()
-    epochs: int = training()
-    decay_epochs: int = training()
+    epochs: int = training(schedule=True)
+    decay_epochs: int = training(schedule=True)
     batch: int = training()
     lr: float = training()
     points_per_scan: int = training()

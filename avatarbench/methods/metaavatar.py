@@ -41,14 +41,14 @@ class MetaAvatarParameters(CanonicalSDFParameters):
     ``hyper_reg``, the weight of the regulariser on the hypernetwork's output in Alg. 2 and in
     fine-tuning)."""
 
-    static_iterations: int = training()
+    static_iterations: int = training(schedule=True)
     static_batch: int = training()
     static_inner_steps: int = training()
     static_inner_lr: float = training()
     static_outer_lr: float = training()
     static_validation: Literal["none", "subjects"] = training("none")  # model selection: `MetaAvatar.meta_learn`
     static_val_share: float = training(0.2)  # share of the training subjects held out for it
-    static_eval_every: int = training(1000)  # Alg. 1 iterations between validations
+    static_eval_every: int = training(1000, schedule=True)  # Alg. 1 iterations between validations
     static_val_frames: int = training(12)  # held-out frames in the fixed validation set
     hyper_hidden: int = training()
     hyper_layers: int = training()

@@ -64,7 +64,7 @@ class NASAParameters(ExtractionParameters):
     blend: Literal["softmax", "max"] = inference("softmax")
     soft_blend: float = inference(5.0)
     width: int = inference(40)
-    steps: int = inference()
+    steps: int = inference(schedule=True)
     batch: int = inference()
     lr: float = inference()
     n_uniform: int = inference()

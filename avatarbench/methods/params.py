@@ -32,10 +32,12 @@ from typing import Any, Literal, Mapping, Union, get_args, get_origin
 
 __all__ = ["ParameterError", "parameters", "training", "inference", "TRAINING", "INFERENCE", "NoParameters",
            "check_parameters_class", "parameter_types", "training_keys", "inference_keys", "build_params",
-           "resolve_params", "ExtractionParameters", "EXTRACTION_KEYS", "owns_extraction"]
+           "resolve_params", "ExtractionParameters", "EXTRACTION_KEYS", "owns_extraction", "schedule_keys",
+           "scale_schedule"]
 
 TRAINING, INFERENCE = "training", "inference"
 _KIND = "avatarbench.kind"  # the field metadata key holding TRAINING or INFERENCE
+_SCHEDULE = "avatarbench.schedule"  # the field metadata key marking a length of the optimisation schedule
 
 if sys.version_info >= (3, 11):
     from typing import dataclass_transform
@@ -48,22 +50,24 @@ class ParameterError(ValueError):
     """A method's parameters are unknown, missing, of the wrong type or inconsistent."""
 
 
-def _field(kind: str, default: Any) -> Any:
+def _field(kind: str, default: Any, schedule: bool) -> Any:
     if isinstance(default, (list, dict, set)):
         raise TypeError(f"a {kind} parameter's default must be immutable (a tuple, not a {type(default).__name__})")
-    return dataclasses.field(default=default, metadata={_KIND: kind})
+    return dataclasses.field(default=default, metadata={_KIND: kind, _SCHEDULE: schedule})
 
 
-def training(default: Any = MISSING) -> Any:
+def training(default: Any = MISSING, *, schedule: bool = False) -> Any:
     """A parameter that `prepare` (or anything it calls) reads: it changes the prepared
-    checkpoint. Without ``default`` the key is required."""
-    return _field(TRAINING, default)
+    checkpoint. Without ``default`` the key is required. ``schedule=True`` marks a length of
+    the optimisation (steps, epochs, iterations; learning-rate milestones are fractions of it),
+    which a suite's ``compute`` factor scales (`scale_schedule`)."""
+    return _field(TRAINING, default, schedule)
 
 
-def inference(default: Any = MISSING) -> Any:
+def inference(default: Any = MISSING, *, schedule: bool = False) -> Any:
     """A parameter that only `fit` / `predict` read: changing it reuses the prepared
-    checkpoint. Without ``default`` the key is required."""
-    return _field(INFERENCE, default)
+    checkpoint. Without ``default`` the key is required. ``schedule``: as for `training`."""
+    return _field(INFERENCE, default, schedule)
 
 
 @dataclass_transform(kw_only_default=True, frozen_default=True, field_specifiers=(training, inference))
@@ -212,6 +216,42 @@ def inference_keys(cls: type) -> tuple[str, ...]:
     return _keys(getattr(cls, "Parameters", cls), INFERENCE)
 
 
+def schedule_keys(cls: type) -> tuple[str, ...]:
+    """The keys of a parameters dataclass (or of a method class's ``Parameters``) declared with
+    ``schedule=True``: the lengths of its optimisation, which `scale_schedule` scales."""
+    return tuple(f.name for f in dataclasses.fields(getattr(cls, "Parameters", cls)) if f.metadata.get(_SCHEDULE))
+
+
+def scale_schedule(method_cls: type, values: Mapping[str, Any], factor: float) -> dict[str, Any]:
+    """``values`` (a method's parameters) with every schedule key (`schedule_keys`) times
+    ``factor``: the whole optimisation longer or shorter, every stage alike, and the
+    learning-rate milestones with it (methods place them at fractions of each stage). An
+    integer count is rounded and kept at 1 or more (0 stays 0: a stage that is off stays off);
+    None (no such stage) stays None."""
+    if not (isinstance(factor, numbers.Real) and not isinstance(factor, bool) and factor > 0):
+        raise ParameterError(f"{_method_name(method_cls)}: the compute factor must be a positive number, got {factor!r}")
+    out = dict(values)
+    if factor == 1:
+        return out
+    types_ = parameter_types(getattr(method_cls, "Parameters", NoParameters))
+    for key in schedule_keys(method_cls):
+        value = out.get(key)
+        if value is None or isinstance(value, bool) or not isinstance(value, numbers.Real):
+            continue
+        if int in _leaf_types(types_[key]):  # a count of steps, epochs or iterations
+            out[key] = 0 if value == 0 else max(1, round(value * factor))
+        else:  # a fractional count (epochs of a float key)
+            out[key] = float(value) * factor
+    return out
+
+
+def _leaf_types(tp: Any) -> set:
+    """The leaf types of ``X | None`` style annotations (``int | None`` -> {int, NoneType})."""
+    if get_origin(tp) in (Union, types.UnionType):
+        return set().union(*(_leaf_types(a) for a in get_args(tp)))
+    return {tp}
+
+
 def _method_name(method_cls: type) -> str:
     spec = getattr(method_cls, "spec", None)
     return getattr(spec, "name", None) or method_cls.__name__
@@ -257,7 +297,7 @@ def build_params(method_cls: type, params: Mapping[str, Any], *, where: str = ""
 
 
 def resolve_params(method_cls: type, preset: str, overrides: Mapping[str, Any] | None = None, *,
-                   extraction: Mapping[str, Any] | None = None) -> dict[str, Any]:
+                   extraction: Mapping[str, Any] | None = None, compute: float = 1.0) -> dict[str, Any]:
     """A suite's parameters of a method: preset ``preset`` of ``method_cls.spec.presets`` with
     ``overrides`` on top, validated as `build_params` does. Returns every parameter's value,
     the declared defaults included (tuples as lists, as YAML writes them): a cell key hashed
@@ -265,7 +305,9 @@ def resolve_params(method_cls: type, preset: str, overrides: Mapping[str, Any] |
 
     For a method whose surface the harness extracts (`owns_extraction`), ``extraction`` (the
     suite's `extraction:`, keys of `ExtractionParameters`) sets the extraction keys, and
-    neither the preset nor ``overrides`` may: every such method of a suite extracts alike."""
+    neither the preset nor ``overrides`` may: every such method of a suite extracts alike.
+    ``compute`` scales the schedule keys (`scale_schedule`) of the merged values, so the
+    returned values are what the method runs."""
     presets = method_cls.spec.presets
     if preset not in presets:
         raise ParameterError(f"method {method_cls.spec.name!r} has no preset {preset!r}; "
@@ -279,6 +321,10 @@ def resolve_params(method_cls: type, preset: str, overrides: Mapping[str, Any] |
                                      "harness's extraction; set them in the suite's `extraction:`, which every "
                                      "implicit-surface method of the suite shares")
         merged.update(extraction or {})
+    defaults = {f.name: f.default for f in dataclasses.fields(getattr(method_cls, "Parameters", NoParameters))
+                if f.default is not MISSING}
+    merged = {**{k: v for k, v in defaults.items() if k in schedule_keys(method_cls)}, **merged}
+    merged = scale_schedule(method_cls, merged, compute)
     built = build_params(method_cls, merged, where=f"preset {preset!r}" + (" with the suite's params" if overrides
                                                                           else ""))
     return {f.name: _as_yaml(getattr(built, f.name)) for f in dataclasses.fields(built)}

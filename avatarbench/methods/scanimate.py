@@ -80,10 +80,10 @@ class SCANimateParameters(ExtractionParameters):
     n_bound: int = inference(500)
     sigma_body: float = inference(0.05)
     batch: int = inference(4)
-    pretrain_epochs: int = inference(80)
-    cycle_epochs: int = inference(200)
-    sdf_epochs: int = inference(1000)
-    max_steps: tuple[int, int, int] | None = inference(None)
+    # the three stages' lengths in passes over the frames, fractional where a schedule is scaled
+    pretrain_epochs: float = inference(80.0, schedule=True)
+    cycle_epochs: float = inference(200.0, schedule=True)
+    sdf_epochs: float = inference(1000.0, schedule=True)
     lr_skin: float = inference(0.004)
     lr_sdf: float = inference(0.004)
     triangle_removal: Literal["on", "off"] = inference("on")
@@ -158,11 +158,11 @@ class SCANimate(Method):
 
         return torch.tensor(np.asarray(a), dtype=torch.float32, device=self.device)
 
-    def _steps(self, stage: int, epochs: int, n_frames: int) -> int:
-        """Steps of stage ``stage`` (0, 1, 2): ``epochs`` passes over the frames in batches,
-        capped by ``max_steps[stage]`` when set."""
-        steps = epochs * -(-n_frames // self.params.batch)
-        return steps if self.params.max_steps is None else min(steps, self.params.max_steps[stage])
+    def _steps(self, epochs: float, n_frames: int) -> int:
+        """Steps of a stage: ``epochs`` passes over the frames in batches (rounded, at least
+        one). Each stage places its learning-rate milestones at fractions of its steps, so a
+        schedule scaled as a whole keeps its shape."""
+        return max(1, round(epochs * -(-n_frames // self.params.batch)))
 
     @staticmethod
     def _check_subject(subject: SubjectData) -> None:
@@ -309,13 +309,13 @@ class SCANimate(Method):
             raise ValueError(f"{self.spec.name}: the distorted-triangle removal dropped every triangle of a frame")
         return keep
 
-    def _skinning_stage(self, frames: list[_Frame], stage: str, epochs: int, opt_fwd, opt_inv,
+    def _skinning_stage(self, frames: list[_Frame], stage: str, epochs: float, opt_fwd, opt_inv,
                         rng: np.random.Generator) -> None:
         """Stage 1 (``pretrain``) or 2 (``cycle``) of the skinning fields (train_scanimate.py:180-370)."""
         from avatarbench.methods.nn.scanimate_networks import apply_transforms, blend_transforms
 
         p = self.params
-        n_steps = self._steps(0 if stage == "pretrain" else 1, epochs, len(frames))
+        n_steps = self._steps(epochs, len(frames))
         milestones = {n_steps // 2, 3 * (n_steps // 4)}
         w_cycle = W_CYCLE
         rest = self._t(self.rest_v)[None]
@@ -411,7 +411,7 @@ class SCANimate(Method):
 
         p = self.params
         self.rest_normals = Mesh(self.rest_v, self.faces).vertex_normals()
-        n_steps = self._steps(2, p.sdf_epochs, len(frames))
+        n_steps = self._steps(p.sdf_epochs, len(frames))
         opt = torch.optim.Adam([{"params": [q for n_, q in self.sdf.named_parameters() if n_ != "latent"],
                                  "lr": p.lr_sdf},
                                 {"params": [self.sdf.latent], "lr": 0.1 * p.lr_sdf}])

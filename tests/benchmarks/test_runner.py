@@ -165,7 +165,7 @@ def test_third_party_method_via_entry_point_and_a_failing_method(plugin_path, sm
 
 
 def test_bad_suites_and_methods_give_clear_errors(tmp_path):
-    with pytest.raises(SuiteError, match="unknown suite 'nope'; shipped: ci, lvd-image, lvd-registration, metaavatar, metaavatar-cpu, smoke"):
+    with pytest.raises(SuiteError, match="unknown suite 'nope'; shipped: ci, lvd-image, lvd-registration, metaavatar, metaavatar-compute, metaavatar-cpu, smoke"):
         load_suite("nope")
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: x\nprotocol: occnet-v1\nmethods: [body-lbs]\ndataset: {name: synthetic-cape}\ncolour: red\n")
@@ -822,3 +822,51 @@ def test_the_suite_owns_every_implicit_methods_extraction(tmp_path):
         suite = load_suite(name)
         if any(m["name"] in implicit for m in suite.methods):
             assert "spacing_cm" in suite.extraction, name
+
+
+def test_a_suites_compute_factor_scales_its_entries_schedules_and_labels_them(tmp_path):
+    from avatarbench.benchmarks.suite import suite_entries
+
+    path = tmp_path / "compute.yaml"
+    path.write_text("name: x\nprotocol: metaavatar-cape-v1\ndataset: {name: synthetic-cape}\ncompute: 2\n"
+                    "methods: [{name: nasa, preset: cpu}, {name: nasa, preset: cpu, compute: 4},"
+                    " {name: body-lbs}]\n")
+    suite = load_suite(path)
+    entries = suite_entries(suite)
+    assert [e.label for e in entries] == ["nasa (compute=1.0)", "nasa (compute=4)", "body-lbs"]
+    steps = get_method("nasa").spec.presets["cpu"]["steps"]
+    assert [e.config["steps"] for e in entries[:2]] == [2 * steps, 8 * steps]  # the suite's 2 times the entry's
+    assert entries[0].config["lr"] == entries[1].config["lr"]
+    for bad in ("compute: 0", "compute: [2]", "compute: true"):
+        path.write_text(f"name: x\nprotocol: metaavatar-cape-v1\ndataset: {{name: synthetic-cape}}\n{bad}\n"
+                        "methods: [nasa]\n")
+        with pytest.raises(SuiteError, match="compute is a positive factor"):
+            load_suite(path)
+
+
+def test_test_subjects_runs_the_cells_of_those_held_out_subjects_only(tmp_path):
+    class _Data:  # the three things expand_cells reads of a dataset
+        test_subjects = ("s1", "s2", "s3")
+        version = "v"
+
+        def cloth_types(self, subject):
+            return ["coat"]
+
+    path = tmp_path / "subset.yaml"
+    base = "name: x\nprotocol: metaavatar-cape-v1\ndataset: {name: synthetic-cape}\nmethods: [body-lbs]\n"
+    path.write_text(base + "test_subjects: [s3, s1]\n")
+    assert [c.subject for c in expand_cells(load_suite(path), _Data())] == ["s1", "s3"]  # the data's order
+    path.write_text(base)
+    assert [c.subject for c in expand_cells(load_suite(path), _Data())] == ["s1", "s2", "s3"]
+    path.write_text(base + "test_subjects: [s9]\n")
+    with pytest.raises(SuiteError, match=r"test_subjects \['s9'\] are not test subjects of the data \(s1, s2, s3\)"):
+        expand_cells(load_suite(path), _Data())
+    path.write_text(base + "test_subjects: s1\n")
+    with pytest.raises(SuiteError, match="test_subjects is a non-empty list"):
+        load_suite(path)
+    # the quality-against-compute suite: every learned method at four factors on two subjects
+    compute = load_suite("metaavatar-compute")
+    learned = ["metaavatar", "siren", "posenc", "mlp", "nasa", "leap", "scanimate"]
+    assert {n: sorted(m["compute"] for m in compute.methods if m["name"] == n) for n in learned} == \
+        dict.fromkeys(learned, [0.25, 0.5, 1.0, 2.0])
+    assert compute.test_subjects == ("subject10", "subject13") and compute.tables[0].plot == "compute"

@@ -268,3 +268,24 @@ def test_fit_time_puts_each_rows_median_fitting_seconds_beside_its_scores(store,
     path.write_text(SUITE.replace("source: timings, rows: method", "source: timings, fit_time: true, rows: method"))
     with pytest.raises(SuiteError, match="fit_time: true needs rows: method on scores"):
         load_suite(path)
+
+
+def test_the_compute_plot_draws_each_entry_at_its_fitting_seconds_one_line_per_method():
+    from avatarbench.leaderboard.figures import compute_curve, table_plots
+    from avatarbench.leaderboard.table_spec import TableSpec
+
+    labels = ["nasa (compute=1)", "nasa (compute=2)", "leap", "body-lbs"]
+    agg = pd.DataFrame({"row": labels * 2, "column": ["interpolation"] * 4 + ["extrapolation"] * 4,
+                        "metric": "chamfer_cm", "mean": [3.0, 2.0, 1.5, 4.0, 3.5, 2.5, 1.8, 4.2]})
+    runs = pd.DataFrame({"cell": list("abcd"), "method": labels, "method_name": ["nasa", "nasa", "leap", "body-lbs"]})
+    seconds = {"nasa (compute=1)": 10.0, "nasa (compute=2)": 20.0, "leap": 30.0}  # body-lbs: not timed
+    curve = compute_curve(agg, runs, seconds, "chamfer_cm", "interpolation")
+    assert curve[["method", "seconds", "value"]].values.tolist() == [["nasa", 10.0, 3.0], ["nasa", 20.0, 2.0],
+                                                                      ["leap", 30.0, 1.5]]
+    spec = TableSpec(name="q", title="Q", rows="method", columns="split", metrics=("chamfer_cm",), plot="compute")
+    rows = pd.DataFrame({"metric": ["chamfer_cm"]})  # non-empty: the plot reads the aggregated table
+    plots = table_plots(spec, rows, runs, aggregated=agg, fit_seconds=seconds)
+    assert [name for name, _ in plots] == ["q-chamfer_cm-interpolation", "q-chamfer_cm-extrapolation"]
+    assert all(png.startswith(b"\x89PNG") for _, png in plots)
+    with pytest.raises(ValueError, match="no 'chamfer_cm' values with fitting seconds"):
+        table_plots(spec, rows, runs, aggregated=agg, fit_seconds={})

@@ -283,3 +283,28 @@ def test_a_checkpoint_is_reused_when_only_inference_keys_change(tmp_path, monkey
                    reprojection_threshold_m=0.05) == "load"
     assert prepare(sdf_width=32) == "prepare"
     assert prepare(finetune_batch=6) == "prepare"  # Alg. 2's batch: MetaAvatar's presets set no meta_batch
+
+
+def test_a_compute_factor_scales_every_schedule_length_and_nothing_else():
+    from avatarbench.methods.params import schedule_keys
+
+    nasa, leap, scanimate, metaavatar = (get_method(n) for n in ("nasa", "leap", "scanimate", "metaavatar"))
+    assert schedule_keys(nasa) == ("steps",)
+    assert set(schedule_keys(leap)) == {"lbs_steps", "occ_steps", "fit_steps"}
+    assert set(schedule_keys(scanimate)) == {"pretrain_epochs", "cycle_epochs", "sdf_epochs"}
+    assert {"skinning_steps", "meta_epochs", "finetune_epochs", "static_iterations"} <= set(schedule_keys(metaavatar))
+    assert "inner_steps" not in schedule_keys(metaavatar)  # Alg. 2's inner loop is the algorithm, not its length
+    for cls in (nasa, leap, scanimate, metaavatar):
+        base = resolve_params(cls, "cpu")
+        doubled = resolve_params(cls, "cpu", compute=2.0)
+        for key, value in base.items():
+            if key in schedule_keys(cls):
+                assert doubled[key] == (2 * value if isinstance(value, int) else pytest.approx(2 * value)), key
+            else:
+                assert doubled[key] == value, key  # widths, rates, points, the extraction: unchanged
+    # counts round and stay at 1 or more; a stage that is off stays off; fractional epochs stay fractional
+    assert resolve_params(nasa, "cpu", compute=1e-6)["steps"] == 1
+    assert resolve_params(leap, "cpu", {"bn_recalibration": 0, "fit_steps": 0}, compute=0.5)["fit_steps"] == 0
+    assert resolve_params(scanimate, "cpu", compute=0.5)["sdf_epochs"] == pytest.approx(3.77 / 2)
+    with pytest.raises(ParameterError, match="compute factor must be a positive number"):
+        resolve_params(nasa, "cpu", compute=0)

@@ -115,7 +115,8 @@ def test_bad_input_is_named():
 # ----- end to end (slow) ---------------------------------------------------------------------
 
 # enough skinning steps (cheap) for weights that canonicalise; few SDF steps (the costly part)
-TINY_TRAINING = {"max_steps": [150, 40, 60], "spacing_cm": 6.0}
+# (5 fitting frames in batches of 2: 3 steps an epoch, so 150, 40 and 60 steps)
+TINY_TRAINING = {"pretrain_epochs": 50.0, "cycle_epochs": 13.34, "sdf_epochs": 20.0, "spacing_cm": 6.0}
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -167,3 +168,11 @@ def test_scanimate_learns_the_clothed_surface_of_one_subject(tiny):
     # above the IoU of the ground truth's own bounding box (the best axis-aligned blob holding it)
     assert np.mean(ours) > 0.8 * np.mean(floor), (ours, floor)
     assert np.mean(ours) > np.mean(blob), (ours, blob)
+
+
+def test_stage_steps_are_epochs_of_batches_so_a_scaled_schedule_keeps_its_shape():
+    smoke = SCANimate(**SCANimate.spec.presets["smoke"])
+    # the smoke subject's 22 fitting frames in batches of 2: 11 steps an epoch
+    assert [smoke._steps(e, 22) for e in (22.73, 7.273, 10.91)] == [250, 80, 120]
+    assert smoke._steps(10.91 * 4, 22) == 480 and smoke._steps(1e-3, 22) == 1
+    assert smoke._steps(80.0, 5) == 240  # the official 80 epochs of 3 steps

@@ -12,8 +12,8 @@
 # term; 5000 + 5000 near-surface and 2000 box points, 500 per box face; sigma 0.05 m; the
 # official reconstruction grid 256^3 (octree there, coarse to fine here). Not run on CPU.
 # `cpu`: the `metaavatar` suite on the default data on 2 cores (fit <= 60 s a subject, predict
-# <= 1 s a frame): narrower fields, fewer points and steps (capped per stage by max_steps;
-# the skinning steps are cheap, the SDF's with their second derivatives are not).
+# <= 1 s a frame): narrower fields, fewer points and epochs (the skinning steps are cheap, the
+# SDF's with their second derivatives are not, so the SDF stage is cut most).
 # `smoke`: the smoke suite (fit about 15 s, predict about 0.1 s a frame): a check
 # that the pipeline learns, not a reproduction.
 #
@@ -29,7 +29,9 @@
 #   n_bbox, n_bound           uniform box samples; of them, moved onto each box face
 #   batch                     frames per step (official 4)
 #   pretrain_epochs, cycle_epochs, sdf_epochs   the three stages, in passes over the frames
-#   max_steps                 [stage 1, stage 2, stage 3] caps on the steps (null: none, official)
+#                             (fractional below the official schedule; each stage's learning-rate
+#                             milestones sit at fractions of its steps, so a suite's `compute`
+#                             factor scales the whole schedule)
 #   lr_skin, lr_sdf           Adam learning rates (the SDF latent at 0.1 lr_sdf, official)
 #   triangle_removal          on (the official pipeline, as MetaAvatar's comparison ran it): the SDF
 #                             stage samples only triangles whose canonicalisation stretches no edge
@@ -61,10 +63,9 @@ scanimate:
     n_bound: 500
     sigma_body: 0.05
     batch: 4
-    pretrain_epochs: 80
-    cycle_epochs: 200
-    sdf_epochs: 1000
-    max_steps: null
+    pretrain_epochs: 80.0
+    cycle_epochs: 200.0
+    sdf_epochs: 1000.0
     lr_skin: 0.004
     lr_sdf: 0.004
     triangle_removal: "on"
@@ -87,10 +88,11 @@ scanimate:
     n_bound: 50
     sigma_body: 0.05
     batch: 2
-    pretrain_epochs: 80
-    cycle_epochs: 200
-    sdf_epochs: 1000
-    max_steps: [400, 120, 200]
+    # the official 80 / 200 / 1000 epochs cut to 400, 120 and 200 steps on the default data's
+    # 106 fine-tuning frames of a subject (53 steps an epoch at batch 2)
+    pretrain_epochs: 7.55
+    cycle_epochs: 2.26
+    sdf_epochs: 3.77
     lr_skin: 0.004
     lr_sdf: 0.004
     triangle_removal: "on"
@@ -113,10 +115,10 @@ scanimate:
     n_bound: 30
     sigma_body: 0.05
     batch: 2
-    pretrain_epochs: 80
-    cycle_epochs: 200
-    sdf_epochs: 1000
-    max_steps: [250, 80, 120]
+    # 250, 80 and 120 steps on the smoke subject's 22 fine-tuning frames (11 steps an epoch)
+    pretrain_epochs: 22.73
+    cycle_epochs: 7.273
+    sdf_epochs: 10.91
     lr_skin: 0.004
     lr_sdf: 0.004
     triangle_removal: "on"
