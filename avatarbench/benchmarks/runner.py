@@ -117,7 +117,7 @@ def expand_cells(suite: Suite, dataset, method_filter: list[str] | None = None) 
             continue
         cls = get_method(m["name"])
         # every value, defaults and the suite's extraction included: the key
-        params = resolve_params(cls, m["preset"], m["params"], extraction=suite.extraction,
+        params = resolve_params(cls, m["preset"], m["params"], extraction=suite.extraction, priors=suite.priors,
                                 compute=suite.entry_compute(m))
         task = task_for(cls.spec)
         protocol = task.protocol_name(suite)

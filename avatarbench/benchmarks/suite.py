@@ -14,7 +14,7 @@ __all__ = ["Suite", "SuiteEntry", "TableSpec", "load_suite", "load_suite_text", 
            "SuiteError", "default_label", "suite_entries"]
 
 _KNOWN_KEYS = {"name", "description", "dataset", "protocol", "methods", "budgets", "seeds", "eval_splits",
-               "eval_frame_stride", "tables", "registration", "extraction", "compute", "test_subjects"}
+               "eval_frame_stride", "tables", "registration", "extraction", "priors", "compute", "test_subjects"}
 # registration methods (LVD, chamfer-fit): their protocol and every how-many-th frame of each
 # test subject they register (fitting every frame of a long sequence adds little)
 _REGISTRATION_DEFAULTS = {"protocol": "lvd-registration-v1", "frame_stride": 1}
@@ -45,6 +45,9 @@ class Suite:
     # the mesh extraction of every implicit-surface method (keys of
     # `avatarbench.methods.params.ExtractionParameters`; those left out take its defaults)
     extraction: dict = field(default_factory=dict)
+    # the priors of every method that learns skinning (keys of
+    # `avatarbench.methods.params.PriorParameters`; those left out take its defaults)
+    priors: dict = field(default_factory=dict)
     # the factor on every learned method's schedule (`avatarbench.methods.params.scale_schedule`);
     # an entry's own ``compute`` multiplies it
     compute: float = 1.0
@@ -115,7 +118,7 @@ def suite_entries(suite: "Suite") -> list[SuiteEntry]:
     for m in suite.methods:
         try:
             cls = get_method(m["name"])
-            config = resolve_params(cls, m["preset"], m["params"], extraction=suite.extraction,
+            config = resolve_params(cls, m["preset"], m["params"], extraction=suite.extraction, priors=suite.priors,
                                     compute=suite.entry_compute(m))
             version, fits_on = cls.spec.version, cls.spec.fits_on
         except (MethodNotFound, ParameterError):
@@ -224,21 +227,25 @@ def _label_entries(methods: list[dict], source: str) -> None:
         seen[m["label"]] = i
 
 
-def _check_extraction(extraction, source: str) -> dict:
-    """A suite's `extraction:` checked as `ExtractionParameters` checks it (known keys, types,
-    ranges); returns the keys as given (the others keep their defaults)."""
+def _check_group(values, source: str, block: str) -> dict:
+    """A suite's `extraction:` or `priors:` checked as `ExtractionParameters` or
+    `PriorParameters` checks it (known keys, types, ranges); returns the keys as given (the
+    others keep their defaults)."""
+    import dataclasses
     from types import SimpleNamespace
 
-    from avatarbench.methods.params import ExtractionParameters, ParameterError, build_params
+    from avatarbench.methods.params import ExtractionParameters, ParameterError, PriorParameters, build_params
 
-    if not isinstance(extraction, dict):
-        raise SuiteError(f"{source}: extraction is a mapping (spacing_cm, components, coarse), got {extraction!r}")
-    owner = SimpleNamespace(Parameters=ExtractionParameters, spec=SimpleNamespace(name="extraction", presets={}))
+    group = {"extraction": ExtractionParameters, "priors": PriorParameters}[block]
+    if not isinstance(values, dict):
+        keys = ", ".join(f.name for f in dataclasses.fields(group))
+        raise SuiteError(f"{source}: {block} is a mapping ({keys}), got {values!r}")
+    owner = SimpleNamespace(Parameters=group, spec=SimpleNamespace(name=block, presets={}))
     try:
-        build_params(owner, extraction)
+        build_params(owner, values)
     except ParameterError as exc:
         raise SuiteError(f"{source}: {exc}") from exc
-    return dict(extraction)
+    return dict(values)
 
 
 def _check_compute(value, where: str) -> float:
@@ -291,7 +298,8 @@ def load_suite_text(text: str, source: str) -> Suite:
         _check_compute(m.get("compute", 1.0), f"{source}: method {m['name']!r}")
         methods.append({"preset": "smoke", "params": {}, "compute": 1.0, **m})
     _label_entries(methods, source)
-    extraction = _check_extraction(data.get("extraction") or {}, source)
+    extraction = _check_group(data.get("extraction") or {}, source, "extraction")
+    priors = _check_group(data.get("priors") or {}, source, "priors")
     compute = _check_compute(data.get("compute", 1.0), source)
     subjects = data.get("test_subjects")
     if subjects is not None and (not isinstance(subjects, list) or not subjects
@@ -322,5 +330,5 @@ def load_suite_text(text: str, source: str) -> Suite:
                  seeds=tuple(int(s) for s in data.get("seeds", [0])),
                  eval_splits=tuple(data.get("eval_splits", ["interpolation", "extrapolation"])),
                  tables=tuple(tables), source=source, registration=registration, eval_frame_stride=eval_stride,
-                 extraction=extraction, compute=compute,
+                 extraction=extraction, priors=priors, compute=compute,
                  test_subjects=None if subjects is None else tuple(subjects), text=text)

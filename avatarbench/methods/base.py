@@ -14,8 +14,8 @@ import numpy as np
 
 from avatarbench.datasets.frame import Frame
 from avatarbench.geometry import Mesh
-from avatarbench.methods.params import (EXTRACTION_KEYS, NoParameters, build_params, check_parameters_class,
-                                        owns_extraction, training_keys)
+from avatarbench.methods.params import (EXTRACTION_KEYS, PRIOR_KEYS, NoParameters, build_params,
+                                        check_parameters_class, learns_skinning, owns_extraction, training_keys)
 from avatarbench.methods.queries import AvatarQuery, ImageQuery, ScanQuery
 
 __all__ = ["MethodSpec", "Method", "SubjectData", "TrainData", "AvatarQuery", "ScanQuery", "ImageQuery",
@@ -210,12 +210,14 @@ class Method:
                             "`prepare` reads with training(...) and the others with inference(...)")
         check_parameters_class(cls.Parameters)
         spec = cls.__dict__.get("spec")
-        if spec is not None and owns_extraction(cls):  # the suite's `extraction:` sets these, never a preset
+        for owned, keys, block in ((owns_extraction, EXTRACTION_KEYS, "extraction"), (learns_skinning, PRIOR_KEYS, "priors")):
+            if spec is None or not owned(cls):  # the suite's `extraction:` and `priors:` set these, never a preset
+                continue
             for preset, values in spec.presets.items():
-                set_here = sorted(set(values) & set(EXTRACTION_KEYS))
+                set_here = sorted(set(values) & set(keys))
                 if set_here:
                     raise TypeError(f"{cls.__qualname__}: preset {preset!r} sets {', '.join(set_here)}, which belong to "
-                                    "the harness's extraction (a suite's `extraction:`); remove them from the preset")
+                                    f"the harness's {block} (a suite's `{block}:`); remove them from the preset")
 
     @property
     def registration_stages(self) -> tuple[str, ...]:

@@ -31,7 +31,7 @@ import numpy as np
 from avatarbench.geometry import Mesh, NormalisingCube, sample_surface
 from avatarbench.methods.base import Method, SubjectData, TrainData
 from avatarbench.methods.nn.progress import progress
-from avatarbench.methods.params import ExtractionParameters, inference, parameters, training
+from avatarbench.methods.params import ExtractionParameters, PriorParameters, inference, parameters, training
 from avatarbench.methods.queries import AvatarQuery
 
 if TYPE_CHECKING:
@@ -52,7 +52,7 @@ def load_presets(method: str) -> dict[str, dict[str, Any]]:
 
 
 @parameters
-class CanonicalSDFParameters(ExtractionParameters):
+class CanonicalSDFParameters(ExtractionParameters, PriorParameters):
     """The keys MetaAvatar and its ablations share (``methods/presets/metaavatar.yaml`` says
     what each is). Training keys are those `CanonicalSDFAvatar.prepare` reads: the networks,
     the skinning networks, the samples per frame and Alg. 2; the per-subject fine-tuning is
@@ -66,7 +66,6 @@ class CanonicalSDFParameters(ExtractionParameters):
     skinning_batch: int = training()
     skinning_points: int = training()
     skinning_lr: float = training()
-    skinning_body_prior: bool = training(False)
     skinning_max_frames: int | None = training(400)  # training frames sampled for them; None: every one
     skinning_validation: Literal["none", "subjects"] = training("none")  # model selection: `_skinning_for`
     skinning_val_share: float = training(0.2)  # share of the training subjects held out for it

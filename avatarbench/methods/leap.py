@@ -32,7 +32,7 @@ import numpy as np
 from avatarbench.geometry import Mesh
 from avatarbench.methods.base import Method, MethodSpec, SubjectData, TrainData
 from avatarbench.methods.nn.progress import progress
-from avatarbench.methods.params import ExtractionParameters, inference, parameters, training
+from avatarbench.methods.params import ExtractionParameters, PriorParameters, inference, parameters, training
 from avatarbench.methods.presets import load_presets
 from avatarbench.methods.queries import AvatarQuery
 
@@ -46,7 +46,7 @@ CITATION = ("Mihajlovic, Zhang, Black, Tang. LEAP: Learning Articulated Occupanc
 
 
 @parameters
-class LEAPParameters(ExtractionParameters):
+class LEAPParameters(ExtractionParameters, PriorParameters):
     """LEAP's networks, sampling and schedules (presets/leap.yaml says what each key is)."""
 
     # skinning networks (official configurations/{fwd,inv}_lbs.yml)
@@ -141,7 +141,8 @@ def _box_samples(mesh: Mesh, n: int, uniform_share: float, padding: float, sigma
 @dataclass(frozen=True, eq=False)
 class _BodyData:
     """What LEAP knows of a subject: rest body vertices (for the weights of canonical points),
-    the encoder's subset of them, rest offsets of the joints, the cloth one-hot."""
+    the encoder's subset of them, rest offsets of the joints, the cloth one-hot, the body's
+    faces and (with ``skinning_body_prior``) the rest body's weights prior."""
 
     rest_vertices: np.ndarray
     encoder_vertices: np.ndarray
@@ -149,6 +150,8 @@ class _BodyData:
     cloth: np.ndarray
     weights: np.ndarray
     tree: Any
+    faces: np.ndarray | None = None
+    rest_prior: Any = None
 
 
 @dataclass(eq=False)
@@ -177,6 +180,11 @@ class _FrameData:
     inverse_weights: np.ndarray | None = None
     unskinned: np.ndarray | None = None
     cycle: np.ndarray | None = None
+    # with skinning_body_prior: the body prior's weights at the posed, body, canonical and rest pools
+    posed_prior: np.ndarray | None = None
+    body_prior: np.ndarray | None = None
+    canonical_prior: np.ndarray | None = None
+    rest_prior: np.ndarray | None = None
 
 
 class LEAP(Method):
@@ -209,8 +217,9 @@ class LEAP(Method):
 
         p = self.params
         torch.manual_seed(self.seed)
-        self._inverse = InverseLBS(N_PARTS, p.lbs_hidden, p.lbs_pn_dim, p.lbs_trans_dim).to(self.device)
-        self._forward = ForwardLBS(N_PARTS, p.lbs_hidden, p.lbs_pn_dim).to(self.device)
+        prior = p.skinning_body_prior  # the networks start as the prior they correct
+        self._inverse = InverseLBS(N_PARTS, p.lbs_hidden, p.lbs_pn_dim, p.lbs_trans_dim, zero_last=prior).to(self.device)
+        self._forward = ForwardLBS(N_PARTS, p.lbs_hidden, p.lbs_pn_dim, zero_last=prior).to(self.device)
         self._occupancy = LEAPOccupancy(SMPL_PARENTS, len(CLOTH_TYPES), shape_dim=p.shape_dim,
                                         shape_hidden=p.shape_hidden, structure_dim=p.structure_dim,
                                         feature_len=p.feature_len, hidden=p.onet_hidden).to(self.device)
@@ -247,9 +256,13 @@ class LEAP(Method):
         if self._encoder_index is not None and len(self._encoder_index) and self._encoder_index.max() >= len(w):
             raise ValueError(f"subject {subject.subject_id}: a body of {len(w)} vertices, but the networks were "
                              f"prepared on a topology of at least {self._encoder_index.max() + 1}")
+        from avatarbench.methods.nn.skinning import BodyWeightsPrior
+
+        faces = np.asarray(subject.faces)
+        rest_prior = BodyWeightsPrior(rest_v, faces, w) if self.params.skinning_body_prior else None
         return _BodyData(rest_v, rest_v[self._encoder_index].astype(np.float32),
                          rel_joints(rest_j, SMPL_PARENTS).astype(np.float32), cloth_one_hot(subject.cloth_type),
-                         w.astype(np.float32), cKDTree(rest_v))
+                         w.astype(np.float32), cKDTree(rest_v), faces, rest_prior)
 
     def _choose_encoder_vertices(self, n_vertices: int) -> None:
         n = self.params.encoder_points
@@ -281,12 +294,20 @@ class LEAP(Method):
                           p.uniform_share, p.points_padding, p.surface_sigma, rng)
         with torch.no_grad():
             rotations = axis_angle_to_matrix(torch.as_tensor(frame.pose, dtype=torch.float64)).numpy()
+        priors = {}
+        if body.rest_prior is not None:  # the prior's weights at every pool point, computed once like the labels
+            from avatarbench.methods.nn.skinning import BodyWeightsPrior
+
+            posed_prior = BodyWeightsPrior(posed_body, frame.body.faces, body.weights)
+            priors = {"posed_prior": posed_prior(pp), "body_prior": posed_prior(bp),
+                      "canonical_prior": body.rest_prior(cp), "rest_prior": body.rest_prior(rp)}
+            priors = {k: v.astype(np.float32) for k, v in priors.items()}
         return _FrameData(body, pp, inside(posed, pp).astype(np.float32), posed_w, cp,
                           inside(frame.canonical, cp).astype(np.float32), canonical_w,
                           posed_body[self._encoder_index].astype(np.float32),
                           _without_translation(frame.bone_transforms, transl).astype(np.float32),
                           rotations.astype(np.float32), bp, body.weights[posed_tree.query(bp)[1]], rp,
-                          body.weights[body.tree.query(rp)[1]])
+                          body.weights[body.tree.query(rp)[1]], **priors)
 
     def _subject_frames(self, subject: SubjectData, frames, rng: np.random.Generator) -> list[_FrameData]:
         if not frames:
@@ -300,7 +321,7 @@ class LEAP(Method):
         (with ``skinning``, half of them from the body pools instead)."""
         out: dict[str, list] = {k: [] for k in ("pp", "po", "pw", "cp", "co", "cw", "inv", "unsk", "cyc", "can_body",
                                                 "posed_body", "transforms", "rotations", "rel", "cloth", "bp", "bw",
-                                                "rp", "rw")}
+                                                "rp", "rw", "bprior", "rprior")}
         for fd in frames:
             i = rng.choice(len(fd.posed_points), n_posed, replace=False)
             j = rng.choice(len(fd.canonical_points), n_canonical, replace=False)
@@ -318,6 +339,9 @@ class LEAP(Method):
                 out["bw"].append(np.concatenate([fd.posed_weights[ic], fd.body_weights[k]]))
                 out["rp"].append(np.concatenate([fd.canonical_points[jc], fd.rest_points[r]]))
                 out["rw"].append(np.concatenate([fd.canonical_weights[jc], fd.rest_weights[r]]))
+                if fd.posed_prior is not None:
+                    out["bprior"].append(np.concatenate([fd.posed_prior[ic], fd.body_prior[k]]))
+                    out["rprior"].append(np.concatenate([fd.canonical_prior[jc], fd.rest_prior[r]]))
             if fd.inverse_weights is not None:
                 out["inv"].append(fd.inverse_weights[i])
                 out["unsk"].append(fd.unskinned[i])
@@ -351,16 +375,17 @@ class LEAP(Method):
         for _ in progress(range(p.lbs_steps), "leap: skinning networks"):
             b = self._stack([frames[i] for i in next(batches)], rng, p.n_posed, p.n_canonical, skinning=True)
             w_inv = self._inverse.weights(b["bp"], self._inverse.condition(b["can_body"], b["posed_body"],
-                                                                          b["transforms"]))
-            w_fwd = self._forward(b["rp"], b["can_body"])
+                                                                          b["transforms"]), b.get("bprior"))
+            w_fwd = self._forward(b["rp"], b["can_body"], b.get("rprior"))
             loss = weights_l1(w_inv, b["bw"]) + weights_l1(w_fwd, b["rw"])
             opt.zero_grad()
             loss.backward()
             opt.step()
 
         def forward_pass(b):
-            self._inverse.weights(b["bp"], self._inverse.condition(b["can_body"], b["posed_body"], b["transforms"]))
-            self._forward(b["rp"], b["can_body"])
+            self._inverse.weights(b["bp"], self._inverse.condition(b["can_body"], b["posed_body"], b["transforms"]),
+                                  b.get("bprior"))
+            self._forward(b["rp"], b["can_body"], b.get("rprior"))
 
         self._recalibrate(nets, frames, rng, forward_pass, skinning=True)
 
@@ -375,8 +400,9 @@ class LEAP(Method):
                 pts = self._tensor(fd.posed_points)[None]
                 can_body = self._tensor(fd.body.encoder_vertices)[None]
                 t = self._tensor(fd.transforms)[None]
-                w, c = self._inverse(pts, can_body, self._tensor(fd.posed_body)[None], t)
-                w_fwd = self._forward(c, can_body)
+                prior = None if fd.posed_prior is None else self._tensor(fd.posed_prior)[None]
+                w, c = self._inverse(pts, can_body, self._tensor(fd.posed_body)[None], t, prior)
+                w_fwd = self._forward(c, can_body, None if prior is None else fd.body.rest_prior.of_tensor(c))
                 fd.inverse_weights = w[0].cpu().numpy()
                 fd.unskinned = c[0].cpu().numpy()
                 fd.cycle = (w - w_fwd).abs().sum(-1, keepdim=True)[0].cpu().numpy()
@@ -522,8 +548,14 @@ class LEAP(Method):
         rotations = axis_angle_to_matrix(torch.as_tensor(query.pose, dtype=torch.float64)).float().to(self.device)
         for net in (self._inverse, self._forward, self._occupancy):
             net.eval()  # batch norm with its running statistics
+        from avatarbench.methods.nn.skinning import BodyWeightsPrior
+
+        # the body prior in the query's pose, on the translation-free body the networks see
+        posed_prior = (BodyWeightsPrior(np.asarray(body_vertices) - transl, body.faces, body.weights)
+                       if body.rest_prior is not None else None)
         with torch.no_grad():
-            return {"shift": self._tensor(transl), "transforms": t,
+            return {"shift": self._tensor(transl), "transforms": t, "posed_prior": posed_prior,
+                    "rest_prior": body.rest_prior,
                     "inverse": self._inverse.condition(can_body, posed_body, t),
                     "forward": self._forward.condition(can_body),
                     "features": self._occupancy.bone_features(can_body, rotations[None],
@@ -534,9 +566,10 @@ class LEAP(Method):
         from avatarbench.methods.nn.skinning import unskin
 
         x = (points.to(self.device, cond["shift"].dtype) - cond["shift"])[None]
-        w = self._inverse.weights(x, cond["inverse"])
+        prior_on = cond["posed_prior"] is not None
+        w = self._inverse.weights(x, cond["inverse"], cond["posed_prior"].of_tensor(x) if prior_on else None)
         c = unskin(x, w, cond["transforms"])
-        return w, c, self._forward.weights(c, cond["forward"])
+        return w, c, self._forward.weights(c, cond["forward"], cond["rest_prior"].of_tensor(c) if prior_on else None)
 
     def skinning(self, subject: SubjectData, query: AvatarQuery, points: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -33,7 +33,7 @@ from typing import Any, Literal, Mapping, Union, get_args, get_origin
 __all__ = ["ParameterError", "parameters", "training", "inference", "TRAINING", "INFERENCE", "NoParameters",
            "check_parameters_class", "parameter_types", "training_keys", "inference_keys", "build_params",
            "resolve_params", "ExtractionParameters", "EXTRACTION_KEYS", "owns_extraction", "schedule_keys",
-           "scale_schedule"]
+           "scale_schedule", "PriorParameters", "PRIOR_KEYS", "learns_skinning"]
 
 TRAINING, INFERENCE = "training", "inference"
 _KIND = "avatarbench.kind"  # the field metadata key holding TRAINING or INFERENCE
@@ -297,30 +297,36 @@ def build_params(method_cls: type, params: Mapping[str, Any], *, where: str = ""
 
 
 def resolve_params(method_cls: type, preset: str, overrides: Mapping[str, Any] | None = None, *,
-                   extraction: Mapping[str, Any] | None = None, compute: float = 1.0) -> dict[str, Any]:
+                   extraction: Mapping[str, Any] | None = None, priors: Mapping[str, Any] | None = None,
+                   compute: float = 1.0) -> dict[str, Any]:
     """A suite's parameters of a method: preset ``preset`` of ``method_cls.spec.presets`` with
     ``overrides`` on top, validated as `build_params` does. Returns every parameter's value,
     the declared defaults included (tuples as lists, as YAML writes them): a cell key hashed
     from them changes when a default does, so a changed default is never a stored result.
 
-    For a method whose surface the harness extracts (`owns_extraction`), ``extraction`` (the
-    suite's `extraction:`, keys of `ExtractionParameters`) sets the extraction keys, and
-    neither the preset nor ``overrides`` may: every such method of a suite extracts alike.
-    ``compute`` scales the schedule keys (`scale_schedule`) of the merged values, so the
-    returned values are what the method runs."""
+    The harness owns two groups of keys, which neither the preset nor ``overrides`` may set, so
+    that every method of a suite gets them alike: ``extraction`` (the suite's `extraction:`,
+    keys of `ExtractionParameters`) for a method whose surface it extracts (`owns_extraction`),
+    and ``priors`` (the suite's `priors:`, keys of `PriorParameters`) for a method that learns
+    skinning (`learns_skinning`). ``compute`` scales the schedule keys (`scale_schedule`) of the
+    merged values, so the returned values are what the method runs."""
     presets = method_cls.spec.presets
     if preset not in presets:
         raise ParameterError(f"method {method_cls.spec.name!r} has no preset {preset!r}; "
                              f"presets: {', '.join(presets)}")
     merged = {**presets[preset], **(overrides or {})}
-    if owns_extraction(method_cls):
+    for group, values, owned, block in ((ExtractionParameters, extraction, owns_extraction, "extraction"),
+                                        (PriorParameters, priors, learns_skinning, "priors")):
+        if not owned(method_cls):
+            continue
+        keys = [f.name for f in dataclasses.fields(group)]
         for where, given in ((f"preset {preset!r}", presets[preset]), ("the suite's params", overrides or {})):
-            set_here = sorted(set(given) & set(EXTRACTION_KEYS))
+            set_here = sorted(set(given) & set(keys))
             if set_here:
                 raise ParameterError(f"method {method_cls.spec.name!r} ({where}): {', '.join(set_here)} belong to the "
-                                     "harness's extraction; set them in the suite's `extraction:`, which every "
-                                     "implicit-surface method of the suite shares")
-        merged.update(extraction or {})
+                                     f"harness's {block}; set them in the suite's `{block}:`, which every method of "
+                                     "the suite shares")
+        merged.update(values or {})
     defaults = {f.name: f.default for f in dataclasses.fields(getattr(method_cls, "Parameters", NoParameters))
                 if f.default is not MISSING}
     merged = {**{k: v for k, v in defaults.items() if k in schedule_keys(method_cls)}, **merged}
@@ -358,6 +364,30 @@ class ExtractionParameters:
 
 
 EXTRACTION_KEYS = tuple(f.name for f in dataclasses.fields(ExtractionParameters))
+
+
+@parameters
+class PriorParameters:
+    """The priors the harness gives every method that learns skinning weights, so that no
+    method is ahead because of a prior the others lack: a suite's `priors:` sets these keys for
+    all of them (presets may not), and the values here are the default.
+
+    ``skinning_body_prior``: the skinning networks learn a correction of the weights of the
+    closest point on the body model's surface (`avatarbench.methods.nn.skinning.BodyWeightsPrior`,
+    softmax(network + log prior), the last layer zero at the start) instead of the weights
+    from scratch (False, as the MetaAvatar, LEAP and SCANimate papers)."""
+
+    skinning_body_prior: bool = training(False)
+
+
+PRIOR_KEYS = tuple(f.name for f in dataclasses.fields(PriorParameters))
+
+
+def learns_skinning(method_cls: type) -> bool:
+    """Whether the harness sets the method's priors (its ``Parameters`` derive from
+    `PriorParameters`)."""
+    cls = getattr(method_cls, "Parameters", None)
+    return isinstance(cls, type) and issubclass(cls, PriorParameters)
 
 
 def owns_extraction(method_cls: type) -> bool:

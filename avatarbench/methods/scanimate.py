@@ -40,7 +40,7 @@ import numpy as np
 from avatarbench.geometry import Mesh
 from avatarbench.methods.base import Method, MethodSpec, SubjectData
 from avatarbench.methods.nn.progress import progress
-from avatarbench.methods.params import ExtractionParameters, inference, parameters
+from avatarbench.methods.params import ExtractionParameters, PriorParameters, inference, parameters
 from avatarbench.methods.presets import load_presets
 from avatarbench.methods.queries import AvatarQuery
 
@@ -61,7 +61,7 @@ WRISTS, ANKLES = (20, 21), (7, 8)
 
 
 @parameters
-class SCANimateParameters(ExtractionParameters):
+class SCANimateParameters(ExtractionParameters, PriorParameters):
     """SCANimate's keys (``methods/presets/scanimate.yaml`` says what each is). All are read by
     `fit` / `predict` (there is no `prepare`)."""
 
@@ -121,7 +121,8 @@ def extremity_planes(rest_joints: np.ndarray) -> tuple[float, float, float]:
 @dataclass(eq=False)
 class _Frame:
     """A training frame, root-relative: posed clothed vertices, faces' normals and areas, the
-    posed body and its nearest-vertex tree, bone transforms and the inverse field's box."""
+    posed body and its nearest-vertex tree, bone transforms and the inverse field's box, and
+    (with ``skinning_body_prior``) the posed body's weights prior."""
 
     vertices: np.ndarray
     faces: np.ndarray
@@ -134,6 +135,7 @@ class _Frame:
     lo: np.ndarray
     hi: np.ndarray
     pose: np.ndarray
+    prior: Any = None
 
 
 class SCANimate(Method):
@@ -149,6 +151,7 @@ class SCANimate(Method):
     def __init__(self, seed: int = 0, device: str = "cpu", **params: Any):
         super().__init__(seed, device, **params)
         self.fwd = self.inv = self.sdf = None
+        self.rest_prior = None  # with skinning_body_prior: the rest body's weights, set by fit
         self.losses: dict[str, list[float]] = {}
 
     # ----- helpers ------------------------------------------------------------------------
@@ -185,6 +188,7 @@ class SCANimate(Method):
         from scipy.spatial import cKDTree
 
         from avatarbench.methods.nn.scanimate_networks import convex_triangles
+        from avatarbench.methods.nn.skinning import BodyWeightsPrior
 
         out = []
         for f in subject.frames:
@@ -196,8 +200,9 @@ class SCANimate(Method):
             pad = 0.2 * (hi - lo)
             faces = np.asarray(f.clothed.faces)
             convex = convex_triangles(verts, faces, mesh.vertex_normals())
+            prior = BodyWeightsPrior(body, f.body.faces, self.weights) if self.params.skinning_body_prior else None
             out.append(_Frame(verts, faces, convex, mesh.face_normals(), mesh.face_areas(), body, cKDTree(body),
-                              root_inv[None] @ f.bone_transforms, lo - pad, hi + pad, np.asarray(f.pose)))
+                              root_inv[None] @ f.bone_transforms, lo - pad, hi + pad, np.asarray(f.pose), prior))
         return out
 
     def _sample(self, fr: _Frame, n: int, rng: np.random.Generator, mask: np.ndarray | None = None):
@@ -221,12 +226,15 @@ class SCANimate(Method):
         lo = self._t(np.stack([frames[i].lo for i in idx]))[:, None]
         hi = self._t(np.stack([frames[i].hi for i in idx]))[:, None]
         z = self.latents[torch.as_tensor(idx, device=x.device)]
-        return self.inv(normalise_to_box(x, lo, hi), z), z
+        prior = (torch.stack([frames[i].prior.of_tensor(x[k]) for k, i in enumerate(idx)])
+                 if self.params.skinning_body_prior else None)
+        return self.inv(normalise_to_box(x, lo, hi), z, prior), z
 
     def _forward(self, x: "torch.Tensor") -> "torch.Tensor":
         from avatarbench.methods.nn.scanimate_networks import normalise_to_box
 
-        return self.fwd(normalise_to_box(x, self.box_lo, self.box_hi))
+        prior = self.rest_prior.of_tensor(x) if self.rest_prior is not None else None
+        return self.fwd(normalise_to_box(x, self.box_lo, self.box_hi), prior=prior)
 
     def _canonicalise(self, x, w, transforms):
         from avatarbench.methods.nn.scanimate_networks import apply_transforms, blend_transforms
@@ -241,6 +249,7 @@ class SCANimate(Method):
         import torch
 
         from avatarbench.methods.nn.scanimate_networks import PoseMaskedSDF, SkinningField, pose_map
+        from avatarbench.methods.nn.skinning import BodyWeightsPrior
 
         self._check_subject(subject)
         p = self.params
@@ -256,9 +265,11 @@ class SCANimate(Method):
         self.box_lo, self.box_hi = self._t(self.box_lo_np), self._t(self.box_hi_np)
         self.weights = np.asarray(subject.skinning_weights, dtype=np.float64)
         self.faces = np.asarray(subject.faces)
+        prior = p.skinning_body_prior  # the fields then correct the body's weights, starting as them
+        self.rest_prior = BodyWeightsPrior(self.rest_v, self.faces, self.weights) if prior else None
         frames = self._frames(subject)
-        self.fwd = SkinningField(p.skin_width, p.skin_frequencies, 0).to(self.device)
-        self.inv = SkinningField(p.skin_width, p.skin_frequencies, p.inv_latent).to(self.device)
+        self.fwd = SkinningField(p.skin_width, p.skin_frequencies, 0, zero_last=prior).to(self.device)
+        self.inv = SkinningField(p.skin_width, p.skin_frequencies, p.inv_latent, zero_last=prior).to(self.device)
         self.latents = torch.nn.Parameter(torch.randn(len(frames), p.inv_latent, device=self.device)
                                           / np.sqrt(max(p.inv_latent, 1)))
         self.sdf = PoseMaskedSDF(p.sdf_width, p.sdf_frequencies, p.sdf_latent).to(self.device)

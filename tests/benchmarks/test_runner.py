@@ -870,3 +870,32 @@ def test_test_subjects_runs_the_cells_of_those_held_out_subjects_only(tmp_path):
     assert {n: sorted(m["compute"] for m in compute.methods if m["name"] == n) for n in learned} == \
         dict.fromkeys(learned, [0.25, 0.5, 1.0, 2.0])
     assert compute.test_subjects == ("subject10", "subject13") and compute.tables[0].plot == "compute"
+
+
+def test_the_suite_sets_the_priors_of_every_method_that_learns_skinning(tmp_path):
+    from avatarbench.benchmarks.suite import suite_entries
+    from avatarbench.methods.params import PRIOR_KEYS, ParameterError, learns_skinning
+
+    learners = {"metaavatar", "mlp", "posenc", "siren", "leap", "scanimate"}
+    assert {name for name in method_table() if learns_skinning(get_method(name))} == learners
+    for name in learners:
+        for values in get_method(name).spec.presets.values():
+            assert not set(values) & set(PRIOR_KEYS), name
+    path = tmp_path / "priors.yaml"
+    base = ("name: x\nprotocol: metaavatar-cape-v1\ndataset: {name: synthetic-cape}\n"
+            "methods: [{name: metaavatar}, {name: leap}, {name: scanimate}, {name: nasa}]\n")
+    path.write_text(base + "priors: {skinning_body_prior: true}\n")
+    configs = {e.name: e.config for e in suite_entries(load_suite(path))}
+    assert [configs[n]["skinning_body_prior"] for n in ("metaavatar", "leap", "scanimate")] == [True] * 3
+    assert "skinning_body_prior" not in configs["nasa"]  # NASA's parts ride their bones: no skinning to learn
+    path.write_text(base)
+    assert [e.config["skinning_body_prior"] for e in suite_entries(load_suite(path))[:3]] == [False] * 3
+    path.write_text(base + "priors: {skinning_body_prior: 1}\n")
+    with pytest.raises(SuiteError, match="skinning_body_prior' must be bool"):
+        load_suite(path)
+    path.write_text(base.replace("[{name: metaavatar}, {name: leap}", "[{name: leap, params: {skinning_body_prior: true}}"))
+    with pytest.raises(ParameterError, match="skinning_body_prior belong to the harness's priors"):
+        expand_cells(load_suite(path), None)
+    # the fair suites set one prior for all; the paper suite none, as the papers
+    assert load_suite("metaavatar-cpu").priors == {"skinning_body_prior": True}
+    assert load_suite("metaavatar").priors == {"skinning_body_prior": False}

@@ -14,13 +14,15 @@ from avatarbench.testing import check_method
 pytestmark = pytest.mark.slow  # runs real pipelines end to end; `pytest -m "not slow"` skips it
 
 # enough steps for a surface near the body, few enough for CI
+# the body prior, as the CPU suites give it (`priors:`): 20 skinning steps learn little from scratch
 TINY_TRAINING = {"skinning_steps": 20, "static_iterations": 10, "meta_epochs": 2, "finetune_epochs": 2,
-                 "n_surface": 400, "n_off": 400, "spacing_cm": 4.7}
+                 "n_surface": 400, "n_off": 400, "spacing_cm": 4.7, "skinning_body_prior": True}
 
 
 # the ablations learn from scratch: they keep their smoke meta-learning schedule
 # (the SIREN ablation, the least stable, for longer: the tiny data make short epochs)
-SMOKE_SCHEDULE = {"skinning_steps": 20, "n_surface": 400, "n_off": 400, "spacing_cm": 3.5, "finetune_epochs": 8}
+SMOKE_SCHEDULE = {"skinning_steps": 20, "n_surface": 400, "n_off": 400, "spacing_cm": 3.5, "finetune_epochs": 8,
+                  "skinning_body_prior": True}
 
 
 @pytest.mark.parametrize("cls, overrides", [(MetaAvatar, TINY_TRAINING), (PoseMLP, SMOKE_SCHEDULE),

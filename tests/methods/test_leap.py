@@ -82,8 +82,10 @@ def fitted(tiny):
 
 @pytest.mark.slow
 def test_leap_passes_the_contract_check(data_dir):
+    # with the body prior, as the CPU suites run it (the `fitted` tests below learn from scratch)
     check_method(LEAP, data_dir=data_dir, overrides={"lbs_steps": 20, "occ_steps": 20, "fit_steps": 5,
-                                                     "spacing_cm": 6.0, "bn_recalibration": 4})
+                                                     "spacing_cm": 6.0, "bn_recalibration": 4,
+                                                     "skinning_body_prior": True})
 
 
 @pytest.mark.slow

@@ -270,3 +270,25 @@ def test_extraction_on_a_box_that_is_not_a_cube_keeps_the_spacing_and_the_shape(
 def test_component_policy_is_checked():
     with pytest.raises(ValueError, match="unknown component policy 'biggest'"):
         extract_mesh(lambda x: x.norm(dim=-1) - 0.5, spacing=0.1, components="biggest")
+
+
+def test_skinning_networks_with_a_body_prior_start_as_the_prior():
+    from avatarbench.methods.nn.leap_networks import ForwardLBS, InverseLBS
+    from avatarbench.methods.nn.scanimate_networks import SkinningField
+
+    torch.manual_seed(0)
+    points = torch.rand(2, 50, 3) - 0.5
+    prior = torch.softmax(5 * torch.randn(2, 50, 24), dim=-1)
+    field = SkinningField(32, 2, 8, zero_last=True)
+    w = field(points, torch.randn(2, 8), prior)
+    # softmax(0 + log(prior + 1e-4)): the prior, renormalised after the 1e-4 floor
+    torch.testing.assert_close(w, (prior + 1e-4) / (prior + 1e-4).sum(-1, keepdim=True), atol=1e-6, rtol=0)
+    body = torch.rand(2, 30, 3)
+    fwd = ForwardLBS(24, 32, 16, zero_last=True).eval()
+    torch.testing.assert_close(fwd(points, body, prior), (prior + 1e-4) / (prior + 1e-4).sum(-1, keepdim=True),
+                               atol=1e-6, rtol=0)
+    inv = InverseLBS(24, 32, 16, 8, zero_last=True).eval()
+    w_inv, _ = inv(points, body, body, torch.eye(4).expand(2, 24, 4, 4), prior)
+    torch.testing.assert_close(w_inv, (prior + 1e-4) / (prior + 1e-4).sum(-1, keepdim=True), atol=1e-6, rtol=0)
+    # without a prior, from scratch: not the prior
+    assert not torch.allclose(SkinningField(32, 2, 8)(points, torch.randn(2, 8)), prior, atol=0.05)

@@ -199,7 +199,8 @@ def test_resolve_params_merges_the_suites_overrides_and_names_bad_ones():
 def test_parameter_values_and_defaults_of_the_families():
     meta = get_method("metaavatar")(**get_method("metaavatar").spec.presets["smoke"]).params
     assert meta.meta_batch == meta.finetune_batch == 12  # meta_batch defaults to finetune_batch
-    assert meta.skinning_body_prior is True and meta.sdf_width == 64 and meta.inner_lr == 1e-5
+    # the body prior is the suite's (`priors:`), off unless a suite turns it on
+    assert meta.skinning_body_prior is False and meta.sdf_width == 64 and meta.inner_lr == 1e-5
     mlp = get_method("mlp")(**get_method("mlp").spec.presets["smoke"]).params
     assert (mlp.meta_batch, mlp.activation, mlp.geometric_init) == (3, "softplus", True)
     paper = get_method("posenc")(**get_method("posenc").spec.presets["paper"]).params

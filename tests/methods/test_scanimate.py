@@ -115,8 +115,10 @@ def test_bad_input_is_named():
 # ----- end to end (slow) ---------------------------------------------------------------------
 
 # enough skinning steps (cheap) for weights that canonicalise; few SDF steps (the costly part)
-# (5 fitting frames in batches of 2: 3 steps an epoch, so 150, 40 and 60 steps)
-TINY_TRAINING = {"pretrain_epochs": 50.0, "cycle_epochs": 13.34, "sdf_epochs": 20.0, "spacing_cm": 6.0}
+# (5 fitting frames in batches of 2: 3 steps an epoch, so 150, 40 and 60 steps). 60 SDF steps
+# leave pieces of the initial sphere around the body: the contract is checked on the body's piece
+TINY_TRAINING = {"pretrain_epochs": 50.0, "cycle_epochs": 13.34, "sdf_epochs": 20.0, "spacing_cm": 6.0,
+                 "components": "largest"}
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -133,7 +135,8 @@ def one_torch_thread():
 def test_scanimate_passes_the_contract_check(data_dir, tiny):
     from avatarbench.testing import check_method
 
-    check_method(SCANimate, data_dir=data_dir, overrides=TINY_TRAINING)
+    # with the body prior, as the CPU suites run it (the learning test below learns from scratch)
+    check_method(SCANimate, data_dir=data_dir, overrides={**TINY_TRAINING, "skinning_body_prior": True})
 
 
 @pytest.mark.slow
@@ -149,7 +152,10 @@ def test_scanimate_learns_the_clothed_surface_of_one_subject(tiny):
     body, shape = tiny.subject_body(sid)
     refs = [r for r in tiny.split_frames(sid, "finetune") if r.cloth_type == cloth]
     subject = SubjectData(sid, cloth, body, shape, tiny.skinning_weights, tiny.faces, tuple(tiny.load(r) for r in refs))
-    method = SCANimate(seed=0, **SCANimate.spec.presets["smoke"])
+    # smoke's steps on 5 frames (240, 80 and 120), the surface's largest piece: what ~200 steps
+    # learn of the body, without the remnants of the initial sphere that they leave elsewhere
+    method = SCANimate(seed=0, **{**SCANimate.spec.presets["smoke"], "pretrain_epochs": 80.0, "cycle_epochs": 26.67,
+                                  "sdf_epochs": 40.0, "components": "largest"})
     method.fit(subject)
     assert 0.5 < method.kept_share <= 1.0  # the removal drops some triangles, not most
     reference = BodyLBS()

@@ -16,6 +16,9 @@ description: Reference baselines, SIREN and Chamfer fitting at their smoke prese
 dataset: {name: synthetic-cape, preset: smoke, seed: 0, source: shipped}
 protocol: metaavatar-cape-v1
 extraction: {spacing_cm: 1.7, components: all, coarse: 4}  # SIREN's grid: cubic cells of 1.7 cm, every component
+# every method that learns skinning weights (the MetaAvatar family, LEAP, SCANimate) corrects
+# the body model's weights instead of learning them from scratch: so few CPU steps need the prior
+priors: {skinning_body_prior: true}
 methods:
   - {name: gt-oracle, preset: smoke}
   - {name: body-lbs, preset: smoke}

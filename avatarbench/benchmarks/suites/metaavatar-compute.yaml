@@ -13,6 +13,9 @@ description: Every learned avatar method at 0.25x-2x its cpu schedule on two hel
 dataset: {name: synthetic-cape, preset: default, seed: 0}
 protocol: metaavatar-cape-v1
 extraction: {spacing_cm: 1.7, components: all, coarse: 4}
+# every method that learns skinning weights (the MetaAvatar family, LEAP, SCANimate) corrects
+# the body model's weights instead of learning them from scratch: so few CPU steps need the prior
+priors: {skinning_body_prior: true}
 test_subjects: [subject10, subject13]
 methods:
   - {name: metaavatar, preset: cpu, compute: 0.25}

@@ -13,6 +13,8 @@ protocol: metaavatar-cape-v1
 # its surface on cubic cells of this side in world units, keeping every component: the official
 # reconstruction grid of MetaAvatar and SCANimate is 256 samples a side over about 2.2 m
 extraction: {spacing_cm: 0.85, components: all, coarse: 8}
+# every method that learns skinning weights learns them from scratch, as the papers
+priors: {skinning_body_prior: false}
 methods:
   - {name: metaavatar, preset: paper}
   - {name: mlp, preset: paper}

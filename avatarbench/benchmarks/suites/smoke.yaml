@@ -15,6 +15,9 @@ protocol: metaavatar-cape-v1
 # every implicit-surface method meshes its surface on cubic cells of this side in world units,
 # keeping every component (as the official NASA, LEAP and SCANimate code)
 extraction: {spacing_cm: 1.7, components: all, coarse: 4}
+# every method that learns skinning weights (the MetaAvatar family, LEAP, SCANimate) corrects
+# the body model's weights instead of learning them from scratch: so few CPU steps need the prior
+priors: {skinning_body_prior: true}
 methods:
   - {name: gt-oracle, preset: smoke}
   - {name: body-lbs, preset: smoke}

@@ -109,37 +109,46 @@ class CResnetBlock(nn.Module):
 class LBSNet(nn.Module):
     """The skinning decoder shared by both directions (official encoders.py:39-84): a point
     (B, T, 3) -> linear to ``hidden`` -> 3 conditional ResNet blocks -> CBN, ReLU -> linear to
-    ``n_parts`` -> softmax, conditioned on a body code (B, C) from `condition`."""
+    ``n_parts`` -> softmax, conditioned on a body code (B, C) from `condition`. ``zero_last``
+    zero-initialises the output layer: with a body prior the network starts as the prior."""
 
-    def __init__(self, c_dim: int, n_parts: int, hidden: int, pn_dim: int):
+    def __init__(self, c_dim: int, n_parts: int, hidden: int, pn_dim: int, zero_last: bool = False):
         super().__init__()
         self.point_encoder = ResnetPointNet(pn_dim, hidden)
         self.fc_p = nn.Linear(3, hidden)
         self.blocks = nn.ModuleList([CResnetBlock(c_dim, hidden) for _ in range(3)])
         self.bn = CBatchNorm(c_dim, hidden)
         self.fc_out = nn.Linear(hidden, n_parts)
+        if zero_last:
+            nn.init.zeros_(self.fc_out.weight)
+            nn.init.zeros_(self.fc_out.bias)
 
-    def weights(self, points: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
-        """Skinning weights (B, T, n_parts) of ``points`` (B, T, 3) under body codes (B, C)."""
+    def weights(self, points: torch.Tensor, code: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
+        """Skinning weights (B, T, n_parts) of ``points`` (B, T, 3) under body codes (B, C);
+        with ``prior`` weights (B, T, n_parts) the network's output corrects them
+        (`avatarbench.methods.nn.skinning.with_body_prior`)."""
+        from avatarbench.methods.nn.skinning import with_body_prior
+
         net = self.fc_p(points)
         for block in self.blocks:
             net = block(net, code)
-        return torch.softmax(self.fc_out(torch.relu(self.bn(net, code))), dim=-1)
+        return with_body_prior(self.fc_out(torch.relu(self.bn(net, code))), prior)
 
 
 class ForwardLBS(LBSNet):
     """Canonical points -> forward skinning weights, conditioned on the PointNet code of the
     canonical body's vertices (official modules.py:96-129; code size ``pn_dim``)."""
 
-    def __init__(self, n_parts: int = 24, hidden: int = 200, pn_dim: int = 100):
-        super().__init__(pn_dim, n_parts, hidden, pn_dim)
+    def __init__(self, n_parts: int = 24, hidden: int = 200, pn_dim: int = 100, zero_last: bool = False):
+        super().__init__(pn_dim, n_parts, hidden, pn_dim, zero_last)
 
     def condition(self, canonical_body: torch.Tensor) -> torch.Tensor:
         """The body code (B, pn_dim) of canonical body vertices (B, N, 3)."""
         return self.point_encoder(canonical_body)
 
-    def forward(self, points: torch.Tensor, canonical_body: torch.Tensor) -> torch.Tensor:
-        return self.weights(points, self.condition(canonical_body))
+    def forward(self, points: torch.Tensor, canonical_body: torch.Tensor, prior: torch.Tensor | None = None
+                ) -> torch.Tensor:
+        return self.weights(points, self.condition(canonical_body), prior)
 
 
 class InverseLBS(LBSNet):
@@ -148,8 +157,9 @@ class InverseLBS(LBSNet):
     top 3 x 4 rows, ``n_parts * 12 -> 100 -> 100 -> trans_dim`` with ReLUs (official
     modules.py:7-69)."""
 
-    def __init__(self, n_parts: int = 24, hidden: int = 200, pn_dim: int = 100, trans_dim: int = 80):
-        super().__init__(2 * pn_dim + trans_dim, n_parts, hidden, pn_dim)
+    def __init__(self, n_parts: int = 24, hidden: int = 200, pn_dim: int = 100, trans_dim: int = 80,
+                 zero_last: bool = False):
+        super().__init__(2 * pn_dim + trans_dim, n_parts, hidden, pn_dim, zero_last)
         self.fc_fwd = nn.Sequential(nn.Linear(n_parts * 12, 100), nn.ReLU(), nn.Linear(100, 100), nn.ReLU(),
                                     nn.Linear(100, trans_dim))
 
@@ -162,9 +172,9 @@ class InverseLBS(LBSNet):
                           self.fc_fwd(transforms[..., :3, :].reshape(b, -1))], dim=-1)
 
     def forward(self, points: torch.Tensor, canonical_body: torch.Tensor, posed_body: torch.Tensor,
-                transforms: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                transforms: torch.Tensor, prior: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Inverse weights (B, T, J) and the canonical points (B, T, 3) they unskin to."""
-        w = self.weights(points, self.condition(canonical_body, posed_body, transforms))
+        w = self.weights(points, self.condition(canonical_body, posed_body, transforms), prior)
         return w, unskin(points, w, transforms)
 
 

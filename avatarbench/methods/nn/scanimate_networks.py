@@ -77,9 +77,12 @@ def normalise_to_box(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> tor
 class SkinningField(nn.Module):
     """Skinning weights (B, N, 24) of points normalised to their box (B, N, 3): the encoded
     point (and a latent code (B, G) when ``latent_size`` > 0), an MLP ``in -> width x 3 -> 24``
-    with a skip into the third layer, leaky ReLU, softmax over the parts."""
+    with a skip into the third layer, leaky ReLU, softmax over the parts. With ``prior``
+    weights the output corrects them (`avatarbench.methods.nn.skinning.with_body_prior`;
+    ``zero_last`` zeroes the last layer so that the field starts as the prior)."""
 
-    def __init__(self, width: int = 256, n_frequencies: int = 4, latent_size: int = 0, n_parts: int = 24):
+    def __init__(self, width: int = 256, n_frequencies: int = 4, latent_size: int = 0, n_parts: int = 24,
+                 zero_last: bool = False):
         super().__init__()
         self.n_frequencies, self.latent_size = n_frequencies, latent_size
         d_in = 3 * (2 * n_frequencies + 1) + latent_size
@@ -87,14 +90,19 @@ class SkinningField(nn.Module):
         for layer in self.mlp.layers:  # init_net: N(0, 0.02) weights, zero biases
             nn.init.normal_(layer.weight, 0.0, 0.02)
             nn.init.zeros_(layer.bias)
+        if zero_last:
+            nn.init.zeros_(self.mlp.layers[-1].weight)
 
-    def forward(self, x_normalised: torch.Tensor, latent: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x_normalised: torch.Tensor, latent: torch.Tensor | None = None,
+                prior: torch.Tensor | None = None) -> torch.Tensor:
+        from avatarbench.methods.nn.skinning import with_body_prior
+
         h = scanimate_encoding(x_normalised, self.n_frequencies)
         if self.latent_size:
             if latent is None:
                 raise ValueError("this skinning field reads a latent code; none was given")
             h = torch.cat([h, latent[:, None, :].expand(-1, h.shape[1], -1)], -1)
-        return torch.softmax(self.mlp(h), dim=-1)
+        return with_body_prior(self.mlp(h), prior)
 
 
 def pose_map(parents: Sequence[int] = SMPL_PARENTS, n_traverse: int = 4, normalize: bool = True) -> torch.Tensor:

@@ -37,6 +37,7 @@ from avatarbench.methods.nn.mlp import MLP
 from avatarbench.methods.nn.progress import progress as progress_bar
 
 __all__ = ["InverseSkinningNet", "ForwardSkinningNet", "SkinningModel", "SkinningSample", "BodyWeightsPrior", "unskin",
+           "with_body_prior",
            "train_skinning", "SkinningRun", "validation_batches", "validation_loss", "SKINNING_LOSS_WEIGHTS"]
 
 SKINNING_LOSS_WEIGHTS = {"r": 1.0, "s": 1.0, "skin": 10.0}
@@ -50,7 +51,7 @@ def unskin(points: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor
     return torch.linalg.solve(blended[..., :3, :3], (points - blended[..., :3, 3])[..., None])[..., 0]
 
 
-def _with_prior(logits: torch.Tensor, prior: torch.Tensor | None) -> torch.Tensor:
+def with_body_prior(logits: torch.Tensor, prior: torch.Tensor | None) -> torch.Tensor:
     """softmax(logits + log(prior)): the network's output is a correction of the prior's
     weights (exactly the prior while the last layer is zero)."""
     if prior is not None:
@@ -64,7 +65,7 @@ class InverseSkinningNet(nn.Module):
     The network reads the point in each bone's rest frame, B_b^-1 x (J x 3 features): where
     bone b moves the point, that is its canonical position, so the input is locally
     pose-invariant (NASA's and LEAP's per-bone coordinates). With ``prior`` weights it learns
-    a correction of them (`_with_prior`)."""
+    a correction of them (`with_body_prior`)."""
 
     def __init__(self, n_parts: int = 24, width: int = 128, n_hidden: int = 3, zero_last: bool = False):
         super().__init__()
@@ -74,7 +75,7 @@ class InverseSkinningNet(nn.Module):
                 prior: torch.Tensor | None = None) -> torch.Tensor:
         inv = torch.linalg.inv(transforms)
         local = torch.einsum("bjrc,bnc->bnjr", inv[..., :3, :3], points) + inv[:, None, :, :3, 3]
-        return _with_prior(self.mlp(local.flatten(-2)), prior)
+        return with_body_prior(self.mlp(local.flatten(-2)), prior)
 
 
 class ForwardSkinningNet(nn.Module):
@@ -88,7 +89,7 @@ class ForwardSkinningNet(nn.Module):
         self.mlp = MLP(encoded_size(3, n_frequencies), width, n_hidden, n_parts, zero_last=zero_last)
 
     def forward(self, points: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
-        return _with_prior(self.mlp(positional_encoding(points, self.n_frequencies)), prior)
+        return with_body_prior(self.mlp(positional_encoding(points, self.n_frequencies)), prior)
 
 
 class SkinningModel(nn.Module):

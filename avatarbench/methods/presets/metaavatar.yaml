@@ -29,12 +29,14 @@
 # training, fewer fine-tuning epochs (each epoch is 9 steps on 108 frames, 2 in smoke).
 #
 # `smoke`: sized for a 2-core CPU (the whole smoke suite, every method, in under 10
-# minutes): narrower networks, far fewer iterations, skinning networks that correct the nearest
-# body point's weights (`skinning_body_prior`), and learning rates raised so that so few steps
+# minutes): narrower networks, far fewer iterations, and learning rates raised so that so few steps
 # move the weights at all (MetaAvatar's Alg. 2 only to 1e-5, a tenth of the ablations': the
 # hypernetwork's many outputs per weight move together). MetaAvatar meta-learns on depth points,
 # as `paper`; the ablations, which start from nothing, on the whole canonical surface. Numbers
-# from `smoke` are a check that the pipeline learns, not a reproduction.
+# from `smoke` are a check that the pipeline learns, not a reproduction. Whether the skinning
+# networks correct the body's weights (`skinning_body_prior`) is the suite's `priors:`, the same
+# for every method that learns skinning (LEAP and SCANimate too): on in `smoke`, `ci` and
+# `metaavatar-cpu`, off (as the paper) in `metaavatar`.
 #
 # Keys shared by all four methods:
 #   sdf_width, sdf_hidden       the SDF network (hidden width, number of hidden layers)
@@ -93,7 +95,6 @@ common:
     skinning_batch: 12
     skinning_points: 2048
     skinning_lr: 1.0e-4
-    skinning_body_prior: false
     skinning_max_frames: null    # every training frame, as the official loader (data/cape_corr.py:160-170)
     n_surface: 5000
     n_off: 5000
@@ -112,7 +113,6 @@ common:
     skinning_batch: 8
     skinning_points: 1024
     skinning_lr: 1.0e-3
-    skinning_body_prior: true
     n_surface: 1500
     n_off: 1500
     meta_points: depth   # as paper: the depth is rendered anyway; carrying it costs < 1 s a prepare
