@@ -13,9 +13,10 @@
 
 Canonical points are normalised per subject to the cube [-1, 1]^3 by the bounding box of the
 subject's rest (canonical, unclothed) body, its largest side padded by 10 % as the official
-code pads it (data/cape_corr.py:620-633, the registered minimal body's coordinate range x 1.1). A subclass supplies the network (`build`, `field`, `adapt_groups`), may add a
-regulariser to the losses of Alg. 2 and fine-tuning (`field_and_regulariser`) and may replace
-the meta-learning (`meta_learn`).
+code pads it (data/cape_corr.py:620-633, the registered minimal body's coordinate range x
+1.1). A subclass supplies the network (`build`, `field`, `adapt_groups`), may add a regulariser
+to the losses of Alg. 2 and fine-tuning (`field_and_regulariser`) and may replace the
+meta-learning (`meta_learn`).
 """
 from __future__ import annotations
 
@@ -55,9 +56,9 @@ def load_presets(method: str) -> dict[str, dict[str, Any]]:
 class CanonicalSDFParameters(ExtractionParameters, PriorParameters):
     """The keys MetaAvatar and its ablations share (``methods/presets/metaavatar.yaml`` says
     what each is). Training keys are those `CanonicalSDFAvatar.prepare` reads: the networks,
-    the skinning networks, the samples per frame and Alg. 2; the per-subject fine-tuning is
-    inference keys, so changing it reuses the checkpoint. The mesh extraction
-    (`ExtractionParameters`) is the suite's."""
+    the skinning networks, the samples per frame and Alg. 2; the per-subject fine-tuning keys
+    are inference keys, so changing them reuses the checkpoint. The mesh extraction
+    (`ExtractionParameters`) and the skinning prior (`PriorParameters`) are the suite's."""
 
     sdf_width: int = training()
     sdf_hidden: int = training()

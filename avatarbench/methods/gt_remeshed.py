@@ -42,7 +42,7 @@ class GroundTruthRemeshed(Method):
                       status="reference", ranked=False,
                       presets={"smoke": {}, "cpu": {}, "paper": {}},
                       description="Floor of a grid-extracted method: the ground truth's own signed distance, "
-                                  "extracted by marching cubes at the methods' grid spacing.")
+                                  "extracted by marching cubes on the suite's grid, as every implicit method extracts.")
     Parameters = GroundTruthRemeshedParameters
 
     def fit(self, subject: SubjectData) -> None:
