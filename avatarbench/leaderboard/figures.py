@@ -177,17 +177,17 @@ def table_plots(spec: TableSpec, rows: pd.DataFrame, runs: pd.DataFrame, *, aggr
     """The plots a table asks for, from the rows it aggregates (`tables.table_rows`) and the
     runs, as (name, PNG bytes): one per metric for ``plot: budget`` and ``plot: bars`` (the
     table's values as bars), one for ``plot: convergence``, one per metric and column for
-    ``plot: compute`` (with the ``aggregated`` table and each row's ``fit_seconds``); none
-    without a plot or rows."""
+    ``plot: compute`` (with the ``aggregated`` table and each row's ``fit_seconds``; pairs
+    without a timed row are left out); none without a plot or rows."""
     from avatarbench.leaderboard.tables import aggregate
 
     if spec.plot is None or rows.empty:
         return []
-    if spec.plot == "compute":
+    if spec.plot == "compute":  # metric and column pairs with no timed row (nothing fitted) draw nothing
         agg = aggregate(rows, spec) if aggregated is None else aggregated
-        columns = list(dict.fromkeys(agg["column"]))
-        return [(f"{spec.name}-{m}-{c}", compute_plot(agg, runs, fit_seconds or {}, spec, m, c))
-                for m in spec.metrics for c in columns if ((agg["metric"] == m) & (agg["column"] == c)).any()]
+        pairs = [(m, c) for m in spec.metrics for c in dict.fromkeys(agg["column"])
+                 if len(compute_curve(agg, runs, fit_seconds or {}, m, c))]
+        return [(f"{spec.name}-{m}-{c}", compute_plot(agg, runs, fit_seconds or {}, spec, m, c)) for m, c in pairs]
     if spec.plot == "bars":
         agg = aggregate(rows, spec)
         return [(f"{spec.name}-{m}", bar_plot(agg, m, spec.title)) for m in spec.metrics if (agg["metric"] == m).any()]

@@ -181,10 +181,10 @@ class _FrameData:
     unskinned: np.ndarray | None = None
     cycle: np.ndarray | None = None
     # with skinning_body_prior: the body prior's weights at the posed, body, canonical and rest pools
-    posed_prior: np.ndarray | None = None
-    body_prior: np.ndarray | None = None
-    canonical_prior: np.ndarray | None = None
-    rest_prior: np.ndarray | None = None
+    posed_pool_prior: np.ndarray | None = None
+    body_pool_prior: np.ndarray | None = None
+    canonical_pool_prior: np.ndarray | None = None
+    rest_pool_prior: np.ndarray | None = None
 
 
 class LEAP(Method):
@@ -299,8 +299,8 @@ class LEAP(Method):
             from avatarbench.methods.nn.skinning import BodyWeightsPrior
 
             posed_prior = BodyWeightsPrior(posed_body, frame.body.faces, body.weights)
-            priors = {"posed_prior": posed_prior(pp), "body_prior": posed_prior(bp),
-                      "canonical_prior": body.rest_prior(cp), "rest_prior": body.rest_prior(rp)}
+            priors = {"posed_pool_prior": posed_prior(pp), "body_pool_prior": posed_prior(bp),
+                      "canonical_pool_prior": body.rest_prior(cp), "rest_pool_prior": body.rest_prior(rp)}
             priors = {k: v.astype(np.float32) for k, v in priors.items()}
         return _FrameData(body, pp, inside(posed, pp).astype(np.float32), posed_w, cp,
                           inside(frame.canonical, cp).astype(np.float32), canonical_w,
@@ -339,9 +339,9 @@ class LEAP(Method):
                 out["bw"].append(np.concatenate([fd.posed_weights[ic], fd.body_weights[k]]))
                 out["rp"].append(np.concatenate([fd.canonical_points[jc], fd.rest_points[r]]))
                 out["rw"].append(np.concatenate([fd.canonical_weights[jc], fd.rest_weights[r]]))
-                if fd.posed_prior is not None:
-                    out["bprior"].append(np.concatenate([fd.posed_prior[ic], fd.body_prior[k]]))
-                    out["rprior"].append(np.concatenate([fd.canonical_prior[jc], fd.rest_prior[r]]))
+                if fd.posed_pool_prior is not None:
+                    out["bprior"].append(np.concatenate([fd.posed_pool_prior[ic], fd.body_pool_prior[k]]))
+                    out["rprior"].append(np.concatenate([fd.canonical_pool_prior[jc], fd.rest_pool_prior[r]]))
             if fd.inverse_weights is not None:
                 out["inv"].append(fd.inverse_weights[i])
                 out["unsk"].append(fd.unskinned[i])
@@ -400,7 +400,7 @@ class LEAP(Method):
                 pts = self._tensor(fd.posed_points)[None]
                 can_body = self._tensor(fd.body.encoder_vertices)[None]
                 t = self._tensor(fd.transforms)[None]
-                prior = None if fd.posed_prior is None else self._tensor(fd.posed_prior)[None]
+                prior = None if fd.posed_pool_prior is None else self._tensor(fd.posed_pool_prior)[None]
                 w, c = self._inverse(pts, can_body, self._tensor(fd.posed_body)[None], t, prior)
                 w_fwd = self._forward(c, can_body, None if prior is None else fd.body.rest_prior.of_tensor(c))
                 fd.inverse_weights = w[0].cpu().numpy()

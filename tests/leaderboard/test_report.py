@@ -271,7 +271,7 @@ def test_fit_time_puts_each_rows_median_fitting_seconds_beside_its_scores(store,
 
 
 def test_the_compute_plot_draws_each_entry_at_its_fitting_seconds_one_line_per_method():
-    from avatarbench.leaderboard.figures import compute_curve, table_plots
+    from avatarbench.leaderboard.figures import compute_curve, compute_plot, table_plots
     from avatarbench.leaderboard.table_spec import TableSpec
 
     labels = ["nasa (compute=1)", "nasa (compute=2)", "leap", "body-lbs"]
@@ -287,5 +287,6 @@ def test_the_compute_plot_draws_each_entry_at_its_fitting_seconds_one_line_per_m
     plots = table_plots(spec, rows, runs, aggregated=agg, fit_seconds=seconds)
     assert [name for name, _ in plots] == ["q-chamfer_cm-interpolation", "q-chamfer_cm-extrapolation"]
     assert all(png.startswith(b"\x89PNG") for _, png in plots)
+    assert table_plots(spec, rows, runs, aggregated=agg, fit_seconds={}) == []  # nothing timed: no plot
     with pytest.raises(ValueError, match="no 'chamfer_cm' values with fitting seconds"):
-        table_plots(spec, rows, runs, aggregated=agg, fit_seconds={})
+        compute_plot(agg, runs, {}, spec, "chamfer_cm", "interpolation")
