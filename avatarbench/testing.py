@@ -11,8 +11,8 @@ query's body is; `predict` does not change the method (the same query twice give
 mesh); and two instances with the same seed agree. For a method whose surface the harness
 extracts (`avatarbench.methods.params.owns_extraction`), the grid spacing of
 `Method.extracted_mesh` is measured on every axis and must be the parameters' ``spacing_cm``
-within 1% (the method converted its normalisation to world units). Frames carry the observations the spec's
-``inputs`` ask for, as in the harness. A registration method (``spec.task`` ``"registration"``)
+within 1% (the method converted its normalisation to world units). Frames carry the
+observations the spec's ``inputs`` ask for, as in the harness. A registration method (``spec.task`` ``"registration"``)
 gets scan queries, an image method (``"image"``) one query per view, and each must return a
 `Registration` whose every stage is a valid mesh on the body topology, placed where the frame's
 body is. ``max_frames`` caps the queries checked (for image methods, views of one frame).

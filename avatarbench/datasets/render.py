@@ -9,8 +9,8 @@ hits pixel for pixel (depth to embree's float32 precision, tested).
 MetaAvatar's depth inputs: 250 x 250 pixels, focal length 250 px, principal point at the image
 centre, the camera 3 m from the body, the view yawing 45 degrees per test and fine-tuning frame;
 training frames are seen from a random rotation of the body, drawn anew on every visit by the
-method (`training_view_rotation`, `rotated_view_hits`). The depth image is unprojected with kornia and resampled to exactly 5000
-points, each with the normal of the triangle it hit.
+method (`training_view_rotation`, `rotated_view_hits`). The depth image is unprojected with
+kornia and resampled to exactly 5000 points, each with the normal of the triangle it hit.
 
 Camera convention (OpenCV): x right, y down, z forward; pixel (u, v) at column u, row v.
 """

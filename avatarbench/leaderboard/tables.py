@@ -222,8 +222,8 @@ def render_table(agg: pd.DataFrame, spec: TableSpec, *, fmt: str = "md", ranked:
         notes.append(ps_note)
     if spec.paired is not None:
         notes.append(paired_note(spec))
-    headers = [ps_header if m == "ps" else m if m in ("n", FITS_ON, FIT_SECONDS) else f"{m} {metric_info(m).arrow} {c}".strip()
-               for m, c in text.columns]
+    headers = [ps_header if m == "ps" else m if m in ("n", FITS_ON, FIT_SECONDS)
+               else f"{m} {metric_info(m).arrow} {c}".strip() for m, c in text.columns]
     if fmt == "csv":
         flat = text.copy()
         flat.columns = headers

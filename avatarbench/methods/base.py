@@ -210,14 +210,16 @@ class Method:
                             "`prepare` reads with training(...) and the others with inference(...)")
         check_parameters_class(cls.Parameters)
         spec = cls.__dict__.get("spec")
-        for owned, keys, block in ((owns_extraction, EXTRACTION_KEYS, "extraction"), (learns_skinning, PRIOR_KEYS, "priors")):
+        groups = ((owns_extraction, EXTRACTION_KEYS, "extraction"), (learns_skinning, PRIOR_KEYS, "priors"))
+        for owned, keys, block in groups:
             if spec is None or not owned(cls):  # the suite's `extraction:` and `priors:` set these, never a preset
                 continue
             for preset, values in spec.presets.items():
                 set_here = sorted(set(values) & set(keys))
                 if set_here:
-                    raise TypeError(f"{cls.__qualname__}: preset {preset!r} sets {', '.join(set_here)}, which belong to "
-                                    f"the harness's {block} (a suite's `{block}:`); remove them from the preset")
+                    raise TypeError(f"{cls.__qualname__}: preset {preset!r} sets {', '.join(set_here)}, which "
+                                    f"belong to the harness's {block} (a suite's `{block}:`); remove them from "
+                                    "the preset")
 
     @property
     def registration_stages(self) -> tuple[str, ...]:

@@ -218,7 +218,8 @@ class LEAP(Method):
         p = self.params
         torch.manual_seed(self.seed)
         prior = p.skinning_body_prior  # the networks start as the prior they correct
-        self._inverse = InverseLBS(N_PARTS, p.lbs_hidden, p.lbs_pn_dim, p.lbs_trans_dim, zero_last=prior).to(self.device)
+        self._inverse = InverseLBS(N_PARTS, p.lbs_hidden, p.lbs_pn_dim, p.lbs_trans_dim,
+                                   zero_last=prior).to(self.device)
         self._forward = ForwardLBS(N_PARTS, p.lbs_hidden, p.lbs_pn_dim, zero_last=prior).to(self.device)
         self._occupancy = LEAPOccupancy(SMPL_PARENTS, len(CLOTH_TYPES), shape_dim=p.shape_dim,
                                         shape_hidden=p.shape_hidden, structure_dim=p.structure_dim,

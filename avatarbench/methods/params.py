@@ -229,7 +229,8 @@ def scale_schedule(method_cls: type, values: Mapping[str, Any], factor: float) -
     integer count is rounded and kept at 1 or more (0 stays 0: a stage that is off stays off);
     None (no such stage) stays None."""
     if not (isinstance(factor, numbers.Real) and not isinstance(factor, bool) and factor > 0):
-        raise ParameterError(f"{_method_name(method_cls)}: the compute factor must be a positive number, got {factor!r}")
+        raise ParameterError(f"{_method_name(method_cls)}: the compute factor must be a positive number, "
+                             f"got {factor!r}")
     out = dict(values)
     if factor == 1:
         return out

@@ -93,8 +93,9 @@ def evaluate_grid(sdf: Callable[[torch.Tensor], torch.Tensor], *, lo=(-1.0, -1.0
     if coarse == factor:  # the coarsest grid may miss thin parts: also refine cells near zero
         crossing |= np.abs(corners).min(0) < 0.5 * np.linalg.norm(step_c)  # within reach for a metric SDF
     active = ndimage.binary_dilation(crossing, iterations=1)
-    fine = torch.nn.functional.interpolate(torch.as_tensor(coarse_values)[None, None], size=tuple(int(n) for n in shape),
-                                           mode="trilinear", align_corners=True)[0, 0].numpy()
+    fine = torch.nn.functional.interpolate(torch.as_tensor(coarse_values)[None, None],
+                                           size=tuple(int(n) for n in shape), mode="trilinear",
+                                           align_corners=True)[0, 0].numpy()
     # fine samples of active cells, including their far faces
     cells = active.repeat(factor, 0).repeat(factor, 1).repeat(factor, 2)  # fine cells of active cells
     mask = np.zeros(tuple(shape), dtype=bool)
@@ -216,12 +217,12 @@ def lattice_spacing(vertices: np.ndarray, *, line_share: float = 0.25) -> np.nda
     alone (in their units). Each marching-cubes vertex lies on a grid edge, so two of its three
     coordinates are grid-line values, shared by every vertex where the surface crosses that grid
     plane (tens to hundreds); the third is interpolated, repeated only by the mirror images of a
-    vertex on a symmetric surface (at most 8 for three mirror planes). Per axis, the values that at least ``line_share`` times the most shared value's
-    count of vertices share are taken as grid planes, and the median gap between neighbouring
-    ones is the spacing (planes that graze the surface's tips, with few vertices, leave wider
-    gaps, which the median ignores). A mesh posed after extraction (skinned) has no lattice:
-    the result is then meaningless, which is why `Method.extracted_mesh` returns the unposed
-    mesh."""
+    vertex on a symmetric surface (at most 8 for three mirror planes). Per axis, the values
+    that at least ``line_share`` times the most shared value's count of vertices share are
+    taken as grid planes, and the median gap between neighbouring ones is the spacing (planes
+    that graze the surface's tips, with few vertices, leave wider gaps, which the median
+    ignores). A mesh posed after extraction (skinned) has no lattice: the result is then
+    meaningless, which is why `Method.extracted_mesh` returns the unposed mesh."""
     v = np.asarray(vertices, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 3 or len(v) < 8:
         raise ValueError(f"lattice_spacing needs (V >= 8, 3) vertices, got shape {v.shape}")
