@@ -316,11 +316,10 @@ def resolve_params(method_cls: type, preset: str, overrides: Mapping[str, Any] |
         raise ParameterError(f"method {method_cls.spec.name!r} has no preset {preset!r}; "
                              f"presets: {', '.join(presets)}")
     merged = {**presets[preset], **(overrides or {})}
-    for group, values, owned, block in ((ExtractionParameters, extraction, owns_extraction, "extraction"),
-                                        (PriorParameters, priors, learns_skinning, "priors")):
+    for keys, values, owned, block in ((EXTRACTION_KEYS, extraction, owns_extraction, "extraction"),
+                                       (PRIOR_KEYS, priors, learns_skinning, "priors")):
         if not owned(method_cls):
             continue
-        keys = [f.name for f in dataclasses.fields(group)]
         for where, given in ((f"preset {preset!r}", presets[preset]), ("the suite's params", overrides or {})):
             set_here = sorted(set(given) & set(keys))
             if set_here:
@@ -330,7 +329,8 @@ def resolve_params(method_cls: type, preset: str, overrides: Mapping[str, Any] |
         merged.update(values or {})
     defaults = {f.name: f.default for f in dataclasses.fields(getattr(method_cls, "Parameters", NoParameters))
                 if f.default is not MISSING}
-    merged = {**{k: v for k, v in defaults.items() if k in schedule_keys(method_cls)}, **merged}
+    scheduled = schedule_keys(method_cls)  # their defaults are scaled too
+    merged = {**{k: v for k, v in defaults.items() if k in scheduled}, **merged}
     merged = scale_schedule(method_cls, merged, compute)
     built = build_params(method_cls, merged, where=f"preset {preset!r}" + (" with the suite's params" if overrides
                                                                           else ""))
