@@ -93,7 +93,10 @@ class SuiteEntry:
     method's ``name`` and ``preset``, ``config`` (every parameter's value: the preset, the
     suite's overrides and the code's defaults, as `avatarbench.methods.params.resolve_params`
     gives them), the method's spec ``version`` and ``fits_on``. All three are None where the
-    method cannot be loaded here: its stored cells are matched by name and preset only."""
+    method cannot be loaded here: its stored cells are matched by name and preset only.
+    ``scheduled``: whether the method declares a schedule (`methods.params.schedule_keys`: a
+    learned method, which the compute policy holds to one fit time); ``compute``: the entry's
+    own factor on it."""
 
     label: str
     name: str
@@ -101,6 +104,8 @@ class SuiteEntry:
     config: dict | None
     version: str | None
     fits_on: str | None = None
+    scheduled: bool | None = None
+    compute: float = 1.0
 
     def same_config(self, stored: dict) -> bool:
         """Whether a stored cell's parameters (its runs row's ``method_config``) are this
@@ -111,7 +116,7 @@ class SuiteEntry:
 def suite_entries(suite: "Suite") -> list[SuiteEntry]:
     """The suite's entries with their configurations resolved (`SuiteEntry`). A
     `SuiteError` names two entries that resolve to one configuration: they would be one cell."""
-    from avatarbench.methods.params import ParameterError, resolve_params
+    from avatarbench.methods.params import ParameterError, resolve_params, schedule_keys
     from avatarbench.methods.registry import MethodNotFound, get_method
 
     entries = []
@@ -120,10 +125,11 @@ def suite_entries(suite: "Suite") -> list[SuiteEntry]:
             cls = get_method(m["name"])
             config = resolve_params(cls, m["preset"], m["params"], extraction=suite.extraction, priors=suite.priors,
                                     compute=suite.entry_compute(m))
-            version, fits_on = cls.spec.version, cls.spec.fits_on
+            version, fits_on, scheduled = cls.spec.version, cls.spec.fits_on, bool(schedule_keys(cls))
         except (MethodNotFound, ParameterError):
-            config = version = fits_on = None
-        entries.append(SuiteEntry(m["label"], m["name"], m["preset"], config, version, fits_on))
+            config = version = fits_on = scheduled = None
+        entries.append(SuiteEntry(m["label"], m["name"], m["preset"], config, version, fits_on, scheduled,
+                                  float(m.get("compute", 1.0))))
     for i, a in enumerate(entries):
         for b in entries[i + 1:]:
             if a.name == b.name and a.preset == b.preset and a.config is not None and a.config == b.config:

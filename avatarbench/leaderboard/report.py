@@ -32,6 +32,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Protocol
 
+import numpy as np
 import pandas as pd
 
 from avatarbench.leaderboard.table_spec import TableSpec
@@ -103,6 +104,7 @@ class ReportTable:
     perceptual: dict | None = None
     fits_on: dict[str, str] | None = None  # row label -> what it fits on (tables whose rows are methods)
     fit_seconds: dict[str, float] | None = None  # row label -> median fit seconds per cell (``fit_time``)
+    fit_parity_rows: frozenset[str] = frozenset()  # the rows the compute policy holds to one fit time
 
     def render(self, fmt: str = "md") -> str:
         """The table in Markdown, LaTeX, HTML or CSV (`tables.FORMATS`), with a ``ps`` column
@@ -112,7 +114,9 @@ class ReportTable:
         return render_table(self.aggregated, self.spec, fmt=fmt, ranked=set(self.ranked),
                             row_order=list(self.row_order), perceptual=self.perceptual, fits_on=fits_on,
                             fits_on_note=_fits_on_note(fits_on),
-                            fit_seconds=self.fit_seconds if self.spec.fit_time else None)
+                            fit_seconds=self.fit_seconds if self.spec.fit_time else None,
+                            fit_seconds_note=(fit_time_note(self.fit_seconds, self.fit_parity_rows & shown)
+                                              if self.spec.fit_time and self.fit_seconds else None))
 
     def render_reported(self, fmt: str = "md") -> str | None:
         """The paper's own numbers printed beside this table (``reported``), or None."""
@@ -396,6 +400,28 @@ def fit_seconds_by_row(spec, runs: pd.DataFrame, timings: pd.DataFrame) -> dict[
     return {str(k): float(v) for k, v in by_row.items()}
 
 
+FIT_TIME_TOLERANCE = 0.2  # the compute policy's share either side of the learned rows' median fit time
+
+
+def fit_time_note(fit_seconds: dict[str, float], rows, tolerance: float = FIT_TIME_TOLERANCE) -> str | None:
+    """What a ``fit_time`` table's "fit s" column says about the compute policy
+    (docs/metrics.md, "Compute policy"): whether ``rows`` (the learned methods at their
+    presets' schedule) fit in the same wall time per cell, within ``tolerance`` either side of
+    their median, naming each row outside it. None with fewer than two such rows timed."""
+    timed = {r: fit_seconds[r] for r in sorted(rows) if r in fit_seconds}
+    if len(timed) < 2:
+        return None
+    median = float(np.median(list(timed.values())))
+    outside = {r: s for r, s in timed.items() if abs(s - median) > tolerance * median}
+    head = (f"fit s: each row's median seconds of fitting per cell; the compute policy holds the learned rows "
+            f"({', '.join(timed)}) to one fit time")
+    if not outside:
+        return (f"{head}: they span {min(timed.values()):.1f}-{max(timed.values()):.1f} s, within "
+                f"{tolerance:.0%} of their median {median:.1f} s")
+    named = ", ".join(f"{r} {s:.1f} s ({s / median:.2f}x)" for r, s in outside.items())
+    return f"{head}, within {tolerance:.0%} of their median {median:.1f} s; outside it: {named}"
+
+
 def fits_on_labels(entries, runs: pd.DataFrame) -> dict[str, str]:
     """Per suite entry label, what its method fits a subject on, as the "fits on" column
     shows it (`avatarbench.methods.base.FIT_INPUTS`): from the method's spec (the entry's
@@ -465,7 +491,8 @@ def suite_report(results: StoredResults, suite: SuiteDefinition, *, suite_note: 
                                   perceptual if spec.perceptual else None,
                                   fits_on if spec.rows == "method" else None,
                                   fit_seconds_by_row(spec, runs, timings) if spec.fit_time or spec.plot == "compute"
-                                  else None))
+                                  else None,
+                                  frozenset(e.label for e in entries if e.scheduled and e.compute == 1)))
     notes = ([f"{suite_note}; the tables follow the file as it is now"] if suite_note else [])
     notes += perceptual_notes
     other_config = _other_config_runs(results.runs, listed, suite)

@@ -191,13 +191,14 @@ FIT_SECONDS = "fit s"  # the column of each method row's median fitting seconds 
 def render_table(agg: pd.DataFrame, spec: TableSpec, *, fmt: str = "md", ranked: set[str] | None = None,
                  digits: int = 3, row_order: list | None = None, perceptual: dict | None = None,
                  fits_on: dict[str, str] | None = None, fits_on_note: str | None = None,
-                 fit_seconds: dict[str, float] | None = None) -> str:
+                 fit_seconds: dict[str, float] | None = None, fit_seconds_note: str | None = None) -> str:
     """Render an aggregated table; ``ranked`` names the rows that may be marked best;
     ``row_order`` (e.g. the suite's method order) orders the rows it names first;
     ``perceptual`` (a study's stored scores) adds the ``ps`` column (`perceptual_column`);
     ``fits_on`` (row -> what it fits on) adds the first column, "fits on", and
     ``fits_on_note`` says what it means beneath; ``fit_seconds`` (row -> median fitting
-    seconds per cell) adds the column "fit s" before ``n``."""
+    seconds per cell) adds the column "fit s" before ``n``, and ``fit_seconds_note`` says
+    beneath whether the learned rows kept the compute policy (`report.fit_time_note`)."""
     if fmt not in FORMATS:
         raise ValueError(f"unknown table format {fmt!r}; use one of {', '.join(FORMATS)}")
     if agg.empty:
@@ -222,6 +223,8 @@ def render_table(agg: pd.DataFrame, spec: TableSpec, *, fmt: str = "md", ranked:
         notes.append(ps_note)
     if spec.paired is not None:
         notes.append(paired_note(spec))
+    if fit_seconds is not None and fit_seconds_note:
+        notes.append(fit_seconds_note)
     headers = [ps_header if m == "ps" else m if m in ("n", FITS_ON, FIT_SECONDS)
                else f"{m} {metric_info(m).arrow} {c}".strip() for m, c in text.columns]
     if fmt == "csv":

@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Literal, Sequence
@@ -78,7 +79,9 @@ class CanonicalSDFParameters(ExtractionParameters, PriorParameters):
     # with meta_points: depth, a new random view on every visit of a training frame (the official
     # augmentation) or the frame's one seeded view: `_SubjectFrame`
     training_views: Literal["per-visit", "fixed"] = training("per-visit")
-    meta_epochs: int = training(schedule=True)
+    # Alg. 2's passes over the training frames; a fraction runs the first part of one more
+    # epoch's draws, so a compute factor can scale a 1-epoch schedule down (`modified_reptile`)
+    meta_epochs: float = training(schedule=True)
     inner_steps: int = training()
     inner_unit: Literal["passes", "steps"] = training()  # what inner_steps counts: see `inner_schedule`
     inner_lr: float = training()
@@ -516,14 +519,15 @@ class CanonicalSDFAvatar(Method):
         n_batches = -(-m // batch)
         return [np.arange(m)[(k % n_batches) * batch:(k % n_batches + 1) * batch] for k in range(p.inner_steps)]
 
-    def modified_reptile(self, frames: list[_SubjectFrame], rng: np.random.Generator, *, epochs: int,
+    def modified_reptile(self, frames: list[_SubjectFrame], rng: np.random.Generator, *, epochs: float,
                          inner_lr: float, outer_lr: float) -> list[float]:
         """Alg. 2: per outer iteration a random subject/cloth-type task, a random number M of its
         frames, the inner Adam steps of `inner_schedule` on mini-batches of them, then the outer
         Adam step (`meta_optimizer`, per-group rates kept) towards the result. The draws of an
         epoch are `grouped_epoch`'s, the official sampler's: each frame once per epoch. The
         frames' points are `fixed_samples` for the iteration (``meta_points: depth``) or drawn
-        at every inner step."""
+        at every inner step. A fractional ``epochs`` ends with the first share of one more
+        epoch's draws (at least one)."""
         from avatarbench.methods.nn.reptile import modified_reptile_step
 
         tasks: dict[str, list[_SubjectFrame]] = {}
@@ -533,8 +537,13 @@ class CanonicalSDFAvatar(Method):
         groups = self.adapt_groups(inner_lr)
         outer = self.meta_optimizer(outer_lr)
         history = []
-        for _ in progress(range(epochs), f"{self.spec.name}: Alg. 2 epochs"):
-            for g, members in grouped_epoch([len(tasks[name]) for name in names], rng):
+        whole = int(math.floor(epochs))
+        share = epochs - whole
+        for epoch in progress(range(whole + (share > 0)), f"{self.spec.name}: Alg. 2 epochs"):
+            draws = grouped_epoch([len(tasks[name]) for name in names], rng)
+            if epoch == whole:  # the fractional epoch
+                draws = draws[:max(1, round(share * len(draws)))]
+            for g, members in draws:
                 chosen = [tasks[names[g]][i] for i in members]
                 schedule = self.inner_schedule(len(chosen), rng)
                 fixed = self.fixed_samples(chosen, rng)

@@ -270,6 +270,25 @@ def test_fit_time_puts_each_rows_median_fitting_seconds_beside_its_scores(store,
         load_suite(path)
 
 
+def test_the_fit_time_note_names_the_learned_rows_outside_the_compute_policys_band():
+    from avatarbench.benchmarks.suite import load_suite, suite_entries
+    from avatarbench.leaderboard.report import fit_time_note
+
+    seconds = {"a": 10.0, "b": 11.0, "c": 12.0, "slow": 14.5, "fast": 7.9, "oracle": 0.1}
+    # median of a, b, c, slow, fast is 11 s: the band is 8.8-13.2 s
+    note = fit_time_note(seconds, {"a", "b", "c", "slow", "fast"})
+    assert "median 11.0 s; outside it: fast 7.9 s (0.72x), slow 14.5 s (1.32x)" in note
+    assert "oracle" not in note  # not a learned row: no schedule to hold
+    assert fit_time_note(seconds, {"a", "b", "c"}).endswith("span 10.0-12.0 s, within 20% of their median 11.0 s")
+    assert fit_time_note(seconds, {"a", "missing"}) is None  # one timed row: nothing to compare
+    # the rows held to it: the learned methods at their presets' own schedule, not the references
+    entries = {e.label: e for e in suite_entries(load_suite("metaavatar-compute"))}
+    held = {label for label, e in entries.items() if e.scheduled and e.compute == 1}
+    assert held == {"metaavatar (compute=1)", "siren (compute=1)", "posenc (compute=1)", "mlp (compute=1)",
+                    "nasa (compute=1)", "leap (compute=1)", "scanimate (compute=1)"}
+    assert entries["gt-remeshed"].scheduled is False
+
+
 def test_the_compute_plot_draws_each_entry_at_its_fitting_seconds_one_line_per_method():
     from avatarbench.leaderboard.figures import compute_curve, compute_plot, table_plots
     from avatarbench.leaderboard.table_spec import TableSpec

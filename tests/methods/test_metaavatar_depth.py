@@ -256,6 +256,25 @@ def test_an_alg2_epoch_draws_each_frame_once():
         assert len({frames[i].task for i in ids}) == 1
 
 
+def test_a_fractional_alg2_epoch_runs_the_first_share_of_one_more_epochs_draws():
+    frames = [fr for fr, _, _ in _depth_frames(8, task="a/x", n_points=100)] + \
+             [fr for fr, _, _ in _depth_frames(8, task="b/y", n_points=100, first_id=8)]
+
+    def draws(epochs):
+        method = _method(Recording, meta_points="depth", inner_steps=1, inner_unit="passes", meta_batch=50,
+                         n_surface=16)
+        method.modified_reptile(frames, np.random.default_rng(5), epochs=epochs, inner_lr=1e-5, outer_lr=1e-5)
+        return [tuple(ids) for ids, _, _, _ in method.calls]  # one call per draw (one pass, one batch)
+
+    two = draws(2)
+    one_and_a_half = draws(1.5)
+    # the same draws as two epochs up to the cut, which falls half-way through the second epoch's
+    first_epoch = next(k for k in range(1, len(two) + 1) if sorted(sum(two[:k], ())) == list(range(16)))
+    second = len(two) - first_epoch
+    assert one_and_a_half == two[:first_epoch + max(1, round(0.5 * second))]
+    assert len(draws(0.01)) == 1  # a sliver of an epoch is still one outer iteration
+
+
 def test_epoch_batches_cover_every_item_once_per_epoch():
     batches = epoch_batches(7, 3, np.random.default_rng(0))
     for _ in range(3):

@@ -306,6 +306,6 @@ def test_a_compute_factor_scales_every_schedule_length_and_nothing_else():
     # counts round and stay at 1 or more; a stage that is off stays off; fractional epochs stay fractional
     assert resolve_params(nasa, "cpu", compute=1e-6)["steps"] == 1
     assert resolve_params(leap, "cpu", {"bn_recalibration": 0, "fit_steps": 0}, compute=0.5)["fit_steps"] == 0
-    assert resolve_params(scanimate, "cpu", compute=0.5)["sdf_epochs"] == pytest.approx(3.77 / 2)
+    assert resolve_params(scanimate, "cpu", compute=0.5)["sdf_epochs"] == pytest.approx(2.8 / 2)
     with pytest.raises(ParameterError, match="compute factor must be a positive number"):
         resolve_params(nasa, "cpu", compute=0)

@@ -178,7 +178,12 @@ def test_scanimate_learns_the_clothed_surface_of_one_subject(tiny):
 
 def test_stage_steps_are_epochs_of_batches_so_a_scaled_schedule_keeps_its_shape():
     smoke = SCANimate(**SCANimate.spec.presets["smoke"])
-    # the smoke subject's 22 fitting frames in batches of 2: 11 steps an epoch
-    assert [smoke._steps(e, 22) for e in (22.73, 7.273, 10.91)] == [250, 80, 120]
+    # the smoke subject's 22 fitting frames in batches of 2: 11 steps an epoch; smoke's stages are
+    # the official 80 / 200 / 1000 epochs x 0.019
+    p = smoke.params
+    assert [p.pretrain_epochs / 80, p.cycle_epochs / 200, p.sdf_epochs / 1000] == pytest.approx([0.019] * 3)
+    assert [smoke._steps(e, 22) for e in (p.pretrain_epochs, p.cycle_epochs, p.sdf_epochs)] == [17, 42, 209]
     assert smoke._steps(10.91 * 4, 22) == 480 and smoke._steps(1e-3, 22) == 1
     assert smoke._steps(80.0, 5) == 240  # the official 80 epochs of 3 steps
+    cpu = SCANimate(**SCANimate.spec.presets["cpu"]).params  # the official shape too, x 0.0028
+    assert [cpu.pretrain_epochs / 80, cpu.cycle_epochs / 200, cpu.sdf_epochs / 1000] == pytest.approx([0.0028] * 3)

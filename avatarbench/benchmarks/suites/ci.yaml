@@ -2,9 +2,9 @@
 # the reference baselines, one learned avatar method (SIREN, the MetaAvatar family's cheapest
 # member with its own meta-learning) and Chamfer fitting for registration, all at their `smoke`
 # presets on the smoke synthetic-cape data, under MetaAvatar's and LVD's protocols. Sized for
-# under 5 minutes cold on two CPU cores (measured in docs/gate.md): SIREN meta-learns for 50
-# epochs instead of smoke's 100 (its prepare, about 60 s with the skinning networks, is most of
-# the cells' time), Anny's cache and the data take most of the rest; every fitting frame, every
+# under 5 minutes cold on two CPU cores (measured in docs/gate.md): SIREN's smoke prepare (50
+# epochs of Alg. 2, about 60 s with the skinning networks) is most of the cells' time, Anny's
+# cache and the data take most of the rest; every fitting frame, every
 # fourth query frame of each split, every eighth frame registered. Deterministic: fixed data and
 # method seeds; two runs into fresh results directories gave bit-identical gate values.
 # Timing tables are left out on purpose: wall seconds vary from machine to machine and are no
@@ -23,7 +23,7 @@ methods:
   - {name: gt-oracle, preset: smoke}
   - {name: body-lbs, preset: smoke}
   - {name: nearest-frame, preset: smoke}
-  - {name: siren, preset: smoke, params: {meta_epochs: 50}}
+  - {name: siren, preset: smoke}
   - {name: chamfer-fit, preset: smoke}
 registration: {protocol: lvd-registration-v1, frame_stride: 8}
 budgets: [all]

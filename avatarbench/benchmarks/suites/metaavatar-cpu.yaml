@@ -3,7 +3,9 @@
 # baselines and the reference baselines, at their `cpu` presets, on synthetic-cape `default`
 # (10 training subjects, 4 held-out subjects in coat, baggy, shortshort and longlong). The `cpu`
 # presets are far smaller than the papers' schedules: this tests the ordering of the methods on
-# more than one subject, it is not a reproduction of the paper's numbers.
+# more than one subject, it is not a reproduction of the paper's numbers. Each learned method's
+# `cpu` preset fits a subject in about 50 s on two cores (the compute policy, docs/metrics.md),
+# which the comparison table's note checks.
 # Budgets: every fine-tuning frame, every fifth and one per sequence (on this data `every-20` is
 # one per sequence: 20 frames per action). Every third query frame of each split is scored.
 # `gt-remeshed` is the Chamfer floor of that extraction spacing (docs/results/metaavatar.md).

@@ -15,12 +15,13 @@
 # prepare trains on the training subjects and fit continues on the subject's frames: fit_steps,
 # fit_batch and fit_lr are not in the paper or code (2000 steps of the same optimiser settings).
 #
-# `cpu`: the `metaavatar` suite on the default data (10 training subjects, 13,348-vertex meshes) on
-# a 2-core CPU, aiming at prepare about 10 minutes, fit under a minute, predict about 1 s a frame
-# (at the suite's 1.7 cm grid). Narrower networks, 512 body vertices for the PointNets, 200
-# training frames. Sized from step times measured on the smoke data (0.25 s a skinning or
-# occupancy step at these sizes, one thread on a loaded machine); run on the default data in
-# `metaavatar-cpu` (docs/results/metaavatar.md).
+# `cpu`: the `metaavatar-cpu` suite on the default data (10 training subjects, 13,348-vertex
+# meshes) on a 2-core CPU, aiming at prepare about 10 minutes and predict about 1 s a frame (at the
+# suite's 1.7 cm grid). Narrower networks, 512 body vertices for the PointNets, 200 training
+# frames. Fitting follows the compute policy (docs/metrics.md, "Compute policy": every learned
+# method of the suite about 50 s a subject): on subject10's 102 frames (2026-12-23, AMD EPYC, 2
+# cores) 200 fit steps took 56.6 s and 125 took 51.4 s, about 43 s of which is labelling each
+# frame's point pools, so 160.
 #
 # `smoke`: the smoke suite (about 30 s of CPU for prepare, a few s fit, about 0.5 s a frame): a
 # check that the pipeline learns, not a reproduction. Learning rates are raised (1e-3 for the
@@ -102,7 +103,7 @@ leap:
     encoder_points: 512
     max_frames: 200
     bn_recalibration: 20
-    fit_steps: 200
+    fit_steps: 160
     fit_batch: 8
     fit_lr: 1.0e-3
     box_padding_m: 0.08
@@ -131,7 +132,7 @@ leap:
     encoder_points: 256
     max_frames: null
     bn_recalibration: 20
-    fit_steps: 60
+    fit_steps: 320   # the smoke suite's ~16 s a subject (60 took 5.5 s, 200 11.1 s, 360 17.4-20.3 s)
     fit_batch: 4
     fit_lr: 1.0e-3
     box_padding_m: 0.08

@@ -26,17 +26,25 @@
 # `cpu`: `smoke`'s networks and rates on the `default` data (10 training subjects, 1,800 frames),
 # for the `metaavatar-cpu` suite on 2 CPU cores: Alg. 2 epochs cut so each method makes about as
 # many Alg. 2 iterations as in smoke (an epoch visits every training frame once), longer skinning
-# training, fewer fine-tuning epochs (each epoch is 9 steps on 108 frames, 2 in smoke).
+# training. The fine-tuning epochs (9 steps each on a subject's ~105 frames) are the compute
+# policy's (docs/metrics.md, "Compute policy"): every learned method of the suite fits a subject
+# in the same wall time, about 50 s on 2 cores. Measured on 2026-12-23 (AMD EPYC, 2 cores,
+# subject10's 102 frames) at 16 epochs: MetaAvatar 32.7 s, MLP 30.4, PosEnc 38.6, SIREN 32.8;
+# scaled to 24, 26, 21 and 24 epochs.
 #
-# `smoke`: sized for a 2-core CPU (the whole smoke suite, every method, in under 10
-# minutes): narrower networks, far fewer iterations, and learning rates raised so that so few steps
-# move the weights at all (MetaAvatar's Alg. 2 only to 1e-5, a tenth of the ablations': the
-# hypernetwork's many outputs per weight move together). MetaAvatar meta-learns on depth points,
-# as `paper`; the ablations, which start from nothing, on the whole canonical surface. Numbers
-# from `smoke` are a check that the pipeline learns, not a reproduction. Whether the skinning
-# networks correct the body's weights (`skinning_body_prior`) is the suite's `priors:`, the same
-# for every method that learns skinning (LEAP and SCANimate too): on in `smoke`, `ci` and
-# `metaavatar-cpu`, off (as the paper) in `metaavatar`.
+# `smoke`: sized for a 2-core CPU (the whole smoke suite, every method, in under 10 minutes):
+# narrower networks, far fewer iterations, and learning rates raised so that so few steps move
+# the weights at all (MetaAvatar's Alg. 2 only to 1e-5, a tenth of the ablations': the
+# hypernetwork's many outputs per weight move together). Fine-tuning takes about 16 s a subject
+# for every learned method of the smoke suite (the compute policy; at 48 epochs MetaAvatar took
+# 15-17 s and PosEnc 19.8, so 40; the MLP 23.6 s at 72, so 54); the ablations' Alg. 2 epochs are
+# cut so that the suite stays under 10 minutes (`prepare` is not held to one time:
+# docs/metrics.md). MetaAvatar meta-learns on depth points, as `paper`; the ablations, which
+# start from nothing, on the whole canonical surface. Numbers from `smoke` are a check that the
+# pipeline learns, not a reproduction. Whether the skinning networks correct the body's weights
+# (`skinning_body_prior`) is the suite's `priors:`, the same for every method that learns
+# skinning (LEAP and SCANimate too): on in `smoke`, `ci` and `metaavatar-cpu`, off (as the
+# paper) in `metaavatar`.
 #
 # Keys shared by all four methods:
 #   sdf_width, sdf_hidden       the SDF network (hidden width, number of hidden layers)
@@ -122,7 +130,7 @@ common:
   cpu: &common_cpu
     <<: *common_smoke
     skinning_steps: 2000   # 10 training subjects: more frames to cover than smoke's two
-    finetune_epochs: 16    # every frame of `default` is 108 fine-tuning frames: 9 steps an epoch
+    finetune_epochs: 24    # the compute policy's ~50 s a subject (MetaAvatar, SIREN; the MLP and PosEnc set their own)
 
 metaavatar:
   paper: &metaavatar_paper
@@ -134,7 +142,7 @@ metaavatar:
     static_inner_steps: 24
     static_inner_lr: 1.0e-4
     static_outer_lr: 1.0e-5
-    meta_epochs: 50
+    meta_epochs: 50.0
     inner_lr: 1.0e-6
     outer_lr: 1.0e-6
     hyper_hidden: 256
@@ -157,7 +165,7 @@ metaavatar:
     static_inner_steps: 6
     static_inner_lr: 1.0e-4
     static_outer_lr: 1.0e-3
-    meta_epochs: 10        # with inner / outer lr 1e-5: enough Alg. 2 steps to move the hypernetwork
+    meta_epochs: 10.0        # with inner / outer lr 1e-5: enough Alg. 2 steps to move the hypernetwork
     inner_steps: 2         # passes over M (1-40) frames in batches of 12: 4.4 Adam steps per iteration on average
     inner_unit: passes     # as paper
     inner_lr: 1.0e-5
@@ -178,7 +186,7 @@ metaavatar:
     static_inner_steps: 6
     static_inner_lr: 1.0e-4
     static_outer_lr: 1.0e-3
-    meta_epochs: 1         # 1,800 training frames: one epoch is about 2x smoke's 10 in Alg. 2 iterations
+    meta_epochs: 1.0         # 1,800 training frames: one epoch is about 2x smoke's 10 in Alg. 2 iterations
     inner_steps: 2
     inner_unit: passes
     inner_lr: 1.0e-5
@@ -202,7 +210,7 @@ ablation_paper: &ablation_paper
   <<: *common_paper
   sdf_width: 256
   sdf_hidden: 5
-  meta_epochs: 100
+  meta_epochs: 100.0
   inner_lr: 1.0e-4
   outer_lr: 1.0e-5
   finetune_lr: 1.0e-4
@@ -219,13 +227,13 @@ mlp:
     sdf_hidden: 2
     activation: softplus
     geometric_init: true
-    meta_epochs: 50        # half the paper's count: the MLP's softplus epochs are the smoke suite's costliest
+    meta_epochs: 25.0        # a quarter of the paper's count: the MLP's softplus epochs are the smoke suite's costliest
     meta_batch: 3
     inner_steps: 6
     inner_unit: steps      # 6 Adam steps in all: a pass over M (1-40) frames in batches of 3 is 7.2 steps on average
     inner_lr: 1.0e-4
     outer_lr: 2.0e-3
-    finetune_epochs: 72
+    finetune_epochs: 54    # the compute policy's ~17 s a subject
     finetune_lr: 1.0e-4
   cpu:
     <<: *common_cpu
@@ -234,12 +242,13 @@ mlp:
     sdf_hidden: 2
     activation: softplus
     geometric_init: true
-    meta_epochs: 5   # 1,800 training frames: about smoke's Alg. 2 iterations
+    meta_epochs: 5.0   # 1,800 training frames: about smoke's Alg. 2 iterations
     meta_batch: 3
     inner_steps: 6
     inner_unit: steps
     inner_lr: 1.0e-4
     outer_lr: 2.0e-3
+    finetune_epochs: 26   # the compute policy's ~50 s a subject
     finetune_lr: 1.0e-4
 
 posenc:
@@ -252,13 +261,13 @@ posenc:
     sdf_hidden: 2
     activation: softplus
     geometric_init: true
-    meta_epochs: 20
+    meta_epochs: 12.0
     meta_batch: 3
     inner_steps: 6
     inner_unit: steps      # 6 Adam steps in all: a pass over M (1-40) frames in batches of 3 is 7.2 steps on average
     inner_lr: 1.0e-4
     outer_lr: 2.0e-3
-    finetune_epochs: 48
+    finetune_epochs: 40    # the compute policy's ~16 s a subject (48 took 19.8 s)
     finetune_lr: 3.0e-4
   cpu:
     <<: *common_cpu
@@ -267,12 +276,13 @@ posenc:
     sdf_hidden: 2
     activation: softplus
     geometric_init: true
-    meta_epochs: 1   # 1,800 training frames: about smoke's Alg. 2 iterations
+    meta_epochs: 1.0   # 1,800 training frames: about smoke's Alg. 2 iterations
     meta_batch: 3
     inner_steps: 6
     inner_unit: steps
     inner_lr: 1.0e-4
     outer_lr: 2.0e-3
+    finetune_epochs: 21   # the compute policy's ~50 s a subject
     finetune_lr: 3.0e-4
 
 siren:
@@ -283,7 +293,7 @@ siren:
     meta_points: surface   # from phi* = 0 its few epochs keep what no view saw (docs/methods/metaavatar.md)
     sdf_width: 64
     sdf_hidden: 2
-    meta_epochs: 100
+    meta_epochs: 50.0
     meta_batch: 2
     inner_steps: 3
     inner_unit: steps      # 3 Adam steps in all: a pass over M (1-40) frames in batches of 2 is 10.5 steps on average
@@ -297,7 +307,7 @@ siren:
     meta_points: surface   # as smoke
     sdf_width: 64
     sdf_hidden: 2
-    meta_epochs: 5   # 1,800 training frames: about smoke's Alg. 2 iterations
+    meta_epochs: 5.0   # 1,800 training frames: about smoke's Alg. 2 iterations
     meta_batch: 2
     inner_steps: 3
     inner_unit: steps

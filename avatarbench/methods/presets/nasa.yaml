@@ -14,13 +14,14 @@
 # box of the uniform points (the mesh's bounding box scaled by 1.1, as the official extraction's).
 # Not run on CPU: about 10 h on a V100 (supplementary Sec. 6).
 #
-# `cpu`: the `metaavatar` suite on the default data (13,348-vertex meshes) on 2 cores, aiming at
-# about 60 s of fitting per subject and about 1 s of prediction per frame: `smoke`'s step (its
-# cost does not depend on the mesh: about 0.09 s on one busy core) for 600 steps, 20k + 20k pooled
-# points per frame, the paper's-scale near-surface noise of 0.01 m, a 113^3 grid refined from
-# 29^3. On the default data, alone on 2 cores: fit 29 s (108 frames), predict 1.4 s a frame.
-# `smoke`: the smoke suite: 2 frames per step, 256 + 256 points and 256 part-term points, 400
-# steps at lr 5e-3 (50x the paper's, so that so few steps move the weights). Measured on the tiny
+# `cpu`: the `metaavatar-cpu` suite on the default data (13,348-vertex meshes) on 2 cores:
+# `smoke`'s step, 20k + 20k pooled points per frame, the paper's-scale near-surface noise of
+# 0.01 m, and the compute policy's fitting time (docs/metrics.md, "Compute policy": every learned
+# method of the suite about 50 s a subject): 600 steps took 40.3 s on subject10's 102 frames
+# (2026-12-23, AMD EPYC, 2 cores), so 740.
+# `smoke`: the smoke suite: 2 frames per step, 256 + 256 points and 256 part-term points, 500
+# steps at lr 5e-3 (50x the paper's, so that so few steps move the weights); 500 for the smoke
+# suite's ~17 s a subject (400 took 12.9 s, 540 18.5 s). Measured on the tiny
 # data's coat subject (extrapolation IoU; the unclothed body's is 0.82): 0.66-0.67 as set here,
 # 0.67-0.71 with 800 steps, 0.51-0.58 with 800 steps of half the points, 0.58-0.67 with 400 steps
 # of 4 frames at 3e-3, 0.37-0.42 with max blending. 4096 + 4096 pooled points per frame and
@@ -54,7 +55,7 @@ nasa:
     blend: softmax
     soft_blend: 5.0
     width: 40
-    steps: 400
+    steps: 500
     batch: 2
     lr: 5.0e-3
     n_uniform: 256
@@ -73,7 +74,7 @@ nasa:
     blend: softmax
     soft_blend: 5.0
     width: 40
-    steps: 600
+    steps: 740
     batch: 2
     lr: 5.0e-3
     n_uniform: 256

@@ -11,11 +11,14 @@
 # SDF 512 wide with a 343 bottleneck, 64-d latent; batch 4; 5000 triangles in the smoothness
 # term; 5000 + 5000 near-surface and 2000 box points, 500 per box face; sigma 0.05 m; the
 # official reconstruction grid 256^3 (octree there, coarse to fine here). Not run on CPU.
-# `cpu`: the `metaavatar` suite on the default data on 2 cores (fit <= 60 s a subject, predict
-# <= 1 s a frame): narrower fields, fewer points and epochs (the skinning steps are cheap, the
-# SDF's with their second derivatives are not, so the SDF stage is cut most).
-# `smoke`: the smoke suite (fit about 15 s, predict about 0.1 s a frame): a check
-# that the pipeline learns, not a reproduction.
+# `cpu`: the `metaavatar-cpu` suite on the default data on 2 cores (predict <= 1 s a frame):
+# narrower fields and fewer points; the official 80 / 200 / 1000 epochs scaled as a whole to the
+# compute policy's fitting time (docs/metrics.md, "Compute policy": every learned method of the
+# suite about 50 s a subject): x 0.0028 took 50.6 s on subject10's 102 frames (2026-12-23, AMD
+# EPYC, 2 cores).
+# `smoke`: the smoke suite (predict about 0.1 s a frame), the official epochs x 0.019 for the
+# smoke suite's ~17 s a subject (x 0.0198 took 18.5 s): a check that the pipeline learns, not a
+# reproduction.
 #
 # Keys:
 #   skin_width, skin_frequencies, inv_latent    the skinning fields: width, encoding degree,
@@ -88,11 +91,11 @@ scanimate:
     n_bound: 50
     sigma_body: 0.05
     batch: 2
-    # the official 80 / 200 / 1000 epochs cut to 400, 120 and 200 steps on the default data's
-    # 106 fine-tuning frames of a subject (53 steps an epoch at batch 2)
-    pretrain_epochs: 7.55
-    cycle_epochs: 2.26
-    sdf_epochs: 3.77
+    # the official 80 / 200 / 1000 epochs x 0.0028: on ~105 fitting frames (53 steps an epoch at
+    # batch 2) about 12, 30 and 150 steps
+    pretrain_epochs: 0.224
+    cycle_epochs: 0.56
+    sdf_epochs: 2.8
     lr_skin: 0.004
     lr_sdf: 0.004
     triangle_removal: "on"
@@ -115,10 +118,11 @@ scanimate:
     n_bound: 30
     sigma_body: 0.05
     batch: 2
-    # 250, 80 and 120 steps on the smoke subject's 22 fine-tuning frames (11 steps an epoch)
-    pretrain_epochs: 22.73
-    cycle_epochs: 7.273
-    sdf_epochs: 10.91
+    # the official 80 / 200 / 1000 epochs x 0.019: 17, 42 and 209 steps on the smoke subject's 22
+    # fine-tuning frames (11 steps an epoch)
+    pretrain_epochs: 1.52
+    cycle_epochs: 3.8
+    sdf_epochs: 19.0
     lr_skin: 0.004
     lr_sdf: 0.004
     triangle_removal: "on"
