@@ -23,7 +23,7 @@
 # cores) 200 fit steps took 56.6 s and 125 took 51.4 s, about 43 s of which is labelling each
 # frame's point pools, so 160.
 #
-# `smoke`: the smoke suite (about 30 s of CPU for prepare, a few s fit, about 0.5 s a frame): a
+# `smoke`: the smoke suite (about 30 s of CPU for prepare, a 16 s fit, about 0.5 s a frame): a
 # check that the pipeline learns, not a reproduction. Learning rates are raised (1e-3 for the
 # skinning networks and fitting, 3e-3 for the occupancy network: on the tiny data, 3e-3 gave IoU
 # 0.78 against 0.75 at 1e-3 in the same 250 steps) so so few steps move the networks at all.
