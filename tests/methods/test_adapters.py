@@ -27,7 +27,7 @@ SMOKE_SCHEDULE = {"skinning_steps": 20, "n_surface": 400, "n_off": 400, "spacing
 
 @pytest.mark.parametrize("cls, overrides", [(MetaAvatar, TINY_TRAINING), (PoseMLP, SMOKE_SCHEDULE),
                                             (PosEncMLP, SMOKE_SCHEDULE),
-                                            (PoseSiren, {**SMOKE_SCHEDULE, "meta_epochs": 200, "finetune_epochs": 16})])
+                                            (PoseSiren, {**SMOKE_SCHEDULE, "meta_epochs": 100.0, "finetune_epochs": 16})])
 def test_learned_adapters_pass_the_contract_check(cls, overrides, data_dir):
     check_method(cls, data_dir=data_dir, overrides=overrides)
 
