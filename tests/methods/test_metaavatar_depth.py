@@ -268,7 +268,7 @@ def test_a_fractional_alg2_epoch_runs_the_first_share_of_one_more_epochs_draws()
 
     two = draws(2)
     one_and_a_half = draws(1.5)
-    # the same draws as two epochs up to the cut, which falls half-way through the second epoch's
+    # the same draws as two epochs up to the cut, half-way through the second epoch's draws
     first_epoch = next(k for k in range(1, len(two) + 1) if sorted(sum(two[:k], ())) == list(range(16)))
     second = len(two) - first_epoch
     assert one_and_a_half == two[:first_epoch + max(1, round(0.5 * second))]
