@@ -183,7 +183,14 @@ def cmd_data(args: argparse.Namespace) -> int:
         elif args.data_command == "info":
             from avatarbench.datasets.synthetic import SyntheticCape
 
-            print_dataset_info(SyntheticCape(args.dir), verify=args.verify)
+            folder = Path(args.dir)
+            if (folder / "manifest.json").is_file() or not folder.is_dir() or \
+                    not any(p.is_dir() for p in folder.iterdir()):
+                print_dataset_info(SyntheticCape(args.dir), verify=args.verify)
+            else:  # a folder of subject folders: CAPE as a user holds it
+                from avatarbench.datasets.cape import cape_inventory
+
+                print_cape_inventory(cape_inventory(args.dir, genders=args.genders), as_json=args.json)
         elif args.data_command == "preview":
             from avatarbench.datasets.preview import preview_grid
 
@@ -257,6 +264,30 @@ def print_dataset_info(dataset, *, verify: bool = False) -> None:
         print(f"  verified: {verdict}")
         if files != m["content_sha256"]:
             raise CommandError(f"{dataset.path}: frame files differ from the manifest's content sha256")
+
+
+def print_cape_inventory(inventory: dict, *, as_json: bool = False) -> None:
+    """`avatarbench data info` on a CAPE folder: subjects, genders, cloth types, sequences and
+    frame counts, then a warning per thing a run would have to assume."""
+    if as_json:
+        print(json.dumps(inventory, indent=2))
+        return
+    subjects = inventory["subjects"]
+    print(f"CAPE folder {inventory['root']}: {len(subjects)} subjects, "
+          f"{sum(len(s['sequences']) for s in subjects)} sequences, "
+          f"{sum(q['frames'] for s in subjects for q in s['sequences'])} frames")
+    print(f"  genders: {inventory['genders_file'] or 'no genders file'}")
+    for s in subjects:
+        cloths = sorted({q["cloth_type"] for q in s["sequences"]})
+        print(f"  {s['id']} ({s['gender'] or 'gender unknown'}; minimal shape "
+              f"{'found' if s['minimal_shape'] else 'missing'}): {', '.join(cloths)}")
+        for cloth in cloths:
+            seqs = [q for q in s["sequences"] if q["cloth_type"] == cloth]
+            listed = ", ".join(f"{q['action']} {q['frames']}" + (f" ({q['missing']} missing)" if q["missing"] else "")
+                               for q in seqs)
+            print(f"    {cloth}: {len(seqs)} sequences, {sum(q['frames'] for q in seqs)} frames: {listed}")
+    for w in inventory["warnings"]:
+        print(f"warning: {w}", file=sys.stderr)
 
 
 _STATS_COLUMNS = ("cloth_type", "split", "frames", "offset_mean_mm", "offset_p95_mm", "pose_dependent_share",
@@ -702,10 +733,14 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--quiet", action="store_true", help="no progress bar")
     synth.add_argument("--set", action="append", metavar="KEY=VALUE",
                        help="override a preset field, e.g. --set frames_per_action=5 (repeatable; JSON values)")
-    info = dsub.add_parser("info", help="describe a generated dataset")
-    info.add_argument("dir", help="the dataset folder that `data synth` printed")
+    info = dsub.add_parser("info", help="describe a generated dataset, or a CAPE folder a user holds")
+    info.add_argument("dir", help="the dataset folder that `data synth` printed, or a folder of CAPE subject "
+                                  "folders (cape_release/sequences, or MetaAvatar's CAPE_ROOT)")
     info.add_argument("--verify", action="store_true",
                       help="hash every frame file again and check it against the manifest (exit 2 if changed)")
+    info.add_argument("--genders", help="CAPE: the subjects' genders file (default: subj_genders.pkl where the "
+                                        "release keeps it)")
+    info.add_argument("--json", action="store_true", help="CAPE: print the inventory as JSON")
     prev = dsub.add_parser("preview", help="render a PNG grid of frames (body vs clothed)")
     prev.add_argument("dir", help="the dataset folder")
     prev.add_argument("--out", required=True, help="PNG file to write")

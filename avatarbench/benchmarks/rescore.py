@@ -108,7 +108,7 @@ def rescore(results_dir: str | Path, *, protocol: str | None = None) -> int:
             problems.append(f"cell {state.key} ({run['method']}): no frames to score")
             continue
         context = {"joint_regressor": dataset.body_model.joint_regressor()} if registration else \
-            {"gt_part_weights": dataset.skinning_weights}
+            {"gt_part_weights": dataset.subject_skinning_weights(str(run["subject"]))}
         missing = []
         for _, f in frames.iterrows():
             prefix = f["stage"] if registration else f["split"]

@@ -182,7 +182,8 @@ def training_data(dataset, method_cls, seed: int, cache_dir: Path | None = None)
         for cloth in dataset.cloth_types(sid):
             refs = [r for r in dataset.split_frames(sid, "train") if r.cloth_type == cloth]
             frames = tuple(observe(dataset.load(r), method_cls.spec, seed, test=False) for r in refs)
-            subjects.append(SubjectData(sid, cloth, body, shape, dataset.skinning_weights, dataset.faces, frames))
+            subjects.append(SubjectData(sid, cloth, body, shape, dataset.subject_skinning_weights(sid), dataset.faces,
+                                        frames))
     return TrainData(tuple(subjects), dataset_version=dataset.version, cache_dir=cache_dir)
 
 

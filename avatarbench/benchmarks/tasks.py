@@ -201,8 +201,8 @@ class AvatarTask(Task):
         # the k-th fitting frame's depth view turns 45 k degrees, as MetaAvatar's fine-tuning loader
         # turns it (data/cape_corr.py:195-196)
         frames = tuple(observe_frame(r, test=False, view_index=k) for k, r in enumerate(refs, start=1))
-        method.fit(SubjectData(cell.subject, cell.cloth_type, body, shape, dataset.skinning_weights, dataset.faces,
-                               frames))
+        weights = dataset.subject_skinning_weights(cell.subject)
+        method.fit(SubjectData(cell.subject, cell.cloth_type, body, shape, weights, dataset.faces, frames))
         return len(refs)
 
     def probes(self, ctx: CellContext, observe_frame) -> Iterator[Probe]:
@@ -225,7 +225,8 @@ class AvatarTask(Task):
             sha = save_prediction(prediction, ctx.mesh_dir / f"{probe.split}-{probe.name}.npz")
         coords = frame_coords(ctx.cell, probe.split, probe.frame)
         return protocol_rows(coords, ctx.protocol, prediction, probe.frame, seed=ctx.cell.seed,
-                             gt_part_weights=ctx.dataset.skinning_weights, error=error, sha=sha)
+                             gt_part_weights=ctx.dataset.subject_skinning_weights(ctx.cell.subject), error=error,
+                             sha=sha)
 
 
 class ScanRegistrationTask(Task):

@@ -71,14 +71,11 @@ def _rest_body(body, shape, pose: np.ndarray):
     (what `BodyModel.pose` skins), float64."""
     import torch
 
-    from avatarbench.datasets.lbs import axis_angle_to_matrix
-
-    shape = torch.as_tensor(np.asarray(shape, dtype=np.float64)).reshape(1, -1)
     with torch.no_grad():
-        rest = body.rest_vertices(shape)
-        offsets = body.pose_blend_offsets(shape, axis_angle_to_matrix(torch.as_tensor(pose, dtype=torch.float64)[None]))
-    rest = rest if offsets is None else rest + offsets
-    return rest[0].detach().cpu().numpy().astype(np.float64)
+        rest = body.rest_vertices(torch.as_tensor(np.asarray(shape, dtype=np.float64)).reshape(1, -1))
+    rest = rest[0].detach().cpu().numpy().astype(np.float64)
+    offsets = body.pose_offsets(shape, pose)
+    return rest if offsets is None else rest + offsets
 
 
 def frame_variant(frame: Frame, body, shape, new_shape, new_pose: np.ndarray, *, action: str | None = None
@@ -120,6 +117,7 @@ def frame_variant(frame: Frame, body, shape, new_shape, new_pose: np.ndarray, *,
         pose=new_pose.copy(), transl=np.asarray(frame.transl, dtype=np.float64).copy(),
         bone_transforms=transforms[0].cpu().numpy(), joints=posed.joints[0].detach().cpu().numpy().astype(np.float64),
         depth_points=None, depth_normals=None, scan_points=None, views=None,
+        pose_offsets=body.pose_offsets(new_shape, new_pose),
     )
 
 

@@ -90,8 +90,19 @@ class BodyModel(ABC):
         return torch.zeros(batch, self.shape_size, dtype=torch.float64)
 
     def pose_blend_offsets(self, shape: torch.Tensor, rotations: torch.Tensor) -> torch.Tensor | None:
-        """(B, V, 3) pose-dependent corrective offsets in the rest pose, or None."""
+        """(B, V, 3) pose-dependent corrective offsets in the rest pose for rotation matrices
+        (B, 24, 3, 3), or None."""
         return None
+
+    def pose_offsets(self, shape, pose) -> np.ndarray | None:
+        """(V, 3) float64 pose blend shapes of one axis-angle ``pose`` (24, 3) for ``shape``
+        (S,) or (1, S), in the rest pose (what `pose` adds before skinning); None for a model
+        without them."""
+        with torch.no_grad():
+            shape = torch.as_tensor(np.asarray(shape, dtype=np.float64)).reshape(1, -1)
+            mats = axis_angle_to_matrix(torch.as_tensor(np.asarray(pose, dtype=np.float64)).reshape(1, N_PARTS, 3))
+            offsets = self.pose_blend_offsets(shape, mats)
+        return None if offsets is None else offsets[0].detach().cpu().numpy().astype(np.float64)
 
     def pose(
         self,

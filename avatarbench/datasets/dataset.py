@@ -1,4 +1,4 @@
-"""The interface the harness reads a dataset through, and the split protocol all datasets share.
+"""The interface the harness reads a dataset through, and the split protocol of the synthetic data.
 
 A dataset has training and held-out (test) subjects, each in one or more cloth types, each doing
 actions (sequences of frames) on one body-model topology. For a held-out subject the
@@ -11,6 +11,9 @@ every frame).
 
 Data budgets are named by the frames they keep: ``all`` (every fine-tuning frame), ``every-<k>``
 (every k-th frame of each sequence) and ``one-per-sequence`` (the first frame of each).
+MetaAvatar's own selection on CAPE (every 5th frame first, list positions, the middle frame)
+is `avatarbench.datasets.metaavatar_split.MetaAvatarSplit`, which the ``cape`` dataset uses
+with ``protocol: metaavatar``.
 """
 from __future__ import annotations
 
@@ -54,6 +57,26 @@ class FrameRef:
     index: int
 
 
+def check_subject_splits(protocol) -> None:
+    """A split protocol's ``train_subjects``, ``val_subjects`` and ``test_subjects`` are
+    disjoint and there is a test subject; else a `DatasetError` naming the problem."""
+    subjects = protocol.train_subjects + protocol.val_subjects + protocol.test_subjects
+    twice = sorted({s for s in subjects if subjects.count(s) > 1})
+    if twice:
+        raise DatasetError(f"subject(s) {twice} are in more than one of train, val and test subjects")
+    if not protocol.test_subjects:
+        raise DatasetError("no test subjects")
+
+
+def subject_split(protocol, subject: str) -> str:
+    """``train``, ``val`` or ``test``: the split protocol's group ``subject`` is in."""
+    for name, ids in (("train", protocol.train_subjects), ("val", protocol.val_subjects),
+                      ("test", protocol.test_subjects)):
+        if subject in ids:
+            return name
+    raise DatasetError(f"subject {subject!r} is in no split")
+
+
 @dataclass(frozen=True)
 class SplitProtocol:
     """Which subjects and actions a dataset's splits hold (see the module docstring)."""
@@ -73,25 +96,17 @@ class SplitProtocol:
         for key, names in groups.items():
             if isinstance(names, str) or not all(isinstance(n, str) for n in names):
                 raise DatasetError(f"{key} must be a list of names, got {names!r}")
-        subjects = self.train_subjects + self.val_subjects + self.test_subjects
-        twice = sorted({s for s in subjects if subjects.count(s) > 1})
-        if twice:
-            raise DatasetError(f"subject(s) {twice} are in more than one of train, val and test subjects")
+        check_subject_splits(self)
         both = sorted(set(self.finetune_actions) & set(self.test_actions))
         if both:  # a test action's frames would reach fit
             raise DatasetError(f"action(s) {both} are both fine-tuning and test actions")
-        if not self.test_subjects:
-            raise DatasetError("no test subjects")
         every, offset = self.interpolation_every, self.interpolation_offset
         if not (isinstance(every, int) and isinstance(offset, int) and every >= 2 and 0 <= offset < every):
             raise DatasetError(f"interpolation holds out frames t % every == offset: every must be an integer >= 2 "
                                f"and 0 <= offset < every, got every={every!r}, offset={offset!r}")
 
     def subject_split(self, subject: str) -> str:
-        for name, ids in (("train", self.train_subjects), ("val", self.val_subjects), ("test", self.test_subjects)):
-            if subject in ids:
-                return name
-        raise DatasetError(f"subject {subject!r} is in no split")
+        return subject_split(self, subject)
 
     def select(self, subject: str, refs: list[FrameRef], split: str, budget: str = "all") -> list[FrameRef]:
         """The frames of ``refs`` (one subject's, in order) that ``split`` holds."""
@@ -158,6 +173,11 @@ class Dataset(ABC):
     @abstractmethod
     def skinning_weights(self) -> np.ndarray:
         """(V, 24) per-vertex part weights of the shared topology; rows sum to 1."""
+
+    def subject_skinning_weights(self, subject: str) -> np.ndarray:
+        """(V, 24) the part weights of ``subject``'s own body model (a gendered model's, on
+        CAPE): what its frames are skinned with and its metric part masks come from."""
+        return self.skinning_weights
 
     @property
     @abstractmethod

@@ -21,7 +21,8 @@ class Frame:
     Attributes:
         clothed: the posed clothed mesh, registered to the body topology (CAPE's SMPL+D).
         body: the posed minimally-clothed body (same topology).
-        canonical: the clothed mesh in the canonical (rest) pose, pose-dependent clothing included.
+        canonical: the clothed mesh in the canonical (rest) pose, pose-dependent clothing included:
+            skinning it by ``bone_transforms`` (plain LBS) gives ``clothed``.
         pose: (24, 3) axis-angle part rotations; transl: (3,) metres.
         bone_transforms: (24, 4, 4) rest -> posed transforms; joints: (24, 3) posed joints.
         depth_points / depth_normals: (N, 3) a depth-derived point cloud, when rendered.
@@ -29,6 +30,11 @@ class Frame:
             when the task registers scans.
         views: {yaw degrees: `avatarbench.datasets.views.ViewImage`} normal-map / silhouette
             images of the clothed mesh, when the task estimates bodies from images.
+        pose_offsets: (V, 3) the body model's pose blend shapes for ``pose`` (SMPL's posedirs
+            term) in the rest pose, which ``canonical`` includes; None for a model without them
+            (Anny). ``canonical - pose_offsets`` is the pose-independent clothed shape (CAPE's
+            ``v_cano``): moving a frame's clothing to another pose swaps the offsets
+            (`avatarbench.datasets.lbs_numpy.repose_canonical`).
     """
 
     subject: str
@@ -46,6 +52,7 @@ class Frame:
     depth_normals: np.ndarray | None = None
     scan_points: np.ndarray | None = None
     views: dict | None = None
+    pose_offsets: np.ndarray | None = None
 
 
 def load_frame_npz(path: str | Path, faces: np.ndarray, *, subject: str = "", cloth_type: str = "",

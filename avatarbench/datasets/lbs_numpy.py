@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["skin_numpy", "pose_distance"]
+__all__ = ["skin_numpy", "repose_canonical", "pose_distance"]
 
 
 def skin_numpy(vertices: np.ndarray, weights: np.ndarray, transforms: np.ndarray) -> np.ndarray:
@@ -12,6 +12,23 @@ def skin_numpy(vertices: np.ndarray, weights: np.ndarray, transforms: np.ndarray
     ``transforms`` (J, 4, 4) -> posed (V, 3)."""
     blended = np.einsum("vj,jrc->vrc", weights, transforms)
     return np.einsum("vrc,vc->vr", blended[:, :3, :3], vertices) + blended[:, :3, 3]
+
+
+def repose_canonical(canonical: np.ndarray, weights: np.ndarray, transforms: np.ndarray, *,
+                     own_offsets: np.ndarray | None = None, target_offsets: np.ndarray | None = None
+                     ) -> np.ndarray:
+    """A frame's canonical clothing (V, 3) posed by another pose's bone ``transforms`` (J, 4, 4).
+
+    ``canonical`` includes its own frame's pose blend shapes ``own_offsets`` (V, 3; `Frame`);
+    they are swapped for the target pose's ``target_offsets`` before skinning, as SMPL and CAPE
+    pose a clothed template: ``LBS(canonical - own + target)``. None means zero (a model without
+    pose blend shapes, such as Anny), which is plain `skin_numpy`."""
+    rest = np.asarray(canonical, dtype=np.float64)
+    if own_offsets is not None:
+        rest = rest - own_offsets
+    if target_offsets is not None:
+        rest = rest + target_offsets
+    return skin_numpy(rest, weights, transforms)
 
 
 def pose_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:

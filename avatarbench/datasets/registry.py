@@ -24,17 +24,20 @@ SYNTHETIC_SOURCES = ("generated", "shipped")
 # the keys a suite's dataset entry may hold, by dataset name (required keys first)
 DATASET_OPTIONS: dict[str, dict[str, tuple[str, ...]]] = {
     "synthetic-cape": {"required": (), "optional": ("preset", "seed", "overrides", "source")},
-    "cape": {"required": ("root", "smpl_model", "train_subjects", "test_subjects", "finetune_actions",
-                          "test_actions", "interpolation_every"),
-             "optional": ("interpolation_offset", "minimal_shapes", "betas")},
+    "cape": {"required": ("root", "train_subjects", "test_subjects"),
+             "optional": ("smpl_model", "smpl_models", "genders", "protocol", "finetune_actions", "test_actions",
+                          "interpolation_every", "interpolation_offset", "actions", "subsample", "minimal_shapes",
+                          "betas")},
 }
-_PATH_KEYS = ("root", "smpl_model", "minimal_shapes")
+# options that name files or folders: relative ones are taken from the suite's folder
+_PATH_KEYS = ("root", "smpl_model", "smpl_models", "genders", "minimal_shapes")
 # the types of the options that have one: (types, as an error names them)
 _OPTION_TYPES = {
     **dict.fromkeys(("train_subjects", "test_subjects", "finetune_actions", "test_actions"), ((list,), "a list")),
-    **dict.fromkeys(("interpolation_every", "interpolation_offset", "seed"), ((int,), "an integer")),
-    **dict.fromkeys(("root", "smpl_model", "minimal_shapes", "preset", "source"), ((str,), "a string")),
-    **dict.fromkeys(("betas", "overrides"), ((dict,), "a mapping")),
+    **dict.fromkeys(("interpolation_every", "interpolation_offset", "subsample", "seed"), ((int,), "an integer")),
+    **dict.fromkeys(("root", "smpl_model", "minimal_shapes", "preset", "source", "protocol"), ((str,), "a string")),
+    **dict.fromkeys(("smpl_models", "genders"), ((str, dict), "a path or a mapping")),
+    **dict.fromkeys(("betas", "overrides", "actions"), ((dict,), "a mapping")),
 }
 
 
@@ -92,8 +95,20 @@ def open_dataset(spec: dict, *, data_dir: str | Path | None = None, base_dir: st
     from avatarbench.datasets.cape import CapeDataset
 
     base = Path(base_dir) if base_dir is not None else None
-    options = {k: (_path(v, base) if k in _PATH_KEYS else v) for k, v in spec.items() if k != "name"}
+    options = {k: _paths(k, v, base) for k, v in spec.items() if k != "name"}
     return CapeDataset(**options)
+
+
+def _paths(key: str, value: Any, base: Path | None) -> Any:
+    """A ``cape`` option with its paths resolved (`_path`): a path key's string, or the values
+    of ``smpl_models: {male: ..., ...}``; ``minimal_shapes: mean`` and a genders mapping are
+    not paths."""
+    if key not in _PATH_KEYS or (key == "minimal_shapes" and value == "mean") or \
+            (key == "genders" and isinstance(value, dict)):
+        return value
+    if isinstance(value, dict):
+        return {k: _path(v, base) for k, v in value.items()}
+    return _path(value, base)
 
 
 def reopen_dataset(locator: dict, *, expect_version: str | None = None) -> Dataset:

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from avatarbench.datasets.lbs_numpy import pose_distance, skin_numpy
+from avatarbench.datasets.lbs_numpy import pose_distance, repose_canonical
 from avatarbench.metrics.protocols import M_TO_CM, M_TO_MM
 
 __all__ = ["dataset_stats", "stats_targets", "COVERED_MM"]
@@ -59,7 +59,10 @@ def dataset_stats(dataset, *, progress: bool = False) -> dict:
         frames = {r: dataset.load(r) for r in refs}
         offsets = {r: np.linalg.norm(f.clothed.vertices - f.body.vertices, axis=1) for r, f in frames.items()}
         covered = np.mean(list(offsets.values()), axis=0) > COVERED_MM / M_TO_MM
-        mean_cano = np.mean([f.canonical.vertices for f in frames.values()], axis=0)
+        # the clothing's own pose dependence: the body model's pose blend shapes are taken out
+        cano = {r: f.canonical.vertices - (0.0 if f.pose_offsets is None else f.pose_offsets)
+                for r, f in frames.items()}
+        mean_cano = np.mean(list(cano.values()), axis=0)
         if info["split"] == "test":
             splits = {s: [r for r in dataset.split_frames(sid, s) if r.cloth_type == cloth]
                       for s in ("finetune", "interpolation", "extrapolation")}
@@ -69,7 +72,7 @@ def dataset_stats(dataset, *, progress: bool = False) -> dict:
             if not members:
                 continue
             off = np.stack([offsets[r][covered] for r in members])
-            dev = np.stack([np.linalg.norm(frames[r].canonical.vertices - mean_cano, axis=1)[covered] for r in members])
+            dev = np.stack([np.linalg.norm(cano[r] - mean_cano, axis=1)[covered] for r in members])
             add(cloth, split, "offset", off.ravel())
             add(cloth, split, "deviation", dev.ravel())
             add(cloth, split, "frames", [1] * len(members))
@@ -81,7 +84,8 @@ def dataset_stats(dataset, *, progress: bool = False) -> dict:
             for r in splits[split]:
                 f = frames[r]
                 best = fit[int(np.argmin(pose_distance(f.pose, poses)))]
-                reposed = skin_numpy(frames[best].canonical.vertices, weights, f.bone_transforms)
+                reposed = repose_canonical(frames[best].canonical.vertices, weights, f.bone_transforms,
+                                           own_offsets=frames[best].pose_offsets, target_offsets=f.pose_offsets)
                 add(cloth, split, "nearest", _chamfer_cm(f.clothed.vertices, reposed, faces, mask))
                 add(cloth, split, "body", _chamfer_cm(f.clothed.vertices, f.body.vertices, faces, mask))
     rows = []

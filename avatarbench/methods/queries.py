@@ -29,7 +29,9 @@ class AvatarQuery:
     ``pose`` (24, 3) axis-angle, ``transl`` (3,) metres, ``bone_transforms`` (24, 4, 4) rest
     -> posed, ``joints`` (24, 3) posed; ``depth_points`` / ``depth_normals`` (N, 3) where the
     method asks for depth (``inputs=("depth",)``). ``oracle_mesh`` is the ground truth, set only
-    for methods whose spec is not ranked (the ground-truth oracle).
+    for methods whose spec is not ranked (the ground-truth oracle). ``pose_offsets`` (V, 3) are
+    the body model's pose blend shapes for ``pose`` (`Frame.pose_offsets`), None for a model
+    without them: a method that re-poses canonical clothing adds them as the body model does.
     """
 
     pose: np.ndarray
@@ -39,13 +41,15 @@ class AvatarQuery:
     depth_points: np.ndarray | None = None
     depth_normals: np.ndarray | None = None
     oracle_mesh: Mesh | None = None
+    pose_offsets: np.ndarray | None = None
 
     @classmethod
     def of_frame(cls, frame: Frame, *, oracle: bool = False) -> "AvatarQuery":
         """The query of a test frame: its pose and observations; the ground truth only for an
         oracle."""
         return cls(frame.pose, frame.transl, frame.bone_transforms, frame.joints, frame.depth_points,
-                   frame.depth_normals, oracle_mesh=frame.clothed if oracle else None)
+                   frame.depth_normals, oracle_mesh=frame.clothed if oracle else None,
+                   pose_offsets=frame.pose_offsets)
 
 
 @dataclass(frozen=True, eq=False)

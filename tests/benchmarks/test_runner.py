@@ -165,7 +165,8 @@ def test_third_party_method_via_entry_point_and_a_failing_method(plugin_path, sm
 
 
 def test_bad_suites_and_methods_give_clear_errors(tmp_path):
-    with pytest.raises(SuiteError, match="unknown suite 'nope'; shipped: ci, lvd-image, lvd-registration, metaavatar, metaavatar-compute, metaavatar-cpu, smoke"):
+    with pytest.raises(SuiteError, match="unknown suite 'nope'; shipped: ci, lvd-image, lvd-registration, "
+                                         "metaavatar, metaavatar-cape, metaavatar-compute, metaavatar-cpu, smoke"):
         load_suite("nope")
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: x\nprotocol: occnet-v1\nmethods: [body-lbs]\ndataset: {name: synthetic-cape}\ncolour: red\n")

@@ -63,7 +63,9 @@ CAPE = {"name": "cape", "root": "cape", "smpl_model": "smpl.npz", "train_subject
     ({**CAPE, "train_subjects": "00032"}, "train_subjects must be a list, got '00032'"),
     ({**CAPE, "interpolation_every": "five"}, "interpolation_every must be an integer"),
     ({**CAPE, "smpl": "x"}, r"unknown key\(s\) \['smpl'\]"),
-    ({k: v for k, v in CAPE.items() if k != "smpl_model"}, r"needs key\(s\) \['smpl_model'\]"),
+    ({k: v for k, v in CAPE.items() if k != "root"}, r"needs key\(s\) \['root'\]"),
+    ({**CAPE, "smpl_models": ["m.pkl"]}, "smpl_models must be a path or a mapping"),
+    ({**CAPE, "actions": ["walk"]}, "actions must be a mapping"),
     ({"name": "synthetic-cape", "seed": True}, "seed must be an integer"),
     ({"name": "capee"}, "unknown dataset 'capee'; datasets: synthetic-cape, cape"),
 ])
