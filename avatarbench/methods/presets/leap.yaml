@@ -21,7 +21,9 @@
 # frames. Fitting follows the compute policy (docs/metrics.md, "Compute policy": every learned
 # method of the suite about 50 s a subject): on subject10's 102 frames (2026-12-23, AMD EPYC, 2
 # cores) 200 fit steps took 56.6 s and 125 took 51.4 s, about 43 s of which is labelling each
-# frame's point pools, so 160.
+# frame's point pools. In `metaavatar-cpu` (2026-12-24) 160 steps gave a median of 51.8 s over
+# the four subjects, 1.27x the learned rows' median, outside the policy's band: labelling is
+# about 0.32 s a frame (34 s of 106 frames) and a step 0.11 s, so 110.
 #
 # `smoke`: the smoke suite (about 30 s of CPU for prepare, a 16 s fit, about 0.5 s a frame): a
 # check that the pipeline learns, not a reproduction. Learning rates are raised (1e-3 for the
@@ -103,7 +105,7 @@ leap:
     encoder_points: 512
     max_frames: 200
     bn_recalibration: 20
-    fit_steps: 160
+    fit_steps: 110
     fit_batch: 8
     fit_lr: 1.0e-3
     box_padding_m: 0.08

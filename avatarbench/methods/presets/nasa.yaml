@@ -18,7 +18,9 @@
 # `smoke`'s step, 20k + 20k pooled points per frame, the paper's-scale near-surface noise of
 # 0.01 m, and the compute policy's fitting time (docs/metrics.md, "Compute policy": every learned
 # method of the suite about 50 s a subject): 600 steps took 40.3 s on subject10's 102 frames
-# (2026-12-23, AMD EPYC, 2 cores), so 740.
+# (2026-12-23, AMD EPYC, 2 cores); in `metaavatar-cpu` (2026-12-24) 740 steps gave a median of
+# 32.2 s over the four subjects (28-40 s), 0.79x the learned rows' median, outside the policy's
+# band, so 900.
 # `smoke`: the smoke suite: 2 frames per step, 256 + 256 points and 256 part-term points, 500
 # steps at lr 5e-3 (50x the paper's, so that so few steps move the weights); 500 for the smoke
 # suite's ~17 s a subject (400 took 12.9 s, 540 18.5 s). Measured on the tiny
@@ -74,7 +76,7 @@ nasa:
     blend: softmax
     soft_blend: 5.0
     width: 40
-    steps: 740
+    steps: 900
     batch: 2
     lr: 5.0e-3
     n_uniform: 256
