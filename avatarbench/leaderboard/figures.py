@@ -11,8 +11,8 @@ import pandas as pd
 from avatarbench.leaderboard.table_spec import TableSpec
 from avatarbench.metrics.declarations import metric_info
 
-__all__ = ["new_figure", "figure_png", "budget_curve", "budget_plot", "convergence_plot", "bar_plot", "compute_curve",
-           "compute_plot", "table_plots"]
+__all__ = ["new_figure", "figure_png", "budget_curve", "budget_plot", "off_scale_limit", "convergence_plot", "bar_plot",
+           "compute_curve", "compute_plot", "table_plots"]
 
 
 def new_figure(width: float, height: float, ncols: int = 1):
@@ -65,15 +65,37 @@ def budget_curve(rows: pd.DataFrame, runs: pd.DataFrame, spec: TableSpec, metric
             .agg(frames=("frames", "mean"), value=("value", "mean")).reset_index())
 
 
+OFF_SCALE = 4.0  # a plot's y axis stops at this many times the median of its values
+
+
+def off_scale_limit(values) -> float | None:
+    """The top of a plot's y axis when some ``values`` lie beyond `OFF_SCALE` times the median
+    of the finite ones (so that one failed method does not flatten every other line), else
+    None; a limit with 10% headroom over the largest value kept."""
+    v = np.asarray([x for x in values if np.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return None
+    cap = OFF_SCALE * abs(float(np.median(v)))
+    if cap <= 0 or v.max() <= cap:
+        return None
+    return 1.1 * float(v[v <= cap].max())
+
+
 def budget_plot(rows: pd.DataFrame, runs: pd.DataFrame, spec: TableSpec, metric: str) -> bytes:
     """PNG: ``metric`` (mean over subjects) against the number of fitting frames (mean over
-    subjects), one point per budget and one line per method (`budget_curve`)."""
+    subjects), one point per budget and one line per method (`budget_curve`). A method whose
+    values run off the scale (`off_scale_limit`) says its largest value in the legend."""
     curve = budget_curve(rows, runs, spec, metric)
     fig, ax = new_figure(6, 3.6)
+    top = off_scale_limit(curve["value"])
     markers = "os^Dv"  # with ten colours, more than ten methods still get distinct lines
     for i, (method, g) in enumerate(curve.groupby("method", sort=False)):
         g = g.sort_values("frames")
-        ax.plot(g["frames"], g["value"], marker=markers[i // 10 % len(markers)], color=f"C{i % 10}", label=method)
+        label = method if top is None or g["value"].max() <= top else \
+            f"{method} (off the scale: up to {g['value'].max():.3g})"
+        ax.plot(g["frames"], g["value"], marker=markers[i // 10 % len(markers)], color=f"C{i % 10}", label=label)
+    if top is not None:
+        ax.set_ylim(min(0.0, float(np.nanmin(curve["value"]))) - 0.05 * top, top)
     ax.set_xscale("log")
     ticks = sorted(set(curve["frames"].round().astype(int)))
     ax.set_xticks(ticks, [str(t) for t in ticks])

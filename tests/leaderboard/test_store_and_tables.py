@@ -257,6 +257,17 @@ def test_budget_curve_has_one_point_per_budget_though_subjects_keep_different_fr
         budget_curve(rows, runs, spec, "iou")
 
 
+def test_a_value_far_beyond_the_others_stops_the_axis_and_not_the_other_lines():
+    from avatarbench.leaderboard.figures import off_scale_limit
+
+    # median 1.0: anything past 4.0 is off the scale; the axis tops 10% above the largest kept
+    assert off_scale_limit([0.9, 1.0, 1.1, 22.0]) == pytest.approx(1.1 * 1.1)
+    assert off_scale_limit([0.0, 0.9, 1.0, 1.1, 3.9]) is None  # within 4x of the median
+    assert off_scale_limit([0.0, 0.0, 0.0, 5.0]) is None  # a zero median sets no scale
+    assert off_scale_limit([np.nan, 1.0, 1.0, 9.0]) == pytest.approx(1.1)
+    assert off_scale_limit([]) is None
+
+
 def _descent_scores(with_seconds: bool) -> pd.DataFrame:
     rows = []  # no stored unit or direction: plots take them from the metrics' declarations
     for k in range(4):
