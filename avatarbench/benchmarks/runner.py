@@ -389,6 +389,8 @@ def run_suite(suite: Suite, *, results_dir: str | Path, data_dir: str | Path | N
 
     flush_denormals()  # before data generation starts torch's threads
     dataset = open_dataset(suite.dataset, data_dir=data_dir, base_dir=suite.base_dir, progress=progress)
+    for assumption in getattr(dataset, "assumptions", ()):  # e.g. a CAPE subject without a minimal shape
+        print(f"note: {dataset.name}: {assumption}", file=sys.stderr)
     cells = expand_cells(suite, dataset, methods)
     store = ResultsStore(results_dir)
     todo = []

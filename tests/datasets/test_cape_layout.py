@@ -304,3 +304,30 @@ def test_the_shipped_metaavatar_cape_suite_opens_on_a_cape_root_with_metaavatars
     assert [r.index for r in refs if r.action == "squats"] == numbers[::5]
     extra = {r.action for r in cape.split_frames("00215", "extrapolation") if r.cloth_type == "longshort"}
     assert extra == {"bend_back_and_front", "tilt_twist_left"}
+
+
+def test_a_run_says_what_the_dataset_had_to_assume(tmp_path, capsys):
+    from avatarbench.benchmarks.runner import run_suite
+    from avatarbench.benchmarks.suite import load_suite_text
+
+    root, models, _ = write_cape_folder(tmp_path, "metaavatar")
+    (tmp_path / "cape_release" / "minimal_body_shape" / "00134" / "00134_minimal.npy").unlink()
+    suite = load_suite_text(f"""
+name: assume
+dataset:
+  name: cape
+  root: {root}
+  smpl_models: {models}
+  protocol: metaavatar
+  minimal_shapes: mean
+  train_subjects: ['00032']
+  test_subjects: ['00134']
+  actions: {{'00134': {{shortlong: {{finetune: [hips], test: [soccer]}}}}}}
+protocol: metaavatar-cape-v1
+methods: [body-lbs]
+budgets: [one-per-sequence]
+eval_splits: [extrapolation]
+eval_frame_stride: 100
+""", "test")
+    run_suite(suite, results_dir=tmp_path / "results", progress=False)
+    assert "note: cape: 00134: no minimal shape; posed on the model's template with betas zero" in capsys.readouterr().err
