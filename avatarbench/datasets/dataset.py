@@ -26,7 +26,8 @@ import numpy as np
 from avatarbench.datasets.errors import DatasetError
 from avatarbench.datasets.frame import Frame
 
-__all__ = ["Dataset", "FrameRef", "SplitProtocol", "BUDGETS", "RENAMED_BUDGETS", "SPLITS", "check_budget"]
+__all__ = ["Dataset", "FrameRef", "SplitProtocol", "BUDGETS", "RENAMED_BUDGETS", "SPLITS", "check_budget", "check_split",
+           "check_subject_splits", "subject_split"]
 
 BUDGETS = ("all", "every-2", "every-5", "every-10", "every-20", "one-per-sequence")
 # the names budgets had before they were named by what they keep: for a helpful error, and to
@@ -66,6 +67,20 @@ def check_subject_splits(protocol) -> None:
         raise DatasetError(f"subject(s) {twice} are in more than one of train, val and test subjects")
     if not protocol.test_subjects:
         raise DatasetError("no test subjects")
+
+
+def check_split(protocol, subject: str, split: str) -> None:
+    """A `DatasetError` unless ``split`` is a known split that applies to ``subject``: ``all``
+    to any subject, ``train`` / ``val`` to their own subjects, the test splits to test subjects."""
+    if split not in SPLITS:
+        raise DatasetError(f"unknown split {split!r}; splits: {', '.join(SPLITS)}")
+    if split == "all":
+        return
+    own = subject_split(protocol, subject)
+    if split in ("train", "val") and own != split:
+        raise DatasetError(f"{subject} is a {_SPLIT_WORDS[own]} subject, not a {_SPLIT_WORDS[split]} one")
+    if split not in ("train", "val") and own != "test":
+        raise DatasetError(f"{subject} is a {_SPLIT_WORDS[own]} subject; only split {own!r} applies")
 
 
 def subject_split(protocol, subject: str) -> str:
@@ -110,17 +125,9 @@ class SplitProtocol:
 
     def select(self, subject: str, refs: list[FrameRef], split: str, budget: str = "all") -> list[FrameRef]:
         """The frames of ``refs`` (one subject's, in order) that ``split`` holds."""
-        if split not in SPLITS:
-            raise DatasetError(f"unknown split {split!r}; splits: {', '.join(SPLITS)}")
-        if split == "all":
+        check_split(self, subject, split)
+        if split in ("all", "train", "val"):
             return list(refs)
-        own = self.subject_split(subject)
-        if split in ("train", "val"):
-            if own != split:
-                raise DatasetError(f"{subject} is a {_SPLIT_WORDS[own]} subject, not a {_SPLIT_WORDS[split]} one")
-            return list(refs)
-        if own != "test":
-            raise DatasetError(f"{subject} is a {_SPLIT_WORDS[own]} subject; only split {own!r} applies")
         if split == "extrapolation":
             return [r for r in refs if r.action in self.test_actions]
         every, offset = self.interpolation_every, self.interpolation_offset

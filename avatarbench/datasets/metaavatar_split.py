@@ -24,7 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Mapping
 
-from avatarbench.datasets.dataset import SPLITS, FrameRef, check_budget, check_subject_splits, subject_split
+from avatarbench.datasets.dataset import FrameRef, check_budget, check_split, check_subject_splits, subject_split
 from avatarbench.datasets.errors import DatasetError
 
 __all__ = ["MetaAvatarSplit", "BUDGET_RATES", "budget_positions"]
@@ -92,17 +92,11 @@ class MetaAvatarSplit:
 
     def select(self, subject: str, refs: list[FrameRef], split: str, budget: str = "all") -> list[FrameRef]:
         """The frames of ``refs`` (one subject's, in order) that ``split`` holds."""
-        if split not in SPLITS:
-            raise DatasetError(f"unknown split {split!r}; splits: {', '.join(SPLITS)}")
+        check_split(self, subject, split)
         if split == "all":
             return list(refs)
-        own = self.subject_split(subject)
         if split in ("train", "val"):
-            if own != split:
-                raise DatasetError(f"{subject} is a {own} subject, not a {split} one")
             return [r for seq in _sequences(refs).values() for r in seq[::self.subsample]]
-        if own != "test":
-            raise DatasetError(f"{subject} is a {own} subject; only split {own!r} applies")
         rate = BUDGET_RATES[check_budget(budget)]
         out = []
         for (cloth, action), seq in _sequences(refs).items():
