@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 from pathlib import Path
@@ -577,7 +578,8 @@ def cmd_study(args: argparse.Namespace) -> int:
         elif args.study_command == "serve":
             from avatarbench.study.web import serve
 
-            serve(study.root, host=args.host, port=args.port)
+            serve(study.root, host=args.host, port=args.port,
+                  access_code=args.code or os.environ.get("AVATARBENCH_STUDY_CODE") or None)
         elif args.study_command == "simulate":
             from avatarbench.study.simulate import simulate_raters
 
@@ -632,6 +634,9 @@ def _add_study_parser(sub) -> None:
     w.add_argument("study", help="the study folder")
     w.add_argument("--host", default="127.0.0.1")
     w.add_argument("--port", type=int, default=8000)
+    w.add_argument("--code", metavar="CODE",
+                   help="an access code the start page asks for before any clip is shown (for a study that is "
+                        "reachable by others; default: none, AVATARBENCH_STUDY_CODE if set)")
     m = ssub.add_parser("simulate", help="answer every HIT by simulated raters (for smoke and CI; labelled)")
     m.add_argument("study", help="the study folder")
     m.add_argument("--raters", type=int, default=3)

@@ -37,16 +37,14 @@ def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | No
 
     ``overrides`` replace preset parameters (e.g. fewer training steps, to keep a test short).
     """
-    import io
     from itertools import islice
-
-    import torch
 
     from avatarbench.benchmarks.runner import Cell, training_data
     from avatarbench.benchmarks.tasks import CellContext, task_for
     from avatarbench.datasets.synthetic import SyntheticCape, synthesize
     from avatarbench.geometry import MeshError
     from avatarbench.methods.base import Method
+    from avatarbench.methods.checkpoint import state_from_bytes, state_to_bytes
     from avatarbench.methods.observations import observe
     from avatarbench.methods.params import owns_extraction
 
@@ -78,14 +76,12 @@ def check_method(method_cls, *, preset: str = "smoke", data_dir: str | Path | No
         if method_cls.needs_prepare():
             trainer = method_cls(seed=seed, **params)
             trainer.prepare(training_data(data, method_cls, seed, cache_dir=Path(tmp) / "cache"))
-            buf = io.BytesIO()
-            torch.save(trainer.prepared_state(), buf)  # the harness's checkpoint round trip
-            checkpoint = buf.getvalue()
+            checkpoint = state_to_bytes(trainer.prepared_state())  # the harness's weights-only round trip
 
         def fitted():
             m = method_cls(seed=seed, **params)
             if checkpoint is not None:
-                m.load_prepared_state(torch.load(io.BytesIO(checkpoint), weights_only=False))
+                m.load_prepared_state(state_from_bytes(checkpoint, source=f"{spec.name}'s prepared state"))
             if task.fits_subjects:
                 task.fit(m, ctx, observe_frame)
             return m

@@ -187,14 +187,31 @@ def training_data(dataset, method_cls, seed: int, cache_dir: Path | None = None)
     return TrainData(tuple(subjects), dataset_version=dataset.version, cache_dir=cache_dir)
 
 
+def _restore_prepared(method, path: Path, name: str) -> bool:
+    """Load checkpoint ``path`` into ``method``; False (with a `CheckpointWarning`) when it is
+    not to be trusted or does not restore the method."""
+    import warnings
+
+    from avatarbench.methods.checkpoint import CheckpointWarning, load_checkpoint
+
+    state = load_checkpoint(path)
+    if state is None:
+        return False
+    try:
+        method.load_prepared_state(state)
+    except (ValueError, KeyError, TypeError, RuntimeError) as exc:  # a state of another shape
+        warnings.warn(f"checkpoint {path} does not restore {name} ({exc}): training again", CheckpointWarning,
+                      stacklevel=2)
+        return False
+    return True
+
+
 def _prepare(method, cell: Cell, dataset, results_dir: Path, timings: list) -> None:
     """Cross-subject training on the training subjects, once per method config and dataset
-    version: the checkpoint is written atomically and later cells load it."""
-    import io
-
-    import torch
-
-    from avatarbench.geometry import atomic_write_bytes
+    version: the checkpoint is written weights-only with its sha256 (`avatarbench.methods.checkpoint`)
+    and later cells load it. A checkpoint that is damaged, replaced, unverified or refused is
+    trained again (with a `CheckpointWarning`), never trusted."""
+    from avatarbench.methods.checkpoint import save_checkpoint
 
     # only what training depends on: changing an inference key reuses the checkpoint
     params = [(k, v) for k, v in cell.params if k in method.prepare_keys]
@@ -203,15 +220,13 @@ def _prepare(method, cell: Cell, dataset, results_dir: Path, timings: list) -> N
                                     sort_keys=True, default=str).encode()).hexdigest()[:20]
     path = results_dir / "checkpoints" / f"{cell.method}-{key}.pt"
     if path.exists():
-        with _Stage("load-checkpoint", timings):
-            method.load_prepared_state(torch.load(path, weights_only=False))
-        return
+        with _Stage("load-checkpoint", timings):  # kept when the load fails: the time was spent
+            if _restore_prepared(method, path, cell.method):
+                return
     train = training_data(dataset, type(method), cell.seed, cache_dir=results_dir / "checkpoints" / "shared")
     with _Stage("prepare", timings):
         method.prepare(train)
-    buf = io.BytesIO()
-    torch.save(method.prepared_state(), buf)
-    atomic_write_bytes(path, buf.getvalue())
+    save_checkpoint(path, method.prepared_state())
 
 
 def run_cell(cell: Cell, dataset_locator: dict, results_dir: str, suite_name: str, eval_splits: tuple[str, ...],

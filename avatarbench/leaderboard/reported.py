@@ -40,8 +40,10 @@ def render_reported(name: str, fmt: str = "md") -> str:
     if fmt == "tex":
         return df.to_latex(caption=title, label=f"tab:reported-{name}", float_format="%.2f")
     if fmt == "html":
+        import html
+
         return df.to_html(border=0, classes="reported", float_format=lambda x: f"{x:.2f}").replace(
-            ">", f"><caption>{title}</caption>", 1)
+            ">", f"><caption>{html.escape(title)}</caption>", 1)
     lines = [f"**{title}**", "", "| " + " | ".join([df.index.name, *df.columns]) + " |", "|" + "---|" * (len(df.columns) + 1)]
     lines += ["| " + " | ".join([str(i), *(f"{v:.2f}" for v in row)]) + " |" for i, row in zip(df.index, df.to_numpy())]
     return "\n".join(lines) + "\n"

@@ -3,8 +3,10 @@ metric per method with 95% intervals, thumbnails of predicted vs ground-truth me
 provenance of the runs. One folder, no server: open ``index.html``."""
 from __future__ import annotations
 
+import hashlib
 import html
 import io
+import re
 import sys
 from pathlib import Path
 
@@ -78,7 +80,7 @@ def _thumbnails(runs: pd.DataFrame, scores: pd.DataFrame, store, img_dir: Path) 
         height = float(np.ptp(gt.vertices[:, 1])) + 0.2
         cam = Camera(width=140, height=210, focal=210 * 3.0 / height, yaw_deg=25.0,
                      target=tuple(gt.bounds().mean(axis=0)))
-        name = f"thumb-{method}.png"
+        name = image_name("thumb", method)
         atomic_write_bytes(img_dir / name, _png(normal_image(pred, cam)))
         label = f"{first['split']} {first['action']} #{int(first['frame'])}"
         view = _view_of(first)
@@ -88,13 +90,13 @@ def _thumbnails(runs: pd.DataFrame, scores: pd.DataFrame, store, img_dir: Path) 
             label += f", view {view} deg"
             image = render_view(frame.clothed, view_camera(frame.clothed, view, size=128)).image
             rgb = np.where(image[..., 3:] > 0, (0.5 * (image[..., :3] * [1, -1, -1] + 1)) * 255, 255)
-            input_name = f"thumb-{method}-input.png"
+            input_name = image_name("thumb", method, "input")
             atomic_write_bytes(img_dir / input_name, _png(rgb.astype(np.uint8)))
             out.append((f"{method} input: normal map, {label}", input_name))
         out.append((f"{method}{' ' + stage if stage else ''}: {label}", name))
         if stage:
             out.append(_uncertainty_thumbnail(method, run, rows, store, img_dir, cam))
-            gt_name = f"thumb-ground-truth-body-{method}.png"
+            gt_name = image_name("thumb-ground-truth-body", method)
             atomic_write_bytes(img_dir / gt_name, _png(normal_image(gt, cam)))
             out.append((f"ground-truth body: {label}", gt_name))
         elif not gt_done:
@@ -102,6 +104,18 @@ def _thumbnails(runs: pd.DataFrame, scores: pd.DataFrame, store, img_dir: Path) 
             out.insert(0, (f"ground truth: {label}", "thumb-ground-truth.png"))
             gt_done = True
     return [o for o in out if o is not None]
+
+
+def image_name(*parts: str) -> str:
+    """A PNG file name under the site's ``img/`` made of ``parts`` (a suite, method or plot name
+    from the store) joined by ``-``: any character but letters, digits, ``.``, ``_`` and ``-`` is
+    replaced, and then a short hash of the parts keeps two names apart, so a name never leaves
+    ``img/`` or breaks out of an attribute."""
+    joined = "-".join(parts)
+    safe = re.sub(r"[^A-Za-z0-9._-]", "_", joined).lstrip(".")
+    if safe != joined:
+        safe += "-" + hashlib.sha256(joined.encode()).hexdigest()[:8]
+    return safe + ".png"
 
 
 def _view_of(row) -> int:
@@ -128,7 +142,7 @@ def _uncertainty_thumbnail(method, run, rows, store, img_dir: Path, cam) -> tupl
         if "uncertainty" not in z.files:
             return None
         mesh, values = Mesh(z["vertices"], z["faces"]), z["uncertainty"]
-    name = f"thumb-{method}-uncertainty.png"
+    name = image_name("thumb", method, "uncertainty")
     atomic_write_bytes(img_dir / name, _png(value_image(mesh, values, cam)))
     return (f"{method} forward, uncertainty (blue 0 to red {values.max() * 1000:.1f} mm)", name)
 
@@ -171,17 +185,17 @@ def build_site(results_dir: str | Path, out_dir: str | Path, *, resolve_suite: S
             if reported:
                 parts.append(reported)
             if k == 0 and not agg.empty:
-                name = f"plot-{suite.name}.png"
+                name = image_name("plot", suite.name)
                 atomic_write_bytes(img_dir / name, bar_plot(agg, spec.metrics[0], spec.title))
-                parts.append(f"<p><img src='img/{name}' alt='{html.escape(spec.metrics[0])} per method'></p>")
+                parts.append(f"<p><img src='img/{html.escape(name)}' alt='{html.escape(spec.metrics[0])} per method'></p>")
             if spec.plot and not agg.empty:  # the analyses: budget curves, convergence
                 for plot_name, png in table.plots():
-                    name = f"plot-{suite.name}-{plot_name}.png"
+                    name = image_name("plot", suite.name, plot_name)
                     atomic_write_bytes(img_dir / name, png)
-                    parts.append(f"<p><img src='img/{name}' alt='{html.escape(spec.title)}'></p>")
+                    parts.append(f"<p><img src='img/{html.escape(name)}' alt='{html.escape(spec.title)}'></p>")
         thumbs = _thumbnails(report.runs, report.scores, ResultsStore(results_dir), img_dir)
         if thumbs:
-            figs = "".join(f"<figure><img src='img/{f}' alt='{html.escape(c)}'><figcaption>{html.escape(c)}"
+            figs = "".join(f"<figure><img src='img/{html.escape(f)}' alt='{html.escape(c)}'><figcaption>{html.escape(c)}"
                            "</figcaption></figure>" for c, f in thumbs)
             parts.append(f"<h3>Predictions</h3><div class='thumbs'>{figs}</div>")
         prov_cols = ["method", "status", "method_distribution", "method_distribution_version", "method_commit",

@@ -188,6 +188,31 @@ FITS_ON = "fits on"  # the column naming what each method row fits a subject on
 FIT_SECONDS = "fit s"  # the column of each method row's median fitting seconds per cell
 
 
+def markdown_cell(text: str) -> str:
+    """``text`` as one Markdown table cell that shows as written: a ``|`` (which would end the
+    cell) is backslash-escaped, ``<``, ``>`` and ``&`` (which a renderer would pass on as HTML)
+    become entities, and a newline a space."""
+    import html
+
+    return html.escape(text.replace("\n", " "), quote=False).replace("|", "\\|")
+
+
+def latex_text(text: str) -> str:
+    """``text`` as LaTeX body text that prints as written (its special characters escaped)."""
+    specials = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
+                "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}"}
+    return "".join(specials.get(c, c) for c in text)
+
+
+def _html_text(text: str) -> str:
+    import html
+
+    return html.escape(text, quote=True)
+
+
+_ESCAPE = {"md": markdown_cell, "tex": latex_text, "html": _html_text}
+
+
 def render_table(agg: pd.DataFrame, spec: TableSpec, *, fmt: str = "md", ranked: set[str] | None = None,
                  digits: int = 3, row_order: list | None = None, perceptual: dict | None = None,
                  fits_on: dict[str, str] | None = None, fits_on_note: str | None = None,
@@ -231,21 +256,23 @@ def render_table(agg: pd.DataFrame, spec: TableSpec, *, fmt: str = "md", ranked:
         flat = text.copy()
         flat.columns = headers
         return flat.rename_axis(spec.rows).to_csv()
-    bold = {"md": "**{}**", "tex": r"\textbf{{{}}}", "html": "<b>{}</b>"}[fmt]
+    # every string a store, suite or plugin brought is escaped first; the best value's mark after
+    escape, bold = _ESCAPE[fmt], {"md": "**{}**", "tex": r"\textbf{{{}}}", "html": "<b>{}</b>"}[fmt]
     shown = text.copy()
     for col in text.columns:
-        shown[col] = [bold.format(v) if b else v for v, b in zip(text[col], best[col])]
-    shown.columns = headers
-    shown = shown.rename_axis(spec.rows).reset_index()
+        shown[col] = [bold.format(escape(str(v))) if b else escape(str(v)) for v, b in zip(text[col], best[col])]
+    shown.columns = [escape(str(h)) for h in headers]
+    shown.index = [escape(str(i)) for i in shown.index]
+    shown = shown.rename_axis(escape(str(spec.rows))).reset_index()
     if "failed" in agg.columns and bool((agg["failed"] > 0).any()):
         notes.insert(0, FAILED_NOTE)
     if fmt == "md":
         lines = ["| " + " | ".join(shown.columns) + " |", "|" + "---|" * len(shown.columns)]
         lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in shown.itertuples(index=False)]
         note = "".join(f"\n{n}\n" for n in notes)
-        return f"**{spec.title}**\n\n" + "\n".join(lines) + "\n" + note
+        return f"**{markdown_cell(spec.title)}**\n\n" + "\n".join(lines) + "\n" + note
     if fmt == "tex":
-        tex = shown.to_latex(index=False, escape=False, caption=spec.title, label=f"tab:{spec.name}")
+        tex = shown.to_latex(index=False, escape=False, caption=latex_text(spec.title), label=f"tab:{spec.name}")
         return tex + "".join(f"% {n}\n" for n in notes)
     import html
 

@@ -248,7 +248,9 @@ class Method:
         """
 
     def prepared_state(self) -> Any:
-        """What `prepare` learned, in a form ``torch.save`` can write (tensors, dicts)."""
+        """What `prepare` learned, as weights only: tensors, Python numbers and strings, ``None``,
+        and dicts, lists and tuples of them (`avatarbench.methods.checkpoint`); the harness
+        refuses anything else when it saves the checkpoint."""
         return None
 
     def load_prepared_state(self, state: Any) -> None:

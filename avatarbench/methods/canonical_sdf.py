@@ -21,7 +21,6 @@ meta-learning (`meta_learn`).
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import math
 from dataclasses import dataclass, fields
@@ -344,17 +343,16 @@ class CanonicalSDFAvatar(Method):
         (`hold_out_subjects`, seeded), which then train nothing; `train_skinning` returns the
         state of lowest validation loss. ``self.skinning_run`` keeps the curves (None when
         loaded from the cache)."""
-        import torch
-
-        from avatarbench.geometry import atomic_write_bytes
+        from avatarbench.methods.checkpoint import load_checkpoint, save_checkpoint
 
         p = self.params
         key = self.skinning_cache_key(train)
         path = Path(train.cache_dir) / f"skinning-{key}.pt" if train.cache_dir and train.dataset_version else None
         model = self._new_skinning()
         self.skinning_run = None
-        if path is not None and path.exists():
-            model.load_state_dict(torch.load(path, map_location=self.torch_device, weights_only=True))
+        cached = load_checkpoint(path, map_location=self.torch_device) if path is not None else None
+        if cached is not None:
+            model.load_state_dict(cached)
             model.eval()
             return model
         from avatarbench.methods.nn.skinning import train_skinning
@@ -368,9 +366,7 @@ class CanonicalSDFAvatar(Method):
                                            device=self.device, validation=validation,
                                            eval_every=p.skinning_eval_every)
         if path is not None:
-            buf = io.BytesIO()
-            torch.save(model.state_dict(), buf)
-            atomic_write_bytes(path, buf.getvalue())
+            save_checkpoint(path, model.state_dict())
         return model
 
     def skinning_cache_key(self, train: TrainData) -> str:

@@ -499,11 +499,16 @@ class LEAP(Method):
         return {k: v.detach().clone() for k, v in self._occupancy.state_dict().items()}
 
     def prepared_state(self) -> dict:
+        import torch
+
         self._require_prepared("prepared_state")
         return {"inverse": self._inverse.state_dict(), "forward": self._forward.state_dict(),
-                "occupancy": self._prepared_occupancy, "encoder_index": self._encoder_index}
+                "occupancy": self._prepared_occupancy,
+                "encoder_index": torch.from_numpy(np.asarray(self._encoder_index))}
 
     def load_prepared_state(self, state: dict) -> None:
+        import torch
+
         missing = {"inverse", "forward", "occupancy", "encoder_index"} - set(state)
         if missing:
             raise ValueError(f"leap: the prepared state lacks {sorted(missing)}")
@@ -511,7 +516,7 @@ class LEAP(Method):
         self._inverse.load_state_dict(state["inverse"])
         self._forward.load_state_dict(state["forward"])
         self._occupancy.load_state_dict(state["occupancy"])
-        self._encoder_index = np.asarray(state["encoder_index"])
+        self._encoder_index = torch.as_tensor(state["encoder_index"]).cpu().numpy()
         self._prepared_occupancy = self._occupancy_state()
         for net in (self._inverse, self._forward, self._occupancy):
             net.eval()

@@ -334,11 +334,16 @@ class VertexDescentMethod(Method):
         self.field.eval()
 
     def prepared_state(self) -> dict:
-        return {"encoder": self.encoder.state_dict(), "field": self.field.state_dict(), "faces": self.faces,
+        import torch
+
+        return {"encoder": self.encoder.state_dict(), "field": self.field.state_dict(),
+                "faces": torch.from_numpy(np.asarray(self.faces)),
                 "n_vertices": self.field.n_vertices, "losses": self.losses}
 
     def load_prepared_state(self, state: dict) -> None:
-        self.faces = np.asarray(state["faces"])
+        import torch
+
+        self.faces = torch.as_tensor(state["faces"]).cpu().numpy()
         self.losses = list(state.get("losses", []))
         self._build(int(state.get("n_vertices", self.faces.max() + 1)))  # older checkpoints: from the faces
         self.encoder.load_state_dict(state["encoder"])

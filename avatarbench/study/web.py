@@ -34,13 +34,14 @@ if TYPE_CHECKING:  # flask is imported where it is used, so importing this modul
     import pandas as pd
 
 __all__ = ["create_app", "serve", "make_server", "export_answers", "sync_answers", "clip_order", "DB_NAME",
-           "EXPORT_COLUMNS", "RATER_ID_PATTERN"]
+           "EXPORT_COLUMNS", "RATER_ID_PATTERN", "new_rater_id"]
 
 DB_NAME = "web.sqlite"
 # the crowd-sourcing batch results columns that `avatarbench study import` reads
 EXPORT_COLUMNS = ("HITId", "AssignmentId", "WorkerId", "Input.clip_id", "Answer.choice")
 # rater ids appear in URLs and in answer files: letters, digits and . _ @ - only
 RATER_ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._@-]{0,63}")
+RATER_ID_BITS = 128  # of a generated rater id
 CHOICE_LABELS = {"left": "Left", "right": "Right", "not_playing": "Not playing"}
 
 _SCHEMA = """
@@ -179,7 +180,9 @@ _START = """{% extends layout %}{% block body %}
 <p>There are {{ n_clips }} clips; answer as many as you like. You can stop at any time and come back with
 the same rater id to go on where you left off.</p>
 <form method="post" action="{{ url_for('start') }}" id="start-form">
- <label for="rater_id">Rater id</label>
+ {% if needs_code %}<label for="code">Access code</label>
+ <input type="password" id="code" name="code" autocomplete="off" required>
+ {% endif %}<label for="rater_id">Rater id</label>
  <input type="text" id="rater_id" name="rater_id" maxlength="64" autocomplete="off"
         placeholder="leave blank to get one">
  <button type="submit" id="start">Start</button>
@@ -224,10 +227,33 @@ _MESSAGE = """{% extends layout %}{% block body %}
 # the app
 
 
-def create_app(study_dir: str | Path, *, db_path: str | Path | None = None) -> "flask.Flask":
+def _session_key(db: Path) -> str:
+    """The key that signs the access-code cookies, kept in the database's ``meta`` table so a
+    restarted server still knows the raters who gave the code."""
+    conn = _connect(db)
+    try:
+        conn.execute("INSERT OR IGNORE INTO meta (key, value) VALUES ('session_key', ?)", (secrets.token_hex(32),))
+        return conn.execute("SELECT value FROM meta WHERE key = 'session_key'").fetchone()[0]
+    finally:
+        conn.close()
+
+
+def new_rater_id(taken: set[str] = frozenset()) -> str:
+    """A generated rater id: ``rater-`` and 128 random bits from the OS (32 hex digits), so an
+    id cannot be guessed; not one of ``taken``."""
+    while True:
+        rater_id = "rater-" + secrets.token_hex(RATER_ID_BITS // 8)
+        if rater_id not in taken:
+            return rater_id
+
+
+def create_app(study_dir: str | Path, *, db_path: str | Path | None = None,
+               access_code: str | None = None) -> "flask.Flask":
     """The web study of the study folder ``study_dir`` as a Flask app. Answers go to
-    ``db_path`` (default ``study_dir/web.sqlite``, created if missing). Raises `StudyError` if the
-    folder, its ``hits.csv`` or a clip is unusable, or the database holds answers to other HITs."""
+    ``db_path`` (default ``study_dir/web.sqlite``, created if missing). With ``access_code``, the
+    start page asks for it and every other page (the clips, answers and progress included) is
+    refused to a browser that has not given it. Raises `StudyError` if the folder, its
+    ``hits.csv`` or a clip is unusable, or the database holds answers to other HITs."""
     import flask
 
     study = Study(study_dir)
@@ -239,9 +265,17 @@ def create_app(study_dir: str | Path, *, db_path: str | Path | None = None) -> "
     db = _default_db(study, db_path)
     _open_db(db, hits, create=True).close()
 
+    if access_code is not None and not access_code.strip():
+        raise StudyError("the study's access code is empty; give a code or none")
     app = flask.Flask(__name__)
-    app.config.update(STUDY_DIR=str(study.root), STUDY_DB=str(db))
-    app.jinja_env.globals.update(layout=app.jinja_env.from_string(_LAYOUT), instruction=_INSTRUCTION)
+    app.config.update(STUDY_DIR=str(study.root), STUDY_DB=str(db), SESSION_COOKIE_HTTPONLY=True,
+                      SESSION_COOKIE_SAMESITE="Lax")
+    app.jinja_env.globals.update(layout=app.jinja_env.from_string(_LAYOUT), instruction=_INSTRUCTION,
+                                 needs_code=access_code is not None)
+    # what a browser that gave the code holds: changes with the code, so a new code shuts out the old
+    code_tag = None if access_code is None else hashlib.sha256(access_code.encode()).hexdigest()
+    if access_code is not None:
+        app.secret_key = _session_key(db)
 
     def conn() -> sqlite3.Connection:
         if "study_db" not in flask.g:
@@ -262,6 +296,16 @@ def create_app(study_dir: str | Path, *, db_path: str | Path | None = None) -> "
     def refuse(status: int, title: str, message: str, rater_id: str | None = None):
         return page(_MESSAGE, status, title=title, message=message, rater_id=rater_id)
 
+    @app.before_request
+    def _require_code():
+        if code_tag is None or flask.request.endpoint in ("index", "start", None):
+            return None
+        if secrets.compare_digest(str(flask.session.get("access", "")), code_tag):
+            return None
+        if flask.request.method == "GET" and flask.request.endpoint == "rater":  # back to the code
+            return flask.redirect(flask.url_for("index"), 303)
+        return refuse(403, "Access code needed", "This study asks for its access code on the start page.")
+
     def valid_rater(rater_id: str) -> bool:
         return RATER_ID_PATTERN.fullmatch(rater_id) is not None
 
@@ -280,15 +324,17 @@ def create_app(study_dir: str | Path, *, db_path: str | Path | None = None) -> "
 
     @app.post("/start")
     def start():
+        if code_tag is not None:
+            given = hashlib.sha256(flask.request.form.get("code", "").encode()).hexdigest()
+            if not secrets.compare_digest(given, code_tag):
+                return refuse(403, "Wrong access code", "That is not this study's access code.")
+            flask.session["access"] = code_tag
         rater_id = flask.request.form.get("rater_id", "").strip()
         new = not rater_id
         if new:
             # an identity, not an experimental choice: it must differ between raters and
             # restarts, so it is drawn from the OS, not from the study's seed
-            taken = {r[0] for r in conn().execute("SELECT DISTINCT worker_id FROM answers")}
-            rater_id = "rater-" + secrets.token_hex(4)
-            while rater_id in taken:
-                rater_id = "rater-" + secrets.token_hex(4)
+            rater_id = new_rater_id({r[0] for r in conn().execute("SELECT DISTINCT worker_id FROM answers")})
         elif not valid_rater(rater_id):
             return refuse(400, "Invalid rater id", "A rater id has 1 to 64 letters, digits or . _ @ - and starts "
                                                    "with a letter or digit.")
@@ -343,28 +389,30 @@ def create_app(study_dir: str | Path, *, db_path: str | Path | None = None) -> "
     def progress():
         c = conn()
         counts = dict(c.execute("SELECT clip_id, COUNT(*) FROM answers GROUP BY clip_id").fetchall())
-        raters = dict(c.execute("SELECT worker_id, COUNT(*) FROM answers GROUP BY worker_id ORDER BY worker_id"))
+        # counts only: a rater id is the rater's key to their answers, never listed
+        per_rater = sorted(n for (n,) in c.execute("SELECT COUNT(*) FROM answers GROUP BY worker_id"))
         return flask.jsonify(clips=len(hits.clip_ids), raters_per_clip=raters_per_clip,
                              answers=sum(counts.values()),
                              clips_complete=sum(counts.get(c_id, 0) >= raters_per_clip for c_id in hits.clip_ids),
-                             raters=raters)
+                             raters=len(per_rater), answers_per_rater=per_rater)
 
     return app
 
 
 def make_server(study_dir: str | Path, *, host: str = "127.0.0.1", port: int = 8000,
-                db_path: str | Path | None = None):
+                db_path: str | Path | None = None, access_code: str | None = None):
     """A threaded werkzeug server of `create_app` (port 0 picks a free port; the server's
     ``server_port`` says which). Call ``serve_forever()`` on it, ``shutdown()`` to stop."""
     from werkzeug.serving import make_server as werkzeug_server
 
-    return werkzeug_server(host, port, create_app(study_dir, db_path=db_path), threaded=True)
+    return werkzeug_server(host, port, create_app(study_dir, db_path=db_path, access_code=access_code),
+                           threaded=True)
 
 
 def serve(study_dir: str | Path, *, host: str = "127.0.0.1", port: int = 8000,
-          db_path: str | Path | None = None) -> None:
+          db_path: str | Path | None = None, access_code: str | None = None) -> None:
     """Run the web study of ``study_dir`` until interrupted (Ctrl-C), printing its URL."""
-    server = make_server(study_dir, host=host, port=port, db_path=db_path)
+    server = make_server(study_dir, host=host, port=port, db_path=db_path, access_code=access_code)
     shown_host = f"[{host}]" if ":" in host else host
     db = _default_db(Study(study_dir), db_path)
     print(f"Web study of {study_dir} at http://{shown_host}:{server.server_port}/ (answers in {db}; Ctrl-C stops)",

@@ -1,3 +1,4 @@
+import hashlib
 import json
 import os
 import re
@@ -445,6 +446,25 @@ def test_prepare_runs_once_on_training_subjects_and_its_checkpoint_is_reused(plu
     assert "prepare" not in set(timings.stage) and "load-checkpoint" in set(timings.stage)
     runs = ResultsStore(tmp_path / "res").read("runs")
     assert runs.method_version.notna().all()
+    # a truncated checkpoint, then one that carries a pickled callable under a matching digest:
+    # each is refused with a warning, the cell trains again, and the scores stay the same
+    from avatarbench.methods.checkpoint import CheckpointWarning, digest_path
+    from tests.methods.test_checkpoint import _trap_bytes
+
+    checkpoint, = (tmp_path / "res" / "checkpoints").glob("mean-offset-*.pt")
+    marker = tmp_path / "ran"
+    for damaged, digest_too in ((checkpoint.read_bytes()[:20], False), (_trap_bytes(marker), True)):
+        checkpoint.write_bytes(damaged)
+        if digest_too:
+            digest_path(checkpoint).write_text(hashlib.sha256(damaged).hexdigest())
+        n_calls = len(log.read_text().splitlines())
+        with pytest.warns(CheckpointWarning, match=str(checkpoint)):
+            retrained = run_suite(suite, results_dir=tmp_path / "res", data_dir=root / "data", progress=False,
+                                  overwrite=True)
+        assert retrained.failed == 0 and len(log.read_text().splitlines()) == n_calls + 1
+        pd.testing.assert_frame_equal(_means(tmp_path / "res"), before)
+        assert not marker.exists()
+        assert hashlib.sha256(checkpoint.read_bytes()).hexdigest() == digest_path(checkpoint).read_text().strip()
 
 
 def test_timing_table_and_budget_plot_from_stored_runs(smoke_run, tmp_path):

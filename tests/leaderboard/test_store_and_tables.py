@@ -185,6 +185,20 @@ def test_aggregate_weights_subjects_equally_and_marks_the_best():
         render_table(agg, spec, fmt="xlsx")
 
 
+def test_strings_from_the_store_are_escaped_in_every_format_and_the_best_mark_is_added_after():
+    spec = TableSpec(name="t", title="T <i>&</i>", rows="method", columns="split", metrics=("chamfer_cm",))
+    row, column = "<img src=x onerror=alert(1)>", "a|b_%&"
+    agg = aggregate(_scores({(row, column): [0.5], ("b", column): [0.9]}), spec)
+    html_table = render_table(agg, spec, fmt="html")
+    assert "<img" not in html_table and "&lt;img src=x onerror=alert(1)&gt;" in html_table
+    assert "<b>0.500</b>" in html_table and "a|b_%&amp;" in html_table and "T &lt;i&gt;&amp;&lt;/i&gt;" in html_table
+    md = render_table(agg, spec, fmt="md")
+    assert "| &lt;img src=x onerror=alert(1)&gt; | **0.500** |" in md and r"a\|b_%&amp;" in md
+    assert all(line.count(" | ") == 2 for line in md.splitlines() if line.startswith("| "))  # no cell split
+    tex = render_table(agg, spec, fmt="tex")
+    assert r"a|b\_\%\&" in tex and r"\textbf{0.500}" in tex
+
+
 def test_where_filters_rows_and_higher_is_better_flips_the_best():
     spec = TableSpec(name="t", title="T", rows="method", columns="split", metrics=("iou",), where={"budget": "all"})
     scores = _scores({("a", "x"): [0.9], ("b", "x"): [0.7]}, metric="iou", higher=True)

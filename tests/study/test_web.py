@@ -169,7 +169,8 @@ def test_a_clip_with_enough_answers_is_no_longer_served(tmp_path):
     progress = client.get("/progress.json").get_json()
     assert progress["clips"] == 5 and progress["raters_per_clip"] == 2
     assert progress["answers"] == len(db_rows(study.root / "web.sqlite")) == 3 + 4 + 3
-    assert progress["raters"] == {"r1": 2, "r2": 4, "newcomer": 4}
+    assert progress["raters"] == 3 and progress["answers_per_rater"] == [2, 4, 4]
+    assert "newcomer" not in client.get("/progress.json").get_data(as_text=True)  # ids are never listed
 
 
 def test_blank_rater_id_gets_a_generated_id_shown_to_the_rater(study):
@@ -178,10 +179,42 @@ def test_blank_rater_id_gets_a_generated_id_shown_to_the_rater(study):
     assert start.status_code == 303
     page = client.get(start.headers["Location"]).get_data(as_text=True)
     rater = re.search(r'id="rater">([^<]+)<', page).group(1)
-    assert re.fullmatch(r"rater-[0-9a-f]{8}", rater)
+    assert re.fullmatch(r"rater-[0-9a-f]{32}", rater)  # 128 random bits
     assert 'id="new-rater"' in page and rater in page.split('id="new-rater"')[1]
     other = client.post("/start", data={"rater_id": ""}).headers["Location"]
     assert rater not in other
+
+
+def test_an_access_code_guards_every_page_but_the_start_and_survives_a_restart(study):
+    client = create_app(study.root, access_code="blue-heron").test_client()
+    start = client.get("/").get_data(as_text=True)
+    assert 'name="code"' in start and 'type="password"' in start
+    # without the code: the rater page sends back to the start; answers, clips and progress are refused
+    assert client.get("/r/alice/").status_code == 303
+    assert client.get("/r/alice/").headers["Location"].endswith("/")
+    assert post(client, "alice", "k3f9", "left").status_code == 403
+    assert client.get("/clips/k3f9.mp4").status_code == 403
+    assert client.get("/progress.json").status_code == 403
+    wrong = client.post("/start", data={"code": "blue-hero", "rater_id": "alice"})
+    assert wrong.status_code == 403 and "Wrong access code" in wrong.get_data(as_text=True)
+    assert db_rows(study.root / "web.sqlite") == []
+    # with it: the same requests go through
+    assert client.post("/start", data={"code": "blue-heron", "rater_id": "alice"}).status_code == 303
+    clip_id = shown_clip(client, "alice")
+    assert post(client, "alice", clip_id, "left").status_code == 303
+    assert client.get(f"/clips/{clip_id}.mp4").status_code == 200
+    assert db_rows(study.root / "web.sqlite") == [("alice", clip_id, "left", 1)]
+    # a restarted server keeps the browsers that gave the code; a new code shuts them out
+    restarted = create_app(study.root, access_code="blue-heron").test_client()
+    restarted.set_cookie("session", client.get_cookie("session").value)
+    assert restarted.get("/r/alice/").status_code == 200
+    recoded = create_app(study.root, access_code="green-finch").test_client()
+    recoded.set_cookie("session", client.get_cookie("session").value)
+    assert recoded.get("/r/alice/").status_code == 303
+    # no code: every page is open, as for a study on this machine only
+    assert create_app(study.root).test_client().get("/r/alice/").status_code == 200
+    with pytest.raises(StudyError, match="access code is empty"):
+        create_app(study.root, access_code=" ")
 
 
 def test_pages_do_not_reveal_methods_or_catch_trials(study):
@@ -354,7 +387,7 @@ def test_browser_study_stores_the_clicked_answers_and_survives_a_restart(tmp_pat
         for position, choice in enumerate(["left", "right", "not_playing"], 1):
             clicked.append(("alice", answer_in_browser(browser, choice), choice, position))
         bob = start_as(browser, server.url, "")
-        assert re.fullmatch(r"rater-[0-9a-f]{8}", bob)
+        assert re.fullmatch(r"rater-[0-9a-f]{32}", bob)
         assert bob in browser.find_element(By.ID, "new-rater").text  # the generated id is shown to its rater
         for position, choice in enumerate(["right", "left"], 1):
             clicked.append((bob, answer_in_browser(browser, choice), choice, position))
