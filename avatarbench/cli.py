@@ -573,7 +573,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         elif args.study_command == "import":
             from avatarbench.study.crowd import import_results
 
-            report = import_results(study, Path(args.file), name=args.name)
+            report = import_results(study, Path(args.file), name=args.name, drop_flagged=args.drop_flagged)
             print(report.summary())
         elif args.study_command == "serve":
             from avatarbench.study.web import serve
@@ -630,6 +630,8 @@ def _add_study_parser(sub) -> None:
     i.add_argument("study", help="the study folder")
     i.add_argument("file", help="the platform's batch results CSV")
     i.add_argument("--name", help="answer-set name (default: the file's stem)")
+    i.add_argument("--drop-flagged", action="store_true",
+                   help="also leave out every answer of a worker whom this file's catch trials flag")
     w = ssub.add_parser("serve", help="run the local web study (answers in the study's SQLite database)")
     w.add_argument("study", help="the study folder")
     w.add_argument("--host", default="127.0.0.1")

@@ -72,6 +72,12 @@ def test_list_protocols():
         assert name in r.stdout
 
 
+def test_listing_methods_prints_no_warp_warning_on_a_cpu_machine():
+    r = run_cli("methods")
+    assert r.returncode == 0 and "metaavatar" in r.stdout
+    assert "Warp" not in r.stderr
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

@@ -170,15 +170,46 @@ _MODELS: dict[str, object] = {}
 ANNY_WARP_MODULE = "anny.skinning.warp_skinning"
 
 
+# what Warp's native library prints on stderr, at initialisation, on every machine without an
+# NVIDIA driver: the toolkit's normal case (a CPU run), and a `--device cuda` run there fails in
+# torch with its own error first
+WARP_NO_DRIVER_LINE = "Warp CUDA warning: Could not find or load the NVIDIA CUDA driver."
+
+
+def _init_warp_without_driver_warning(warp) -> None:
+    """Initialise Warp with its native stderr captured, then pass on everything it printed
+    except the missing-driver line (C code writes to file descriptor 2, which Python's
+    ``sys.stderr`` redirection does not see)."""
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            warp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        text = captured.read().decode(errors="replace")
+    kept = [line for line in text.splitlines(keepends=True) if not line.startswith(WARP_NO_DRIVER_LINE)]
+    if kept:
+        sys.stderr.write("".join(kept))
+        sys.stderr.flush()
+
+
 def _quiet_warp() -> None:
     """Keep NVIDIA Warp (Anny's skinning kernels) from printing its start-up banner and module
-    loads on stdout, which belongs to the toolkit's tables; its warnings still show."""
+    loads on stdout, which belongs to the toolkit's tables, and its missing-driver warning on a
+    machine without a GPU; its other warnings still show."""
     try:
         import warp
     except ImportError:
         return
     if warp.config.log_level <= warp.LOG_INFO:
         warp.config.log_level = warp.LOG_WARNING
+    _init_warp_without_driver_warning(warp)
     # Warp compiles CPU kernels for the host (-march=native, FMA contraction), so the same
     # skinning could round differently on another CPU; Anny's kernels are compiled for the
     # generic x86-64 / aarch64 target without contraction instead, so the body's vertices do

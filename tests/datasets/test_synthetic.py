@@ -117,6 +117,7 @@ def test_generation_is_deterministic_across_processes_and_reused(dataset, tmp_pa
     r = subprocess.run([sys.executable, "-m", "avatarbench.cli", "data", "synth", "--data-dir", str(tmp_path), "--quiet",
                         *sets], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
+    assert "Warp" not in r.stderr  # Anny's skinning kernels initialise Warp; a CPU run stays quiet
     folder = r.stdout.strip().splitlines()[-1]
     again = SyntheticCape(folder)
     assert again.manifest["content_sha256"] == dataset.manifest["content_sha256"]
@@ -226,6 +227,7 @@ def test_bad_dataset_folders_give_clear_errors(tmp_path, dataset):
 def _check_info_and_preview(folder, tmp_path):
     info = subprocess.run([sys.executable, "-m", "avatarbench.cli", "data", "info", folder], capture_output=True, text=True)
     assert info.returncode == 0 and "synthetic-cape smoke" in info.stdout and "subject02 (test)" in info.stdout
+    assert "Warp" not in info.stderr
     out = tmp_path / "grid.png"
     prev = subprocess.run([sys.executable, "-m", "avatarbench.cli", "data", "preview", folder, "--out", str(out), "--frames", "3"],
                           capture_output=True, text=True, timeout=300)

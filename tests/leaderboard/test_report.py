@@ -290,7 +290,9 @@ def test_the_fit_time_note_names_the_learned_rows_outside_the_compute_policys_ba
 
 
 def test_the_compute_plot_draws_each_entry_at_its_fitting_seconds_one_line_per_method():
-    from avatarbench.leaderboard.figures import compute_curve, compute_plot, table_plots
+    import matplotlib.pyplot as plt
+
+    from avatarbench.leaderboard.figures import compute_curve, compute_figure, compute_plot, table_plots
     from avatarbench.leaderboard.table_spec import TableSpec
 
     labels = ["nasa (compute=1)", "nasa (compute=2)", "leap", "body-lbs"]
@@ -307,5 +309,11 @@ def test_the_compute_plot_draws_each_entry_at_its_fitting_seconds_one_line_per_m
     assert [name for name, _ in plots] == ["q-chamfer_cm-interpolation", "q-chamfer_cm-extrapolation"]
     assert all(png.startswith(b"\x89PNG") for _, png in plots)
     assert table_plots(spec, rows, runs, aggregated=agg, fit_seconds={}) == []  # nothing timed: no plot
+    fig = compute_figure(agg, runs, seconds, spec, "chamfer_cm", "interpolation")
+    ax = fig.axes[0]
+    level, = [line for line in ax.get_lines() if line.get_linestyle() == "--"]
+    assert list(level.get_ydata()) == [4.0, 4.0] and [t.get_text() for t in ax.texts] == ["body-lbs"]
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["nasa", "leap"]  # the reference is a level
+    plt.close(fig)
     with pytest.raises(ValueError, match="no 'chamfer_cm' values with fitting seconds"):
         compute_plot(agg, runs, {}, spec, "chamfer_cm", "interpolation")

@@ -271,6 +271,38 @@ def test_budget_curve_has_one_point_per_budget_though_subjects_keep_different_fr
         budget_curve(rows, runs, spec, "iou")
 
 
+def test_plots_draw_references_grey_and_dashed_methods_in_distinct_colours_and_the_legend_beside_the_axes():
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import to_hex
+
+    from avatarbench.leaderboard.figures import PALETTE, budget_figure, line_styles
+
+    methods = [f"method{i}" for i in range(10)]  # ten methods: more than the palette's eight colours
+    references = ["body-lbs", "gt-oracle"]  # registered references: a sanity baseline and the oracle
+    budgets = {"all": 100, "one-per-sequence": 6}
+    rows = pd.DataFrame([{"method": m, "subject": "s0", "budget": b, "split": "interpolation", "metric": "chamfer_cm",
+                          "value": 1.0 + i + (b == "all"), "cell": f"{m}-{b}"}
+                         for i, m in enumerate(methods + references) for b in budgets])
+    runs = pd.DataFrame([{"cell": f"{m}-{b}", "method": m, "method_name": m, "status": "ok", "n_fit_frames": n}
+                         for m in methods + references for b, n in budgets.items()])
+    spec = TableSpec("b", "B", "method", "budget", ("chamfer_cm",), {"split": "interpolation"}, plot="budget")
+    fig = budget_figure(rows, runs, spec, "chamfer_cm")
+    ax = fig.axes[0]
+    lines = {line.get_label().lstrip("_"): line for line in ax.get_lines()}
+    for name in references:
+        assert lines[name].get_linestyle() == "--" and to_hex(lines[name].get_color()) == "#737373"
+        assert name in [t.get_text() for t in ax.texts]  # labelled where the line ends ...
+    legend = ax.get_legend()
+    assert [t.get_text() for t in legend.get_texts()] == methods  # ... and not in the legend
+    looks = [(to_hex(lines[m].get_color()), lines[m].get_linestyle(), lines[m].get_marker()) for m in methods]
+    assert len(set(looks)) == 10 and {c for c, _, _ in looks} == {c.lower() for c in PALETTE}
+    fig.canvas.draw()
+    box, axes_box = legend.get_window_extent(), ax.get_window_extent()
+    assert box.x0 >= axes_box.x1  # the legend sits right of the axes: it covers no line
+    plt.close(fig)
+    assert line_styles(["a", "b"], references={"b"})["b"]["label"] == "_b"  # out of the legend
+
+
 def test_a_value_far_beyond_the_others_stops_the_axis_and_not_the_other_lines():
     from avatarbench.leaderboard.figures import off_scale_limit
 
@@ -294,19 +326,20 @@ def _descent_scores(with_seconds: bool) -> pd.DataFrame:
 
 
 def test_convergence_plot_adds_a_seconds_panel_when_the_table_has_seconds():
-    import struct
+    import matplotlib.pyplot as plt
 
-    from avatarbench.leaderboard.figures import convergence_plot
+    from avatarbench.leaderboard.figures import convergence_figure, convergence_plot
 
     spec = TableSpec(name="c", title="C", rows="iteration", columns="method",
                      metrics=("descent_vertex_error_cm", "descent_seconds"),
                      where={"split": "test"}, plot="convergence")
-    widths = []
+    panels = []
     for with_seconds in (False, True):
-        png = convergence_plot(_descent_scores(with_seconds), spec)
-        assert png[:4] == b"\x89PNG"
-        widths.append(struct.unpack(">I", png[16:20])[0])  # IHDR width
-    assert widths == [600, 1000]  # 6 in, then 10 in for two panels, at 100 dpi
+        fig = convergence_figure(_descent_scores(with_seconds), spec)
+        panels.append([ax.get_xlabel() for ax in fig.axes])
+        plt.close(fig)
+        assert convergence_plot(_descent_scores(with_seconds), spec)[:4] == b"\x89PNG"
+    assert panels == [["iteration"], ["iteration", "seconds since the input arrived (mean)"]]
     with pytest.raises(ValueError, match="no per-iteration errors"):
         convergence_plot(_descent_scores(True).query("metric == 'descent_seconds'"), spec)
 

@@ -8,7 +8,9 @@ against body-lbs, one catch trial of the ground truth against body-lbs, clips 96
 built once per session and copied fresh into each test's own folder, so a test may write
 answers into it without another test seeing them.
 """
+import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -65,3 +67,36 @@ def built_study(_built_study_master, tmp_path):
     copy = tmp_path / "study"
     shutil.copytree(_built_study_master.root, copy)
     return Study(copy)
+
+
+# Debian's chromium and its driver, for the tests that drive the study pages in a real browser
+CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
+BROWSER_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+# CI installs chromium and chromium-driver (.ci/run); elsewhere the browser test is skipped, never silently in CI.
+needs_browser = pytest.mark.skipif(not (CHROMIUM.exists() and CHROMEDRIVER.exists()) and not os.environ.get("CI"),
+                                   reason="Debian's chromium and chromium-driver are not installed "
+                                          "(bash .ci/run installs them)")
+
+
+@pytest.fixture
+def browser():
+    """A headless Chromium driven by Selenium, with its own profile, that plays video without a gesture."""
+    assert CHROMIUM.exists() and CHROMEDRIVER.exists(), "chromium and chromium-driver are required in CI"
+    from selenium import webdriver
+    from selenium.webdriver.chrome.options import Options
+    from selenium.webdriver.chrome.service import Service
+
+    options = Options()
+    options.binary_location = str(CHROMIUM)
+    profile = tempfile.mkdtemp(prefix="chromium-profile-")
+    for flag in [*BROWSER_FLAGS, f"--user-data-dir={profile}", "--autoplay-policy=no-user-gesture-required"]:
+        options.add_argument(flag)
+    driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=options)
+    driver.set_page_load_timeout(30)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+        shutil.rmtree(profile, ignore_errors=True)

@@ -6,6 +6,7 @@ import pytest
 
 from avatarbench.study.crowd import export_batch, import_results
 from avatarbench.study.folder import ANSWER_COLUMNS, StudyError
+from tests.study.conftest import needs_browser
 
 
 class _Inputs(HTMLParser):
@@ -122,10 +123,14 @@ def test_reimport_replaces_its_set_and_other_sets_duplicates_are_rejected(answer
 
 def test_a_results_file_missing_a_column_is_refused(answered, tmp_path):
     study, path, *_ = answered
-    frame = pd.read_csv(path, dtype=str).drop(columns=["Answer.choice"])
+    frame = pd.read_csv(path, dtype=str)
     bad = tmp_path / "bad.csv"
-    frame.to_csv(bad, index=False)
-    with pytest.raises(StudyError, match=r"bad.csv: missing required column\(s\) Answer.choice"):
+    frame.drop(columns=["WorkerId"]).to_csv(bad, index=False)
+    with pytest.raises(StudyError, match=r"bad.csv: missing required column\(s\) WorkerId"):
+        import_results(study, bad)
+    frame.drop(columns=["Answer.choice"]).to_csv(bad, index=False)
+    with pytest.raises(StudyError, match=r"bad.csv: no answer column: .*Answer.choice, Answer.choice.<value>, "
+                                         r"Answer.taskAnswers"):
         import_results(study, bad)
     assert study.answer_files() == []
 
@@ -136,3 +141,131 @@ def test_a_results_file_of_another_study_is_refused(built_study, tmp_path):
              extra=False).to_csv(path, index=False)
     with pytest.raises(StudyError, match="none of its 2 answers' clips"):
         import_results(built_study, path)
+
+
+def _platform_file(path, study, rows: list[dict]) -> None:
+    """A batch results file in Mechanical Turk's full layout: every platform column, the batch's
+    ``Input.*`` and the flattened form's ``Answer.*`` columns (in alphabetical order, one
+    true/false column per choice), ``Approve`` and ``Reject``, every field quoted (a title and
+    a feedback with commas, a feedback across two lines)."""
+    import csv
+
+    from avatarbench.study.crowd import PLATFORM_COLUMNS
+
+    flags = ["Answer.choice.left", "Answer.choice.not_playing", "Answer.choice.right"]
+    header = [*PLATFORM_COLUMNS, "Input.clip_id", "Input.video_url", *flags, "Answer.clip_id", "Approve", "Reject"]
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f, quoting=csv.QUOTE_ALL)
+        writer.writerow(header)
+        for k, row in enumerate(rows):
+            base = {c: "" for c in header}
+            base.update({"HITId": f"H{row['clip']}", "HITTypeId": "T1", "Title": "Cloth-deformation Evaluation, left or right",
+                         "Reward": "$0.05", "AssignmentId": f"A{k}", "AssignmentStatus": "Approved",
+                         "AcceptTime": "Wed Dec 16 06:29:00 PST 2026", "WorkTimeInSeconds": "70",
+                         "SubmitTime": f"Wed Dec 16 06:{30 + k:02d}:10 PST 2026",
+                         "LifetimeApprovalRate": "100% (12/12)", "Input.clip_id": row["clip"],
+                         "Input.video_url": f"https://example.org/clips/{row['clip']}.mp4",
+                         "Answer.clip_id": row["clip"]})
+            base.update({k2: v for k2, v in row.items() if k2 not in ("clip", "choice")})
+            base.update({f: str(f == f"Answer.choice.{row['choice']}").lower() for f in flags})
+            writer.writerow([base[c] for c in header])
+
+
+def test_the_platforms_full_results_file_stores_only_accepted_answers_and_reports_the_rest(built_study, tmp_path):
+    hits = built_study.hits()
+    study_clips = hits.loc[hits["kind"] == "study", "clip_id"].tolist()
+    catch = hits[hits["kind"] == "catch"].iloc[0]
+    catch_side = "left" if catch["left_method"] != "ground-truth" else "right"  # the side that is not the truth
+    rows = [
+        {"clip": study_clips[0], "WorkerId": "W1", "choice": "left"},
+        {"clip": study_clips[1], "WorkerId": "W1", "choice": "right", "AssignmentStatus": "Submitted"},
+        {"clip": study_clips[0], "WorkerId": "W2", "choice": "right", "AssignmentStatus": "Rejected",
+         "RejectionTime": "Thu Dec 17 09:00:00 PST 2026", "RequesterFeedback": "answered in 2 s,\nevery clip left"},
+        {"clip": study_clips[1], "WorkerId": "W3", "choice": "left", "AssignmentStatus": "Submitted",
+         "Reject": "failed the catch trials, sorry"},
+        {"clip": catch["clip_id"], "WorkerId": "W4", "choice": catch_side},  # fails the catch trial ...
+        {"clip": study_clips[2], "WorkerId": "W4", "choice": "left"},        # ... and answers a study clip
+        {"clip": study_clips[2], "WorkerId": "W5", "choice": "left", "Answer.clip_id": study_clips[3]},
+    ]
+    path = tmp_path / "Batch_1_batch_results.csv"
+    _platform_file(path, built_study, rows)
+    report = import_results(built_study, path, name="full")
+    assert [r.line for r in report.rejected_assignments] == [4, 6]  # line 4's feedback runs onto line 5
+    assert [r.worker_id for r in report.rejected_assignments] == ["W2", "W3"]
+    assert [(r.worker_id, r.line) for r in report.invalid] == [("W5", 9)]  # the form sent back another clip
+    stored = pd.read_csv(report.path, dtype=str, keep_default_na=False)
+    assert sorted(zip(stored["worker_id"], stored["clip_id"])) == sorted(
+        [("W1", study_clips[0]), ("W1", study_clips[1]), ("W4", catch["clip_id"]), ("W4", study_clips[2])])
+    text = report.summary()
+    assert "accepted 4" in text and "2 assignment(s) rejected on the platform" in text and "rejected 3" in text
+
+    strict = import_results(built_study, path, name="full", drop_flagged=True)
+    assert sorted(strict.accepted["worker_id"]) == ["W1", "W1"]
+    assert [(r.worker_id, r.line) for r in strict.flagged] == [("W4", 7), ("W4", 8)]
+    assert "1 of 1 catch trials" in strict.flagged[0].reason
+    assert "2 answer(s) of raters flagged by the catch trials" in strict.summary()
+    assert len(pd.read_csv(strict.path, dtype=str)) == 2  # the set was replaced, W4 left out
+
+
+@pytest.mark.parametrize("encoding", ["flags", "json"])
+def test_a_choice_serialised_as_flags_or_as_the_forms_json_is_read_the_same(built_study, tmp_path, encoding):
+    import json
+
+    clips = built_study.hits().loc[lambda h: h["kind"] == "study", "clip_id"].tolist()[:3]
+    choices = ["left", "right", "not_playing"]
+    frame = pd.DataFrame({"HITId": ["H1", "H2", "H3"], "AssignmentId": ["A1", "A2", "A3"], "WorkerId": "W1",
+                          "Input.clip_id": clips})
+    if encoding == "flags":
+        for value in choices:
+            frame[f"Answer.choice.{value}"] = ["true" if c == value else "false" for c in choices]
+    else:
+        frame["Answer.taskAnswers"] = [json.dumps([{"choice": {v: v == c for v in choices}, "clip_id": clip}])
+                                       for c, clip in zip(choices, clips)]
+    path = tmp_path / f"{encoding}.csv"
+    frame.to_csv(path, index=False)
+    report = import_results(built_study, path)
+    assert report.rejected == 0 and list(report.accepted["choice"]) == choices
+
+
+# crowd-form's flattened serialisation of the native inputs inside it, as public parsers of real
+# results files read it: a radio or checkbox becomes "name.value" = checked, any other input
+# "name" = value (docs/study.md)
+SERIALISE_FORM = """
+const out = {};
+for (const el of document.querySelector('crowd-form').querySelectorAll('input[name], textarea[name], select[name]')) {
+  if (el.type === 'radio' || el.type === 'checkbox') out[el.name + '.' + el.value] = el.checked;
+  else out[el.name] = el.value;
+}
+return out;
+"""
+
+
+@needs_browser
+def test_the_question_with_a_batch_row_sends_back_exactly_the_columns_that_import_reads(built_study, tmp_path,
+                                                                                       browser):
+    from selenium.webdriver.common.by import By
+
+    batch_path, question_path = export_batch(built_study, "https://example.org/s1")
+    row = pd.read_csv(batch_path, dtype=str).iloc[0]
+    # what the platform does for one HIT: every ${column} replaced by the batch row's value
+    page = question_path.read_text().replace("${clip_id}", row["clip_id"]).replace("${video_url}", row["video_url"])
+    assert "${" not in page
+    # the worker's browser fetches Amazon's crowd elements from its CDN; this machine has no network
+    page = page.replace('<script src="https://assets.crowd.aws/crowd-html-elements.js"></script>', "")
+    (tmp_path / "hit.html").write_text(page)
+    browser.get((tmp_path / "hit.html").as_uri())
+    assert browser.find_element(By.TAG_NAME, "video").get_attribute("src") == row["video_url"]
+    browser.find_element(By.XPATH, "//label[normalize-space()='Right']").click()
+    sent = browser.execute_script(SERIALISE_FORM)
+    assert sent == {"choice.left": False, "choice.right": True, "choice.not_playing": False,
+                    "clip_id": row["clip_id"]}
+
+    answers = {f"Answer.{k}": str(v).lower() if isinstance(v, bool) else v for k, v in sorted(sent.items())}
+    results = pd.DataFrame([{"HITId": "H1", "AssignmentId": "A1", "WorkerId": "W1", "AssignmentStatus": "Submitted",
+                             "Input.clip_id": row["clip_id"], "Input.video_url": row["video_url"], **answers}])
+    path = tmp_path / "results.csv"
+    results.to_csv(path, index=False)
+    report = import_results(built_study, path)
+    hit = built_study.hits().set_index("clip_id").loc[row["clip_id"]]
+    assert report.rejected == 0 and report.accepted[["choice", "chosen_method"]].values.tolist() == \
+        [["right", hit["right_method"]]]

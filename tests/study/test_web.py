@@ -3,13 +3,10 @@ restart; checked through Flask's test client and in a real headless Chromium (De
 and chromium-driver, driven by Selenium)."""
 from __future__ import annotations
 
-import os
 import re
-import shutil
 import sqlite3
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +15,7 @@ import pytest
 
 from avatarbench.study.folder import HIT_COLUMNS, Study, StudyError, StudyInfo
 from avatarbench.study.web import EXPORT_COLUMNS, clip_order, create_app, export_answers, sync_answers
+from tests.study.conftest import needs_browser
 
 REFERENCE = "metaavatar"
 # clip id -> (left method, right method, kind); ids are opaque, as the rater must not learn anything from them
@@ -28,9 +26,6 @@ HITS = {
     "m5e8": (REFERENCE, "nearest-frame", "study"),
     "q2b6": ("ground-truth", "body-lbs", "catch"),
 }
-CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
-BROWSER_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
 
 def write_clip(path: Path, colour: int, n_frames: int = 5, fps: float = 10.0) -> None:
@@ -288,12 +283,6 @@ def test_a_missing_clip_is_reported(study):
 # ---------------------------------------------------------------------------------------------
 # a real server and a real browser
 
-# CI installs chromium and chromium-driver (.ci/run); elsewhere the browser test is skipped, never silently in CI.
-needs_browser = pytest.mark.skipif(not (CHROMIUM.exists() and CHROMEDRIVER.exists()) and not os.environ.get("CI"),
-                                   reason="Debian's chromium and chromium-driver are not installed "
-                                          "(bash .ci/run installs them)")
-
-
 class Server:
     """`avatarbench.study.web.serve` in its own process, on a free port."""
 
@@ -313,27 +302,6 @@ class Server:
         self.proc.kill()
         self.proc.wait(timeout=30)
         self.log.close()
-
-
-@pytest.fixture
-def browser():
-    assert CHROMIUM.exists() and CHROMEDRIVER.exists(), "chromium and chromium-driver are required in CI"
-    from selenium import webdriver
-    from selenium.webdriver.chrome.options import Options
-    from selenium.webdriver.chrome.service import Service
-
-    options = Options()
-    options.binary_location = str(CHROMIUM)
-    profile = tempfile.mkdtemp(prefix="chromium-profile-")
-    for flag in [*BROWSER_FLAGS, f"--user-data-dir={profile}", "--autoplay-policy=no-user-gesture-required"]:
-        options.add_argument(flag)
-    driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=options)
-    driver.set_page_load_timeout(30)
-    try:
-        yield driver
-    finally:
-        driver.quit()
-        shutil.rmtree(profile, ignore_errors=True)
 
 
 def answer_in_browser(driver, choice: str) -> str:
