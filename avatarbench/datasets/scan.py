@@ -24,7 +24,7 @@ from avatarbench.geometry import Mesh, NormalisingCube, sample_surface
 __all__ = ["ScanSpec", "ScanBox", "scan_points", "distance_grid", "squared_distance_channels", "frame_with_scan",
            "check_scan", "subsample_points", "SQUARED_DISTANCE_CLAMPS"]
 
-# LVD's official voxel input (test_LVD_3Dscans.py:84-91, models/LVD_voxels_SMPL.py:77-84): the
+# LVD's official voxel input (test_LVD_3Dscans.py:84-96, models/LVD_voxels_SMPL.py:87-94): the
 # squared distance d clamped at each value and scaled by its factor, six bands that resolve the
 # surface's neighbourhood at several widths, then d itself: 7 channels.
 SQUARED_DISTANCE_CLAMPS = ((0.01, 100.0), (0.02, 50.0), (0.05, 20.0), (0.1, 20.0), (0.15, 15.0), (0.2, 10.0))
@@ -63,7 +63,7 @@ class ScanBox(NormalisingCube):
 
     @classmethod
     def of_height(cls, points: np.ndarray, height: float = 1.5) -> "ScanBox":
-        """LVD's official normalisation (test_LVD_3Dscans.py:39-44): the scan scaled so that its
+        """LVD's official normalisation (test_LVD_3Dscans.py:40-45): the scan scaled so that its
         vertical (y) extent is ``height`` and centred on the middle of its bounding box. Body
         size then comes from the scan's height alone, which the network never sees."""
         points = np.asarray(points, dtype=np.float64)

@@ -24,7 +24,10 @@ __all__ = ["MethodSpec", "Method", "SubjectData", "TrainData", "AvatarQuery", "S
 
 # the stages of a registration, in the order of LVD's Table 2: the network's own vertices, a
 # body-model fit, and the fit with free per-vertex displacements
-REGISTRATION_STAGES = ("forward", "body", "body+d")
+# a registration's stages: the method's own output, the body model fitted to it (and refined on
+# the scan), that body with free per-vertex offsets, and the body fitted as LVD's official code
+# fits it (to the forward vertices only: `body_fitting.fit_to_vertices_official`)
+REGISTRATION_STAGES = ("forward", "body", "body+d", "official")
 
 # what a spec may declare, checked when it is defined
 TASK_NAMES = ("avatar", "registration", "image")  # the tasks: `avatarbench.benchmarks.tasks`

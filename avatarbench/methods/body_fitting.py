@@ -4,6 +4,9 @@ The stages LVD's registration uses (its Table 2), shared with the no-corresponde
 
 * `fit_to_vertices`: shape, pose and translation so that the model's vertices match target
   vertices of the same topology (LVD's converged vertices): mean squared vertex distance;
+* `fit_to_vertices_official`: the same fit as LVD's official code does it: Adam on the mean
+  absolute vertex error with a scale, a pose prior (`avatarbench.methods.pose_prior`) and a
+  shape term;
 * `fit_to_scan`: the same parameters refined (or, without correspondences, found from the rest
   pose) by minimising the symmetric squared Chamfer distance to the scan points, with an
   optional pull towards target vertices and a small pose-magnitude prior;
@@ -11,7 +14,8 @@ The stages LVD's registration uses (its Table 2), shared with the no-corresponde
   Chamfer distance to the scan with a Laplacian smoothness and an offset-magnitude penalty.
 
 Shapes are the model's shape vectors; Anny's phenotypes live in [0, 1] and are optimised
-through a logit. Optimisation is L-BFGS, in float64, on CPU or the given device.
+through a logit. Optimisation is L-BFGS (the official fit: Adam), in float64, on CPU or the
+given device.
 """
 from __future__ import annotations
 
@@ -20,7 +24,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-__all__ = ["BodyParams", "fit_to_vertices", "fit_to_scan", "fit_displacements", "chamfer_squared", "shape_codec",
+__all__ = ["BodyParams", "fit_to_vertices", "fit_to_vertices_official", "fit_to_scan", "fit_displacements", "chamfer_squared", "shape_codec",
            "initial_params", "uniform_laplacian"]
 
 
@@ -114,6 +118,65 @@ def fit_to_vertices(body, target: np.ndarray, *, init: BodyParams | None = None,
     init = init or initial_params(body, target.mean(0))
     t = torch.as_tensor(target, dtype=torch.float64, device=torch.device(device))
     return _optimise(body, init, lambda v: (v - t).square().sum(-1).mean(), steps, device, pose_prior)
+
+
+def fit_to_vertices_official(body, target: np.ndarray, *, init: BodyParams | None = None, pose_prior=None,
+                             steps: int = 500, lr: float = 0.1, shape_weight: float = 0.01, prior_weight: float = 1e-8,
+                             device: str = "cpu") -> BodyParams:
+    """LVD's official fit of the body model to its converged vertices (``test_LVD_3Dscans.py``
+    of enriccorona/LVD): Adam over shape, pose, translation and a scale s, the learning rate
+    ``lr`` decaying linearly to 0 over ``steps``, minimising
+
+        mean |target - (c + s (V(shape, pose) + t - c))|   (L1 over every coordinate)
+        + prior_weight x E_prior(pose) + shape_weight x mean (shape - default shape)^2
+
+    from the default shape at rest, centred on the target (or from ``init``), with s = 1.
+    Distances are in the
+    official code's normalised units (the target's height / 1.5), so the two weights mean what
+    they mean there; the scale acts about the target's centroid c (the official normalised
+    frame's origin). E_prior is ``pose_prior``'s max-mixture energy
+    (`avatarbench.methods.pose_prior.PoseMixture.penalty`; None: no pose prior). The body's
+    shape vector stands for SMPL's betas (the default shape for beta = 0). The returned
+    vertices include the scale."""
+    target = _points(target, "target vertices")
+    if len(target) != body.n_vertices:
+        raise ValueError(f"target has {len(target)} vertices, the body model {body.n_vertices}")
+    if steps < 0:
+        raise ValueError(f"steps must be >= 0, got {steps}")
+    dev = torch.device(device)
+    rest = initial_params(body, target.mean(0))
+    init = init or rest
+    encode, decode = shape_codec(body)
+    default = torch.tensor(rest.shape[None], dtype=torch.float64, device=dev)
+    z = encode(torch.tensor(init.shape[None], dtype=torch.float64, device=dev)).detach().requires_grad_(True)
+    rot = torch.tensor(init.rotations[None], dtype=torch.float64, device=dev, requires_grad=True)
+    transl = torch.tensor(init.transl[None], dtype=torch.float64, device=dev, requires_grad=True)
+    scale = torch.ones(1, dtype=torch.float64, device=dev, requires_grad=True)
+    t = torch.as_tensor(target, dtype=torch.float64, device=dev)
+    centre = t.mean(0)
+    unit = float(np.ptp(target[:, 1])) / 1.5 or 1.0  # the official normalisation: height -> 1.5
+
+    def vertices():
+        posed = body.pose(decode(z), rot, transl)
+        return centre + scale * (posed.vertices[0] - centre), posed
+
+    opt = torch.optim.Adam([z, rot, transl, scale], lr=lr)
+    for i in range(steps):
+        v, _ = vertices()
+        loss = (v - t).abs().mean() / unit + shape_weight * (decode(z) - default).square().mean()
+        if pose_prior is not None:
+            loss = loss + prior_weight * pose_prior.penalty(rot).sum()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        for group in opt.param_groups:  # the official schedule: lr (steps - i) / steps after step i
+            group["lr"] = lr * (steps - i) / steps
+    with torch.no_grad():
+        v, posed = vertices()
+        joints = centre + scale * (posed.joints[0] - centre)
+        final = float((v - t).abs().mean())
+    return BodyParams(decode(z)[0].detach().cpu().numpy(), rot[0].detach().cpu().numpy(),
+                      transl[0].detach().cpu().numpy(), v.cpu().numpy(), joints.cpu().numpy(), final_loss=final)
 
 
 def fit_to_scan(body, scan: np.ndarray, *, init: BodyParams | None = None, target: np.ndarray | None = None,

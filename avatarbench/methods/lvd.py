@@ -14,7 +14,10 @@
   update falls below ``tolerance_m`` (`nn.vertex_descent`). Then, by ``fit``, the body model's
   shape and pose are fitted to the converged vertices and refined on the scan by Chamfer
   (``body``), and free per-vertex displacements are added (``body+d``): LVD's Table 2
-  stages, all returned for scoring. As in the paper (Sec. 5.3), the converged vertices only
+  stages, all returned for scoring; with ``official_fit_steps`` > 0 also ``official``, the body
+  fitted to the converged vertices as the official test script does (Adam on L1 with a scale, a
+  Gaussian-mixture pose prior fitted to the training poses in ``prepare``, a shape term:
+  `body_fitting.fit_to_vertices_official`). As in the paper (Sec. 5.3), the converged vertices only
   initialise the Chamfer stage; ``fit_target_weight`` > 0 adds, as an option, a pull towards
   them there (that weight x their mean squared distance). The per-vertex uncertainty of Eq. 3
   (spread of restarts from perturbed results) and the spread over random initialisations come
@@ -116,6 +119,12 @@ class LVDParameters(VertexDescentParameters):
     displacement_steps: int = inference()
     fit_target_weight: float = inference(0.0)
     augment_yaw_step_deg: float = training(0.0)
+    # the official code's body fit as a stage of its own ("official", beside "body"): Adam steps
+    # and learning rate (`body_fitting.fit_to_vertices_official`); 0 steps: no such stage. Its
+    # pose prior is a mixture of this many Gaussians fitted to the training poses in `prepare`
+    official_fit_steps: int = inference(0)
+    official_fit_lr: float = inference(0.1)
+    pose_prior_components: int = training(8)
     # the voxel input and the network: the paper's text (IF-Net over a truncated distance grid of
     # a fixed cube) or the official code's (`scan_box`, `scan_grid`, `LVD._build`)
     voxel_input: VoxelInput = training("truncated-distance")
@@ -353,7 +362,8 @@ class VertexDescentMethod(Method):
 
     @property
     def registration_stages(self) -> tuple[str, ...]:
-        return ("forward", "body", "body+d")[:FITS.index(self.params.fit) + 1]
+        stages = ("forward", "body", "body+d")[:FITS.index(self.params.fit) + 1]
+        return stages + (("official",) if getattr(self.params, "official_fit_steps", 0) > 0 else ())
 
     def fit(self, subject) -> None:
         """Registration learns everything in `prepare`; nothing is fitted per subject."""
@@ -416,6 +426,19 @@ class LVD(VertexDescentMethod):
     )
     Parameters = LVDParameters
     params: LVDParameters
+    pose_prior = None  # `pose_prior.PoseMixture` of the training poses, from `prepare`
+
+    def prepared_state(self) -> dict:
+        state = super().prepared_state()
+        if self.pose_prior is not None:
+            state["pose_prior"] = self.pose_prior.to_state()
+        return state
+
+    def load_prepared_state(self, state: dict) -> None:
+        from avatarbench.methods.pose_prior import PoseMixture
+
+        super().load_prepared_state(state)
+        self.pose_prior = PoseMixture.from_state(state["pose_prior"]) if "pose_prior" in state else None
 
     def _build(self, n_vertices: int) -> None:
         """``network: ifnet``: IF-Net's blocks and the 3-layer MLP (the paper's text);
@@ -460,6 +483,11 @@ class LVD(VertexDescentMethod):
             return self.encoder.features(self.encoder(grids), pts)
 
         self._train_field(examples, features)
+        from avatarbench.methods.pose_prior import fit_pose_mixture
+
+        # fewer training frames than components (a tiny test set): one component per frame at most
+        self.pose_prior = fit_pose_mixture(np.stack([f.pose for f in frames]), min(p.pose_prior_components, len(frames)),
+                                           seed=self.seed)
 
     def _augmented_scans(self, train: TrainData, frames: list) -> _ScanDraws:
         """Every training scan with ``augment_variants`` pose / shape variants
@@ -500,7 +528,23 @@ class LVD(VertexDescentMethod):
         stages = {"forward": Mesh(forward, self.faces, name="lvd forward")}
         if self.params.fit != "none":
             stages.update(self._fit_body(query.body, forward, scan, rng))
+        if self.params.official_fit_steps > 0:
+            stages["official"] = self._official_fit(query.body, forward)
         return Registration(stages, trace=trace, uncertainty=uncertainty, init_spread_m=init_spread)
+
+    def _official_fit(self, body, vertices: np.ndarray) -> Mesh:
+        """The official code's fit of the body to the converged vertices (Adam, L1, scale, pose
+        prior, shape term; no scan term: `body_fitting.fit_to_vertices_official`)."""
+        from avatarbench.methods.body_fitting import fit_to_vertices_official
+
+        if body is None:
+            raise ValueError("lvd: a body fit needs the query's body model")
+        if self.pose_prior is None:
+            raise ValueError("lvd: the official fit needs the pose prior that prepare fits; this checkpoint was "
+                             "written without one (run the suite again with --overwrite to retrain it)")
+        fit = fit_to_vertices_official(body, vertices, pose_prior=self.pose_prior, steps=self.params.official_fit_steps,
+                                       lr=self.params.official_fit_lr, device=self.device)
+        return Mesh(fit.vertices, body.faces, name="lvd official fit")
 
     def _fit_body(self, body, vertices: np.ndarray, scan: np.ndarray, rng: np.random.Generator) -> dict[str, Mesh]:
         from avatarbench.methods.body_fitting import fit_displacements, fit_to_scan, fit_to_vertices

@@ -559,7 +559,8 @@ def test_registration_cells_score_every_stage_and_the_descent(tmp_path):
     assert set(runs.frame_stride) == {10}  # the scan stride is the cell's, not a data budget
     test = scores[scores.split == "test"]
     stages = test.groupby("method")["stage"].unique()
-    assert set(stages["lvd"]) == {"forward", "body", "body+d"} and set(stages["chamfer-fit"]) == {"body", "body+d"}
+    assert set(stages["lvd"]) == {"forward", "body", "body+d", "official"}
+    assert set(stages["chamfer-fit"]) == {"body", "body+d"}
     assert test[test.metric == "joint_error_cm"].groupby(["cell", "stage"]).size().eq(2).all()  # 2 frames each
     failed = test[test.frame_status == "failed"]
     assert len(failed) and failed.cell.nunique() == 1  # the cell with no scan points to fit

@@ -15,3 +15,11 @@ def tiny(data_dir):
     from avatarbench.testing import TINY_DATASET
 
     return SyntheticCape(synthesize("smoke", seed=0, data_dir=data_dir, overrides=TINY_DATASET, progress=False))
+
+
+@pytest.fixture(scope="session")
+def body():
+    """Anny on its 1,229-vertex light topology, the body model of the registration tests."""
+    from avatarbench.datasets.anny_body import LIGHT_TOPOLOGY, AnnyBody
+
+    return AnnyBody(LIGHT_TOPOLOGY)

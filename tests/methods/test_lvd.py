@@ -15,7 +15,8 @@ pytestmark = pytest.mark.slow  # runs real pipelines end to end; `pytest -m "not
 # a registration method small enough for CI: 16^3 grid, 15 short epochs
 TINY_LVD = {"grid_resolution": 16, "encoder_channels": [4, 8, 8], "width": 64, "epochs": 10, "decay_epochs": 5,
             "points_per_scan": 64, "fit_vertices_steps": 30, "fit_scan_steps": 5, "fit_scan_points": 500,
-            "displacement_steps": 5, "uncertainty_samples": 2, "spread_inits": 2, "max_iterations": 6}
+            "displacement_steps": 5, "uncertainty_samples": 2, "spread_inits": 2, "max_iterations": 6,
+            "official_fit_steps": 10}
 
 
 def test_feature_sampling_returns_the_grid_value_at_voxel_centres():
@@ -92,13 +93,6 @@ def test_training_points_mix_near_surface_and_uniform_points():
     near = np.linalg.norm(pts, axis=1) < 0.06
     assert pts.shape == (1000, 3) and 490 <= near.sum() <= 520  # half near, few uniform ones nearby
     assert np.abs(pts).max() <= 1.0
-
-
-@pytest.fixture(scope="module")
-def body():
-    from avatarbench.datasets.anny_body import LIGHT_TOPOLOGY, AnnyBody
-
-    return AnnyBody(LIGHT_TOPOLOGY)
 
 
 def test_fitting_the_body_to_its_own_posed_vertices_recovers_them(body):
@@ -189,8 +183,14 @@ def test_a_prepared_lvd_names_empty_and_nan_scans(data_dir, body):
 
     data = SyntheticCape(synthesize("smoke", seed=0, data_dir=data_dir, overrides=TINY_DATASET, progress=False))
     lvd = LVD(**{**LVD.spec.presets["smoke"], **TINY_LVD})
-    lvd.prepare(training_data(data, LVD, 0))
+    train = training_data(data, LVD, 0)
+    lvd.prepare(train)
     assert lvd.losses[-1] < lvd.losses[0]  # it learns
+    # the official fit's pose prior: fitted to the training poses, it prefers them to random ones
+    own = np.stack([f.pose for s in train.subjects for f in s.frames])
+    uniform = np.random.default_rng(0).uniform(-np.pi, np.pi, own.shape)
+    assert lvd.pose_prior.log_likelihood(own).min() > lvd.pose_prior.log_likelihood(uniform).max()
+    assert lvd.registration_stages == ("forward", "body", "body+d", "official")
     for scan, message in ((np.zeros((0, 3)), "scan is empty"), (np.full((100, 3), np.nan), "NaN")):
         with pytest.raises(ValueError, match=message):
             lvd.predict(ScanQuery(scan, body))

@@ -19,13 +19,6 @@ AUGMENTED = {"augment_variants": 1, "augment_pose_noise_rad": 0.1, "augment_yaw_
 
 
 @pytest.fixture(scope="module")
-def body():
-    from avatarbench.datasets.anny_body import LIGHT_TOPOLOGY, AnnyBody
-
-    return AnnyBody(LIGHT_TOPOLOGY)
-
-
-@pytest.fixture(scope="module")
 def scan_and_body(body):
     """A scan of a posed body (noise, holes) and that body's vertices, in metres."""
     import torch

@@ -10,13 +10,6 @@ FIT = {"fit_vertices_steps": 20, "fit_scan_steps": 10, "fit_scan_points": 600, "
 
 
 @pytest.fixture(scope="module")
-def body():
-    from avatarbench.datasets.anny_body import LIGHT_TOPOLOGY, AnnyBody
-
-    return AnnyBody(LIGHT_TOPOLOGY)
-
-
-@pytest.fixture(scope="module")
 def case(body):
     """A scan (a posed body, inflated 1 cm along its normals) and "LVD's vertices" that
     disagree with it: the same body 6% too large about its centroid, 3 cm to the side."""

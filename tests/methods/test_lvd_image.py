@@ -68,13 +68,6 @@ def test_6d_rotations_are_orthonormal_and_round_trip():
     assert torch.allclose(rotation_6d_to_matrix(torch.cat([r[..., 0], r[..., 1]], -1)), r, atol=1e-5)
 
 
-@pytest.fixture(scope="module")
-def body():
-    from avatarbench.datasets.anny_body import LIGHT_TOPOLOGY, AnnyBody
-
-    return AnnyBody(LIGHT_TOPOLOGY)
-
-
 def _view_of(mesh, yaw=0.0, size=64):
     from avatarbench.datasets.views import render_view, view_camera
 

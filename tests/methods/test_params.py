@@ -239,9 +239,11 @@ def test_training_keys_are_what_prepare_reads():
     assert set(get_method("lvd").prepare_keys) == {
         "grid_resolution", "truncation", "scan_half_size_m", "encoder_channels", "displacement", "width", "epochs",
         "decay_epochs", "batch", "lr", "points_per_scan", "near_surface_share", "near_surface_sigma", "clip_share"
-    } | AUGMENTATION | {"augment_yaw_step_deg", "voxel_input", "scan_height", "grid_extent", "network"}
+    } | AUGMENTATION | {"augment_yaw_step_deg", "voxel_input", "scan_height", "grid_extent", "network",
+                        "pose_prior_components"}
     assert set(inference_keys(get_method("lvd"))) == VERTEX_DESCENT_INFERENCE | {
-        "fit_scan_steps", "fit_scan_points", "displacement_steps", "fit_target_weight"}
+        "fit_scan_steps", "fit_scan_points", "displacement_steps", "fit_target_weight", "official_fit_steps",
+        "official_fit_lr"}
     assert set(get_method("lvd-image").prepare_keys) == {
         "image_size", "channels", "n_stacks", "depth", "width", "epochs", "decay_epochs", "batch", "lr",
         "points_per_scan", "near_surface_share", "near_surface_sigma", "clip_share"} | AUGMENTATION

@@ -2,7 +2,8 @@
 # synthetic-cape (many widely spread adult shapes in random poses, clothed; simulated scans
 # with noise and holes). LVD (voxel variant, `cpu` preset: sized for a 2-core CPU) against
 # body fitting without correspondences, each stage scored: the network's own vertices
-# (forward), the body-model fit (body) and the fit with free displacements (body+d). Every
+# (forward), the body-model fit (body), the fit with free displacements (body+d) and, for LVD,
+# the body fitted to its vertices as the official test script fits it (official). Every
 # second frame of each held-out subject is registered.
 name: lvd-registration
 description: LVD registration vs Chamfer fitting without correspondences on synthetic-cape fitting data (LVD Table 2 layout), with convergence and initialisation analyses.
@@ -18,7 +19,7 @@ tables:
     title: "Body registration (LVD Table 2 layout): joint and vertex error (cm), reconstruction <-> scan V2V / V2S (mm)"
     rows: method
     columns: stage
-    column_order: [forward, body, body+d]
+    column_order: [forward, body, body+d, official]
     metrics: [joint_error_cm, vertex_error_cm, v2v_recon_to_scan_mm, v2s_recon_to_scan_mm, v2v_scan_to_recon_mm, v2s_scan_to_recon_mm]
     where: {split: test}
   - name: convergence

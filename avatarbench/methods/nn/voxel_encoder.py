@@ -93,7 +93,7 @@ class IFNetEncoder(VoxelFeatureEncoder):
 
 
 class LVDVoxelEncoder(VoxelFeatureEncoder):
-    """The encoder of LVD's official code (networks/LVD_voxels.py:17-31, 41-82): per entry of
+    """The encoder of LVD's official code (networks/LVD_voxels.py:17-30, 41-88): per entry of
     ``channels`` a block of two weight-normalised 3x3x3 convs with ReLU, the first block's
     first conv with stride 2 and a max-pool before every later block; features at the point
     only (no neighbours). The official channels are (32, 64, 96, 128, 128, 128, 128) over the

@@ -63,17 +63,27 @@
 #                                                   as the official loader)
 #   uniform_extent                                  the uniform points' cube, +-this (default 1)
 #   adam_beta1                                      Adam's beta1 (default 0.9, the paper's; the official code 0.5)
+#   official_fit_steps, official_fit_lr             the "official" stage: the body fitted to the converged vertices
+#                                                   as test_LVD_3Dscans.py:113-135 does (Adam at lr decaying linearly
+#                                                   to 0 over the steps, mean L1 in the official normalised units, a
+#                                                   scale, 1e-8 x a pose prior, 0.01 x the squared shape offset).
+#                                                   0 steps (the default): no such stage
+#   pose_prior_components                           that stage's pose prior: a Gaussian mixture of this many
+#                                                   components (SMPLify's 8) fitted by EM to the training poses in
+#                                                   prepare (SMPLify's own mixture is licence-bound)
 #
 # `official`: LVD's official code (enriccorona/LVD) where it differs from the paper's text:
-# models/LVD_voxels_SMPL.py:51 (network: hidden_dim 2048, 7 input channels, +-0.8), :70-77 and
-# test_LVD_3Dscans.py:39-44, 84-91 (input), networks/LVD_voxels.py:17-38 (7 blocks of 32, 64, 96,
+# models/LVD_voxels_SMPL.py:61 (network: hidden_dim 2048, 7 input channels, +-0.8), :87-94 and
+# test_LVD_3Dscans.py:40-45, 84-96 (input), networks/LVD_voxels.py:17-38 (7 blocks of 32, 64, 96,
 # 128, 128, 128, 128 channels; head 2048, 4 x 4096), data/voxels_SMPL.py:59-62, 84-92 (400 uniform
 # points in +-0.8 and 1,800 around the body's vertices, sigma 0.05), :69-73 (augmentation),
-# LVD_voxels_SMPL.py:136-141 (L1, targets clamped at 0.3 = 20% of the 1.5 height: clip_share 0.2
+# models/LVD_voxels_SMPL.py:153-164 (L1, targets clamped at 0.3 = 20% of the 1.5 height: clip_share 0.2
 # of the scan's 1-99 percentile height here), options/train_options.py:16 (beta1 0.5), the README's
-# voxel training command (lr 1e-3, batch 4, 50 + 50 epochs) and test_LVD_3Dscans.py:104 (inference
+# voxel training command (README.md:105: lr 1e-3, batch 4, 50 + 50 epochs) and test_LVD_3Dscans.py:101-109 (inference
 # from the origin for a fixed 10 iterations: tolerance 0). The official head reads 6,890 x 3
-# outputs; here the body's 1,229 x 3. Scan fits and analyses as `paper`. GPU only.
+# outputs; here the body's 1,229 x 3. Scan fits and analyses as `paper`, plus the official fit
+# of test_LVD_3Dscans.py:113-135 as the `official` stage (`cpu` has it too, beside its own
+# fit). GPU only.
 
 lvd:
   paper:
@@ -141,6 +151,9 @@ lvd:
     augment_variants: 5
     augment_pose_noise_rad: 0.1
     augment_yaw_step_deg: 60.0
+    official_fit_steps: 500
+    official_fit_lr: 0.1
+    pose_prior_components: 8
   cpu:
     grid_resolution: 48
     truncation: 0.1
@@ -170,6 +183,9 @@ lvd:
     augment_variants: 0
     augment_pose_noise_rad: 0.0
     augment_yaw_step_deg: 0.0
+    official_fit_steps: 500
+    official_fit_lr: 0.1
+    pose_prior_components: 8
   smoke:
     grid_resolution: 32
     truncation: 0.1
