@@ -72,15 +72,27 @@ class LayerOutfit:
         self.crossing_at_rest = self.layer.crossing_at_rest
         self.garment_labels = self.layer.garment_owner()
 
-    def sequence(self, action: str, n_frames: int, *, cycles: int = 1, phase: float = 0.0) -> DressedSequence:
-        """The frames of `avatarbench.datasets.actions.action_poses` (same arguments), dressed."""
+    def sequence(self, action: str, n_frames: int, *, cycles: int = 1, phase: float = 0.0,
+                 root_turn: np.ndarray | None = None) -> DressedSequence:
+        """The frames of `avatarbench.datasets.actions.action_poses` (same arguments), dressed.
+        ``root_turn`` (T, 3) axis-angle turns each frame's whole body about its root joint, in
+        world axes, after the action's own root rotation (the clothing's wrinkles follow the
+        joints' bends, not the body's orientation, so they are the same either way)."""
         from avatarbench.datasets.actions import action_poses
 
         rot, transl = action_poses(action, n_frames, self.joints, cycles=cycles, phase=phase)
+        v_cano = np.stack([self.rest + self.layer.displacement(rot[t]) for t in range(len(rot))])
+        if root_turn is not None:
+            from scipy.spatial.transform import Rotation
+
+            turn = np.asarray(root_turn, dtype=np.float64)
+            if turn.shape != (len(rot), 3):
+                raise ValueError(f"root_turn must be ({len(rot)}, 3) axis-angle, got shape {turn.shape}")
+            rot = rot.copy()
+            rot[:, 0] = (Rotation.from_rotvec(turn) * Rotation.from_rotvec(rot[:, 0])).as_rotvec()
         posed = self.body.pose(self.shape.expand(len(rot), -1), torch.as_tensor(rot), torch.as_tensor(transl))
         weights = torch.as_tensor(self.body.skinning_weights)
         floor = self.rest[:, 1].min()
-        v_cano = np.stack([self.rest + self.layer.displacement(rot[t]) for t in range(len(rot))])
         v_body = posed.vertices.numpy()
         v_posed = skin(torch.as_tensor(v_cano), weights, posed.bone_transforms).numpy()
         lowest = np.minimum(v_body[:, :, 1].min(axis=1), v_posed[:, :, 1].min(axis=1))
@@ -181,10 +193,15 @@ class SimulatedOutfit:
             moved |= grow
         return d, int(moved.sum())
 
-    def sequence(self, action: str, n_frames: int, *, cycles: int = 1, phase: float = 0.0) -> DressedSequence:
+    def sequence(self, action: str, n_frames: int, *, cycles: int = 1, phase: float = 0.0,
+                 root_turn: np.ndarray | None = None) -> DressedSequence:
         """Simulate the action (`avatarbench.datasets.cloth_sim.drive_schedule`, same arguments)
-        and return its recorded frames, dressed in the simulated cloth."""
+        and return its recorded frames, dressed in the simulated cloth. ``root_turn`` must be
+        None: the simulation drives the body through the action's own poses."""
         from avatarbench.datasets.cloth_sim import drive_schedule
+
+        if root_turn is not None:
+            raise ValueError("simulated garments follow the action's own poses: root_turn is for layer garments")
 
         rot, transl, record, fps = drive_schedule(action, n_frames, self.joints, cycles=cycles, phase=phase,
                                                   timestep=self.rig.timestep)

@@ -46,7 +46,7 @@ from avatarbench.geometry import Mesh, atomic_write_bytes
 from avatarbench.metrics.volume import self_intersecting_vertices
 
 __all__ = ["SyntheticPreset", "PRESETS", "synthesize", "SyntheticCape", "default_data_dir", "GENERATOR_VERSION",
-           "SHIPPED_DATA_DIR", "shipped_dataset", "frames_content_sha256", "made_with"]
+           "SHIPPED_DATA_DIR", "shipped_dataset", "frames_content_sha256", "made_with", "root_turns"]
 
 GENERATOR_VERSION = "6"
 DATASET_NAME = "synthetic-cape"
@@ -81,6 +81,13 @@ class SyntheticPreset:
     # cloth type of each test subject, in order (empty: the round robin over cloth types), so
     # that the held-out subjects can be chosen to include the loose types
     test_cloth_types: tuple[str, ...] = ()
+    # the whole body turned, per frame, on top of its action's pose (a scanned person need not
+    # face the scanner): a yaw uniform in +-root_yaw_deg about the vertical, after a tilt of
+    # uniform(0, root_tilt_deg) about a horizontal axis of uniform direction; 0 and 0: none
+    # (the actions' own pelvis turn only: random_pose turns it at most 30 degrees). Layer
+    # garments only (`root_turns`)
+    root_yaw_deg: float = 0.0
+    root_tilt_deg: float = 0.0
 
     def __post_init__(self):
         from avatarbench.datasets.actions import ACTIONS
@@ -101,6 +108,12 @@ class SyntheticPreset:
                 raise DatasetError(f"preset {self.name!r}: test_cloth_types must be among cloth_types")
         if self.garments not in ("simulated", "layer"):
             raise DatasetError(f"preset {self.name!r}: garments must be 'simulated' or 'layer', got {self.garments!r}")
+        if not (0.0 <= self.root_yaw_deg <= 180.0 and 0.0 <= self.root_tilt_deg <= 90.0):
+            raise DatasetError(f"preset {self.name!r}: root_yaw_deg must be in [0, 180] and root_tilt_deg in [0, 90], "
+                               f"got {self.root_yaw_deg} and {self.root_tilt_deg}")
+        if self.garments == "simulated" and (self.root_yaw_deg or self.root_tilt_deg):
+            raise DatasetError(f"preset {self.name!r}: root_yaw_deg and root_tilt_deg turn posed frames, which "
+                               "simulated garments cannot follow; use garments='layer'")
         if self.garments == "simulated" and "random_pose" in self.actions:
             raise DatasetError(f"preset {self.name!r}: random_pose frames are independent poses and cannot be "
                                "simulated; use garments='layer'")
@@ -136,7 +149,25 @@ PRESETS: dict[str, SyntheticPreset] = {
 }
 
 
-_HASHED_WHEN_SET = ("shape_spread", "n_val_subjects", "test_cloth_types")
+_HASHED_WHEN_SET = ("shape_spread", "n_val_subjects", "test_cloth_types", "root_yaw_deg", "root_tilt_deg")
+
+
+def root_turns(preset: SyntheticPreset, seed: int, subject: int, action: str, phase: float) -> np.ndarray | None:
+    """(frames_per_action, 3) axis-angle turns of one sequence's frames (`SyntheticPreset`'s
+    ``root_yaw_deg`` and ``root_tilt_deg``), drawn from a generator of the dataset's seed, the
+    subject, the action and its phase; None when the preset turns nothing."""
+    if not (preset.root_yaw_deg or preset.root_tilt_deg):
+        return None
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng([int(seed), subject, preset.actions.index(action), int(phase * 2**31)])
+    n = preset.frames_per_action
+    yaw = np.radians(rng.uniform(-preset.root_yaw_deg, preset.root_yaw_deg, n))
+    tilt = np.radians(rng.uniform(0.0, preset.root_tilt_deg, n))
+    azimuth = rng.uniform(0.0, 2 * np.pi, n)
+    tilt_axis = np.stack([np.cos(azimuth), np.zeros(n), np.sin(azimuth)], axis=1)  # horizontal: y is up
+    turn = Rotation.from_rotvec(yaw[:, None] * [0.0, 1.0, 0.0]) * Rotation.from_rotvec(tilt[:, None] * tilt_axis)
+    return turn.as_rotvec()
 # Reference copies of generated data, shipped with the package: the cloth simulation amplifies
 # rounding differences between machines (docs/reproducibility.md), so the suites that gate and
 # document numbers (`smoke`, `ci`) score these bytes wherever they run, with `source: shipped`.
@@ -313,7 +344,9 @@ def synthesize(
                 atomic_write_bytes(work / sid / cloth / GARMENT_LABELS,
                                    _npy_bytes(outfit.garment_labels.astype(np.int8)))
             outfit = dressed[(s, cloth)]
-            seq = outfit.sequence(action, preset.frames_per_action, cycles=preset.cycles_per_action, phase=phase)
+            turns = root_turns(preset, seed, s, action, phase)
+            seq = outfit.sequence(action, preset.frames_per_action, cycles=preset.cycles_per_action, phase=phase,
+                                  root_turn=turns)
             seq_stats = []
             for t in range(len(seq.pose)):
                 clothed = Mesh(seq.v_posed[t], body.faces)

@@ -15,7 +15,8 @@
 # `cpu`: the default registration suite on a 2-core CPU in about 3 hours (48^3 grid, narrower
 # encoder and MLP, 256 points per scan, 40 + 20 epochs). `smoke`: the smoke suite (32^3, 20 + 10
 # epochs): a check that the pipeline learns, not a reproduction. Neither augments: the
-# synthetic test scans all face the camera (the pelvis turns at most 30 degrees), so 60-degree
+# synthetic test scans all face the camera (the pelvis turns at most 30 degrees; the
+# lvd-registration-turned suite turns the data itself, training scans included), so 60-degree
 # yaws teach orientations the data never tests, and a few CPU epochs cannot absorb the extra
 # variety (measured on smoke, docs/methods/lvd.md#augmentation: LVD's forward joint error 10.3
 # cm without augmentation, 26.8 with the yaws, 11.5 with one pose / shape variant).
