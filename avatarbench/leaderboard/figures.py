@@ -107,6 +107,15 @@ def _registered_names(runs: pd.DataFrame) -> dict[str, str]:
     return {str(m): str(n if isinstance(n, str) else m) for m, n in pairs.itertuples(index=False)}
 
 
+def _in_order(df: pd.DataFrame, column: str, order) -> pd.DataFrame:
+    """``df`` with its rows sorted (stably) by where ``column``'s value comes in ``order`` (a
+    table's row order: lines and legend entries follow the suite), values not in it last."""
+    if not order:
+        return df
+    rank = {str(v): i for i, v in enumerate(order)}
+    return df.iloc[np.argsort([rank.get(str(v), len(rank)) for v in df[column]], kind="stable")]
+
+
 def _reference_rows(labels, runs: pd.DataFrame) -> set[str]:
     names = _registered_names(runs)
     return {label for label in labels if is_reference(names.get(str(label), str(label)))}
@@ -194,12 +203,13 @@ def off_scale_limit(values) -> float | None:
     return 1.1 * float(v[v <= cap].max())
 
 
-def budget_figure(rows: pd.DataFrame, runs: pd.DataFrame, spec: TableSpec, metric: str):
+def budget_figure(rows: pd.DataFrame, runs: pd.DataFrame, spec: TableSpec, metric: str, row_order=None):
     """The figure of `budget_plot`: ``metric`` (mean over subjects) against the number of
     fitting frames (mean over subjects), one point per budget and one line per method
-    (`budget_curve`), references grey and dashed (`line_styles`). A method whose values run
-    off the scale (`off_scale_limit`) says its largest value in its label."""
-    curve = budget_curve(rows, runs, spec, metric)
+    (`budget_curve`), in ``row_order`` (the table's), references grey and dashed
+    (`line_styles`). A method whose values run off the scale (`off_scale_limit`) says its
+    largest value in its label."""
+    curve = _in_order(budget_curve(rows, runs, spec, metric), "method", row_order)
     fig, ax = new_figure(6, 3.6)
     top = off_scale_limit(curve["value"])
     styles = line_styles(curve["method"], _reference_rows(curve["method"].unique(), runs))
@@ -226,9 +236,9 @@ def budget_figure(rows: pd.DataFrame, runs: pd.DataFrame, spec: TableSpec, metri
     return finish_figure(fig, ax, f"{metric} [{unit}]" if unit else metric, spec.title, title_size=9)
 
 
-def budget_plot(rows: pd.DataFrame, runs: pd.DataFrame, spec: TableSpec, metric: str) -> bytes:
+def budget_plot(rows: pd.DataFrame, runs: pd.DataFrame, spec: TableSpec, metric: str, row_order=None) -> bytes:
     """PNG of `budget_figure`."""
-    return figure_png(budget_figure(rows, runs, spec, metric))
+    return figure_png(budget_figure(rows, runs, spec, metric, row_order))
 
 
 def convergence_figure(scores: pd.DataFrame, spec: TableSpec, runs: pd.DataFrame | None = None):
@@ -318,13 +328,14 @@ def compute_curve(aggregated: pd.DataFrame, runs: pd.DataFrame, fit_seconds: dic
 
 
 def compute_figure(aggregated: pd.DataFrame, runs: pd.DataFrame, fit_seconds: dict[str, float], spec: TableSpec,
-                   metric: str, column):
+                   metric: str, column, row_order=None):
     """The figure of `compute_plot`: ``metric`` (the table's mean over subjects) in ``column``
     against the median fitting seconds per cell, one point per suite entry and one line per
     method through its entries in order of seconds (ann-benchmarks' quality-against-speed
-    view), log seconds; a reference row (`is_reference`: the grid's floor, an oracle) is a
-    grey dashed level across the plot, labelled at its right end."""
-    curve = compute_curve(aggregated, runs, fit_seconds, metric, column)
+    view), log seconds, the methods in ``row_order`` (the table's); a reference row
+    (`is_reference`: the grid's floor, an oracle) is a grey dashed level across the plot,
+    labelled at its right end."""
+    curve = _in_order(compute_curve(aggregated, runs, fit_seconds, metric, column), "row", row_order)
     # the curve's ``method`` is the registered name: a reference is drawn as a level, below
     curve_methods = curve[~curve["method"].map(is_reference).astype(bool)]
     if curve_methods.empty:
@@ -341,6 +352,7 @@ def compute_figure(aggregated: pd.DataFrame, runs: pd.DataFrame, fit_seconds: di
             ax.axhline(float(value), color=REFERENCE_COLOR, linestyle="--", linewidth=1.2)
             label_line_end(ax, 1.0, float(value), row, axes_x=True)
     ax.set_xscale("log")
+    _plain_log_ticks(ax)
     ax.set_xlabel("fitting seconds per cell (median)")
     unit = metric_info(metric).unit
     label = f"{metric} [{unit}]" if unit else metric
@@ -348,18 +360,29 @@ def compute_figure(aggregated: pd.DataFrame, runs: pd.DataFrame, fit_seconds: di
 
 
 def compute_plot(aggregated: pd.DataFrame, runs: pd.DataFrame, fit_seconds: dict[str, float], spec: TableSpec,
-                 metric: str, column) -> bytes:
+                 metric: str, column, row_order=None) -> bytes:
     """PNG of `compute_figure`."""
-    return figure_png(compute_figure(aggregated, runs, fit_seconds, spec, metric, column))
+    return figure_png(compute_figure(aggregated, runs, fit_seconds, spec, metric, column, row_order))
+
+
+def _plain_log_ticks(ax) -> None:
+    """Ticks at 1, 2 and 5 times the powers of ten of a log x axis, written as plain numbers
+    (10, 20, 50 rather than 10^1, 2 x 10^1)."""
+    from matplotlib.ticker import LogLocator, NullFormatter, StrMethodFormatter
+
+    ax.xaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    ax.xaxis.set_major_formatter(StrMethodFormatter("{x:g}"))
+    ax.xaxis.set_minor_formatter(NullFormatter())
 
 
 def table_plots(spec: TableSpec, rows: pd.DataFrame, runs: pd.DataFrame, *, aggregated: pd.DataFrame | None = None,
-                fit_seconds: dict[str, float] | None = None) -> list[tuple[str, bytes]]:
+                fit_seconds: dict[str, float] | None = None, row_order=None) -> list[tuple[str, bytes]]:
     """The plots a table asks for, from the rows it aggregates (`tables.table_rows`) and the
     runs, as (name, PNG bytes): one per metric for ``plot: budget`` and ``plot: bars`` (the
     table's values as bars), one for ``plot: convergence``, one per metric and column for
     ``plot: compute`` (with the ``aggregated`` table and each row's ``fit_seconds``; pairs
-    without a timed row are left out); none without a plot or rows."""
+    without a timed row are left out); none without a plot or rows. Lines follow ``row_order``
+    (the table's rows in the suite's order) where given."""
     from avatarbench.leaderboard.tables import aggregate
 
     if spec.plot is None or rows.empty:
@@ -368,10 +391,11 @@ def table_plots(spec: TableSpec, rows: pd.DataFrame, runs: pd.DataFrame, *, aggr
         agg = aggregate(rows, spec) if aggregated is None else aggregated
         pairs = [(m, c) for m in spec.metrics for c in dict.fromkeys(agg["column"])
                  if (~compute_curve(agg, runs, fit_seconds or {}, m, c)["method"].map(is_reference).astype(bool)).any()]
-        return [(f"{spec.name}-{m}-{c}", compute_plot(agg, runs, fit_seconds or {}, spec, m, c)) for m, c in pairs]
+        return [(f"{spec.name}-{m}-{c}", compute_plot(agg, runs, fit_seconds or {}, spec, m, c, row_order))
+                for m, c in pairs]
     if spec.plot == "bars":
         agg = aggregate(rows, spec)
         return [(f"{spec.name}-{m}", bar_plot(agg, m, spec.title)) for m in spec.metrics if (agg["metric"] == m).any()]
     if spec.plot == "budget":
-        return [(f"{spec.name}-{metric}", budget_plot(rows, runs, spec, metric)) for metric in spec.metrics]
+        return [(f"{spec.name}-{metric}", budget_plot(rows, runs, spec, metric, row_order)) for metric in spec.metrics]
     return [(spec.name, convergence_plot(rows, spec, runs))]

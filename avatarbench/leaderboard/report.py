@@ -130,7 +130,8 @@ class ReportTable:
         """The plots the table asks for (`figures.table_plots`), as (name, PNG bytes)."""
         from avatarbench.leaderboard.figures import table_plots
 
-        return table_plots(self.spec, self.rows, self.runs, aggregated=self.aggregated, fit_seconds=self.fit_seconds)
+        return table_plots(self.spec, self.rows, self.runs, aggregated=self.aggregated, fit_seconds=self.fit_seconds,
+                           row_order=list(self.row_order))
 
 
 @dataclass(frozen=True)

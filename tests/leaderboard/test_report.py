@@ -315,5 +315,12 @@ def test_the_compute_plot_draws_each_entry_at_its_fitting_seconds_one_line_per_m
     assert list(level.get_ydata()) == [4.0, 4.0] and [t.get_text() for t in ax.texts] == ["body-lbs"]
     assert [t.get_text() for t in ax.get_legend().get_texts()] == ["nasa", "leap"]  # the reference is a level
     plt.close(fig)
+    ordered = compute_figure(agg, runs, seconds, spec, "chamfer_cm", "interpolation",
+                             row_order=["leap", "nasa (compute=2)", "nasa (compute=1)"])
+    assert [t.get_text() for t in ordered.axes[0].get_legend().get_texts()] == ["leap", "nasa"]  # the table's order
+    ordered.canvas.draw()
+    labels = [t.get_text() for t in ordered.axes[0].get_xticklabels() if t.get_text()]
+    assert labels and all(re.fullmatch(r"\d+(\.\d+)?", t) for t in labels)  # 10, 20, 50: no 10^1, 2x10^1
+    plt.close(ordered)
     with pytest.raises(ValueError, match="no 'chamfer_cm' values with fitting seconds"):
         compute_plot(agg, runs, {}, spec, "chamfer_cm", "interpolation")
