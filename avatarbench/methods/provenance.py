@@ -56,9 +56,11 @@ def _distribution_of(module: str) -> metadata.Distribution | None:
     return None
 
 
-def _recorded_commit(dist: metadata.Distribution) -> tuple[str | None, bool | None]:
+def _recorded_commit(dist: metadata.Distribution, source: Path | None) -> tuple[str | None, bool | None]:
     """The commit an installer recorded for ``dist`` (a VCS install), or that of the local
-    folder it was installed from; (None, None) for an install from an index."""
+    folder it was installed from; (None, None) for an install from an index, and for a local
+    folder that does not hold ``source`` (the module actually imported: another checkout of
+    the package put ahead of the install on ``PYTHONPATH`` runs its own code)."""
     try:
         text = dist.read_text("direct_url.json")
         direct = json.loads(text) if text else None
@@ -71,7 +73,10 @@ def _recorded_commit(dist: metadata.Distribution) -> tuple[str | None, bool | No
         return str(vcs["commit_id"]), None
     url = urlparse(str(direct.get("url", "")))
     if "dir_info" in direct and url.scheme == "file":
-        return _checkout_state(Path(unquote(url.path)))
+        folder = Path(unquote(url.path)).resolve()
+        if source is not None and folder not in source.parents:
+            return None, None
+        return _checkout_state(folder)
     return None, None
 
 
@@ -80,11 +85,11 @@ def _provenance(module: str) -> tuple:
     dist = _distribution_of(module)
     name = dist.metadata["Name"] if dist is not None else None
     version = dist.version if dist is not None else None
-    commit, dirty = _recorded_commit(dist) if dist is not None else (None, None)
-    if commit is None:
-        source = getattr(sys.modules.get(module), "__file__", None)
-        if source:
-            commit, dirty = _checkout_state(Path(source).resolve().parent, Path(source).resolve())
+    file = getattr(sys.modules.get(module), "__file__", None)
+    source = Path(file).resolve() if file else None
+    commit, dirty = _recorded_commit(dist, source) if dist is not None else (None, None)
+    if commit is None and source is not None:
+        commit, dirty = _checkout_state(source.parent, source)
     return name, version, commit, dirty
 
 

@@ -85,3 +85,24 @@ def test_a_built_in_method_comes_from_avatarbench():
     facts = method_provenance(get_method("body-lbs"))
     assert facts["method_distribution"] == "avatarbench" and facts["method_distribution_version"] == __version__
     assert facts["method_commit"] == _git_state()[0]  # the checkout's commit, as every runs row records it
+
+
+def test_a_checkout_ahead_of_an_editable_install_on_the_path_records_its_own_commit(tmp_path, importable, monkeypatch):
+    installed = _package(tmp_path / "installed", "prov_shadowed")  # where `pip install -e` pointed
+    _git(installed, "init", "-q")
+    _git(installed, "add", ".")
+    _git(installed, "commit", "-q", "-m", "the installed copy")
+    site = tmp_path / "site"
+    info = site / "prov_shadowed-1.0.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: prov-shadowed\nVersion: 1.0\n")
+    (info / "top_level.txt").write_text("prov_shadowed\n")
+    (info / "direct_url.json").write_text(json.dumps({"url": installed.as_uri(), "dir_info": {"editable": True}}))
+    other = _package(tmp_path / "other", "prov_shadowed")  # another checkout, first on PYTHONPATH
+    _git(other, "init", "-q")
+    _git(other, "add", ".")
+    _git(other, "commit", "-q", "-m", "the code that runs")
+    monkeypatch.syspath_prepend(str(site))
+    facts = method_provenance(importable(other, "prov_shadowed"))
+    assert facts["method_commit"] == _git(other, "rev-parse", "HEAD") != _git(installed, "rev-parse", "HEAD")
+    assert facts["method_distribution"] == "prov-shadowed"
