@@ -5,10 +5,10 @@
 # subjects (the loose coat and the long-sleeved longlong), fine-tuning on every frame. The
 # `compute` plot draws each metric against the median fitting seconds per cell, one line per
 # method: a ranking is read at equal seconds, or as "ahead at every factor measured".
-# At 1x every method fits a subject in 36-47 s on two CPU cores (the compute policy,
-# docs/metrics.md; metaavatar-cpu of 2026-12-24), so the fits take about 3.75 x 45 s per method
-# and subject; `prepare` (MetaAvatar's about 310 s, LEAP's about 400 s at 1x, in that run) runs
-# once per factor for both subjects: about two hours on two cores in all.
+# At 1x the methods fit a subject in 24-34 s on two CPU cores (the compute policy,
+# docs/metrics.md), and `prepare` (MetaAvatar's Alg. 1 and 2, LEAP's networks) runs once per
+# factor for both subjects: 80 minutes of cells on two cores, plus the data's 20 minutes the
+# first time (measured 2026-12-24, docs/results/metaavatar.md).
 name: metaavatar-compute
 description: Every learned avatar method at 0.25x-2x its cpu schedule on two held-out subjects, scores against fitting seconds.
 dataset: {name: synthetic-cape, preset: default, seed: 0}
