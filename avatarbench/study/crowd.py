@@ -389,13 +389,14 @@ def _record_lines(path: Path, n_records: int) -> np.ndarray:
     is line 1): a quoted field with a line break makes a record span several lines."""
     import csv
 
-    starts = []
+    starts, header = [], False
     with open(path, newline="", encoding="utf-8", errors="replace") as f:
         reader = csv.reader(f)
         line = 1
-        for k, _ in enumerate(reader):
-            if k:
+        for row in reader:
+            if row and header:  # blank lines are no records (pandas skips them too)
                 starts.append(line)
+            header = header or bool(row)
             line = reader.line_num + 1
     starts = starts[:n_records]
     return np.asarray(starts + [0] * (n_records - len(starts)), dtype=int)

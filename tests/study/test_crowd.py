@@ -269,3 +269,11 @@ def test_the_question_with_a_batch_row_sends_back_exactly_the_columns_that_impor
     hit = built_study.hits().set_index("clip_id").loc[row["clip_id"]]
     assert report.rejected == 0 and report.accepted[["choice", "chosen_method"]].values.tolist() == \
         [["right", hit["right_method"]]]
+
+
+def test_reported_lines_are_where_records_start_past_line_breaks_and_blank_lines(tmp_path):
+    from avatarbench.study.crowd import _record_lines
+
+    path = tmp_path / "r.csv"
+    path.write_text('HITId,RequesterFeedback\nH1,"two\nlines"\n\nH2,one\n')
+    assert list(_record_lines(path, 2)) == [2, 5]
