@@ -116,6 +116,8 @@ def fit_pose_mixture(poses, n_components: int = DEFAULT_COMPONENTS, *, seed: int
         raise ValueError(f"n_components must be >= 1, got {n_components}")
     if n < n_components:
         raise ValueError(f"{n} poses cannot fit a mixture of {n_components} components")
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
     rng = np.random.default_rng(seed)
     means = _kmeans_plus_plus(x, n_components, rng)
     # hard assignment to the nearest start, then EM from those responsibilities
