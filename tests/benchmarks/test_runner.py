@@ -167,7 +167,8 @@ def test_third_party_method_via_entry_point_and_a_failing_method(plugin_path, sm
 
 def test_bad_suites_and_methods_give_clear_errors(tmp_path):
     with pytest.raises(SuiteError, match="unknown suite 'nope'; shipped: ci, lvd-image, lvd-registration, "
-                                         "metaavatar, metaavatar-cape, metaavatar-compute, metaavatar-cpu, smoke"):
+                                         "lvd-registration-turned, metaavatar, metaavatar-cape, metaavatar-compute, "
+                                         "metaavatar-cpu, smoke"):
         load_suite("nope")
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: x\nprotocol: occnet-v1\nmethods: [body-lbs]\ndataset: {name: synthetic-cape}\ncolour: red\n")
@@ -492,7 +493,8 @@ def test_timing_table_and_budget_plot_from_stored_runs(smoke_run, tmp_path):
     plot = tmp_path / "budget.png"
     plot.write_bytes(budget_plot(scores, runs, TableSpec("b", "b", "method", "budget", ("chamfer_cm",),
                                                          {"split": "interpolation"}, plot="budget"), "chamfer_cm"))
-    assert Image.open(plot).size == (600, 360)
+    image = Image.open(plot)
+    assert image.format == "PNG" and image.size[0] > image.size[1] > 200  # the legend beside the axes widens it
 
 
 def test_shipped_suites_load_and_name_known_methods_and_presets():
