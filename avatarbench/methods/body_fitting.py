@@ -24,7 +24,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-__all__ = ["BodyParams", "fit_to_vertices", "fit_to_vertices_official", "fit_to_scan", "fit_displacements", "chamfer_squared", "shape_codec",
+__all__ = ["BodyParams", "fit_to_vertices", "fit_to_vertices_official", "fit_to_scan", "fit_displacements",
+           "chamfer_squared", "shape_codec",
            "initial_params", "uniform_laplacian"]
 
 
@@ -131,10 +132,9 @@ def fit_to_vertices_official(body, target: np.ndarray, *, init: BodyParams | Non
         + prior_weight x E_prior(pose) + shape_weight x mean (shape - default shape)^2
 
     from the default shape at rest, centred on the target (or from ``init``), with s = 1.
-    Distances are in the
-    official code's normalised units (the target's height / 1.5), so the two weights mean what
-    they mean there; the scale acts about the target's centroid c (the official normalised
-    frame's origin). E_prior is ``pose_prior``'s max-mixture energy
+    Distances are in the official code's normalised units (the target's height / 1.5), so the
+    two weights mean what they mean there; the scale acts about the target's centroid c (the
+    official normalised frame's origin). E_prior is ``pose_prior``'s max-mixture energy
     (`avatarbench.methods.pose_prior.PoseMixture.penalty`; None: no pose prior). The body's
     shape vector stands for SMPL's betas (the default shape for beta = 0). The returned
     vertices include the scale."""
