@@ -21,6 +21,7 @@ __all__ = [
     "load_mesh",
     "save_mesh",
     "sample_surface",
+    "kd_tree",
     "atomic_write_bytes",
     "icosphere",
     "box",
@@ -364,6 +365,18 @@ def _binary_ply_float64(mesh: Mesh) -> bytes:
 
 
 # -- sampling ---------------------------------------------------------------------------------
+def kd_tree(points: np.ndarray, **kwargs):
+    """A `scipy.spatial.cKDTree` of ``points`` (N, 3), built with denormals kept: under the
+    harness's flush-to-zero flag its build can recurse without end on some point sets
+    (`avatarbench.benchmarks.denormals`). Queries on it are safe either way."""
+    from scipy.spatial import cKDTree
+
+    from avatarbench.benchmarks.denormals import denormals_kept
+
+    with denormals_kept():
+        return cKDTree(points, **kwargs)
+
+
 def sample_surface(
     mesh: Mesh, n: int, *, seed: int | np.random.Generator = 0
 ) -> tuple[np.ndarray, np.ndarray]:

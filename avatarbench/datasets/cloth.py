@@ -134,7 +134,7 @@ def _clearance(vertices: np.ndarray, normals: np.ndarray, faces: np.ndarray, wei
     """(V,) free space in front of each vertex: the smaller of the distance along its outward
     normal to the next surface of the body (embree ray) and the distance to the nearest vertex
     of another limb (arm against trunk, leg against leg), which rays along normals miss."""
-    from scipy.spatial import cKDTree
+    from avatarbench.geometry import kd_tree
 
     from avatarbench.datasets.render import _Scene
 
@@ -151,7 +151,7 @@ def _clearance(vertices: np.ndarray, normals: np.ndarray, faces: np.ndarray, wei
         if r == 0:  # the trunk meets the arms, not the legs (hips are continuous with them)
             others = np.isin(region, (1, 2))
         if mine.any() and others.any():
-            d, _ = cKDTree(vertices[others]).query(vertices[mine], workers=-1)
+            d, _ = kd_tree(vertices[others]).query(vertices[mine], workers=-1)
             clearance[mine] = np.minimum(clearance[mine], d)
     return clearance
 

@@ -104,7 +104,7 @@ def _pieces(layer, rest: np.ndarray, faces: np.ndarray, weights: np.ndarray) -> 
         ring[touch & (ring == 2)] = level
     # free space for slack: the layer's clearance, and for the trunk the distance to the other
     # side's leg, which the layer's clearance leaves out (the crotch hangs between the thighs)
-    from scipy.spatial import cKDTree
+    from avatarbench.geometry import kd_tree
 
     free = layer.clearance.copy()
     legs = np.isin(part, [part_index(f"{s}_{p}") for s in ("left", "right") for p in ("hip", "knee")])
@@ -113,7 +113,7 @@ def _pieces(layer, rest: np.ndarray, faces: np.ndarray, weights: np.ndarray) -> 
         other = legs & (np.sign(rest[:, 0]) == -sign)
         mine = trunk & (np.sign(rest[:, 0]) != -sign)
         if other.any() and mine.any():
-            dist, _ = cKDTree(rest[other]).query(rest[mine])
+            dist, _ = kd_tree(rest[other]).query(rest[mine])
             free[mine] = np.minimum(free[mine], dist)
     pieces = []
     for gi, garment in enumerate(layer.garments):

@@ -123,10 +123,10 @@ def distance_grid(points: np.ndarray, box: ScanBox, resolution: int, truncation:
     ``points`` (N, 3) metres, in the box's normalised units, indexed [z, y, x] so that
     ``torch.nn.functional.grid_sample(grid[None, None], xyz, align_corners=True)`` reads the
     value at normalised point (x, y, z)."""
-    from scipy.spatial import cKDTree
+    from avatarbench.geometry import kd_tree
 
     points = _check_grid_args(points, resolution)
-    dist, _ = cKDTree(box.normalise(points)).query(_voxel_centres(resolution, 1.0), distance_upper_bound=truncation)
+    dist, _ = kd_tree(box.normalise(points)).query(_voxel_centres(resolution, 1.0), distance_upper_bound=truncation)
     return np.minimum(dist, truncation).reshape(resolution, resolution, resolution).astype(np.float32)
 
 
@@ -164,9 +164,9 @@ def squared_distance_channels(points: np.ndarray, box: ScanBox, resolution: int,
         raise ValueError(f"extent must be positive, got {extent}")
     centres = _voxel_centres(resolution, extent)
     if device is None:
-        from scipy.spatial import cKDTree
+        from avatarbench.geometry import kd_tree
 
-        dist, _ = cKDTree(box.normalise(points)).query(centres)
+        dist, _ = kd_tree(box.normalise(points)).query(centres)
         d = dist ** 2
     else:
         d = _nearest_squared_distance_torch(box.normalise(points), centres, device)

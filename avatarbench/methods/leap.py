@@ -239,7 +239,7 @@ class LEAP(Method):
 
     def _subject_body(self, subject: SubjectData) -> _BodyData:
         import torch
-        from scipy.spatial import cKDTree
+        from avatarbench.geometry import kd_tree
 
         from avatarbench.datasets.skeleton import SMPL_PARENTS
 
@@ -263,7 +263,7 @@ class LEAP(Method):
         rest_prior = BodyWeightsPrior(rest_v, faces, w) if self.params.skinning_body_prior else None
         return _BodyData(rest_v, rest_v[self._encoder_index].astype(np.float32),
                          rel_joints(rest_j, SMPL_PARENTS).astype(np.float32), cloth_one_hot(subject.cloth_type),
-                         w.astype(np.float32), cKDTree(rest_v), faces, rest_prior)
+                         w.astype(np.float32), kd_tree(rest_v), faces, rest_prior)
 
     def _choose_encoder_vertices(self, n_vertices: int) -> None:
         n = self.params.encoder_points
@@ -274,7 +274,7 @@ class LEAP(Method):
     def _frame_data(self, body: _BodyData, frame, rng: np.random.Generator) -> _FrameData:
         """Sample and label a frame's point pools (the expensive part, done once per frame)."""
         import torch
-        from scipy.spatial import cKDTree
+        from avatarbench.geometry import kd_tree
 
         from avatarbench.datasets.lbs import axis_angle_to_matrix
         from avatarbench.metrics.volume import inside
@@ -286,7 +286,7 @@ class LEAP(Method):
         pp = _box_samples(posed, p.pool_factor * p.n_posed, p.uniform_share, p.points_padding, p.surface_sigma, rng)
         cp = _box_samples(frame.canonical, p.pool_factor * p.n_canonical, p.uniform_share, p.points_padding,
                           p.surface_sigma, rng)
-        posed_tree = cKDTree(posed_body)
+        posed_tree = kd_tree(posed_body)
         posed_w = body.weights[posed_tree.query(pp)[1]]
         canonical_w = body.weights[body.tree.query(cp)[1]]
         bp = _box_samples(Mesh(posed_body, frame.body.faces), p.pool_factor * p.n_posed, p.uniform_share,

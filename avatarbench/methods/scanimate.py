@@ -185,7 +185,7 @@ class SCANimate(Method):
                                  f"{np.asarray(f.bone_transforms).shape}")
 
     def _frames(self, subject: SubjectData) -> list[_Frame]:
-        from scipy.spatial import cKDTree
+        from avatarbench.geometry import kd_tree
 
         from avatarbench.methods.nn.scanimate_networks import convex_triangles
         from avatarbench.methods.nn.skinning import BodyWeightsPrior
@@ -201,7 +201,7 @@ class SCANimate(Method):
             faces = np.asarray(f.clothed.faces)
             convex = convex_triangles(verts, faces, mesh.vertex_normals())
             prior = BodyWeightsPrior(body, f.body.faces, self.weights) if self.params.skinning_body_prior else None
-            out.append(_Frame(verts, faces, convex, mesh.face_normals(), mesh.face_areas(), body, cKDTree(body),
+            out.append(_Frame(verts, faces, convex, mesh.face_normals(), mesh.face_areas(), body, kd_tree(body),
                               root_inv[None] @ f.bone_transforms, lo - pad, hi + pad, np.asarray(f.pose), prior))
         return out
 
@@ -270,7 +270,8 @@ class SCANimate(Method):
         frames = self._frames(subject)
         self.fwd = SkinningField(p.skin_width, p.skin_frequencies, 0, zero_last=prior).to(self.device)
         self.inv = SkinningField(p.skin_width, p.skin_frequencies, p.inv_latent, zero_last=prior).to(self.device)
-        self.latents = torch.nn.Parameter(torch.randn(len(frames), p.inv_latent, device=self.device)
+        # drawn on the CPU's generator, so a CUDA run starts from the CPU run's latents
+        self.latents = torch.nn.Parameter(torch.randn(len(frames), p.inv_latent).to(self.device)
                                           / np.sqrt(max(p.inv_latent, 1)))
         self.sdf = PoseMaskedSDF(p.sdf_width, p.sdf_frequencies, p.sdf_latent).to(self.device)
         self.posemap = pose_map().to(self.device)

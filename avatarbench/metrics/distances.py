@@ -161,7 +161,7 @@ def nearest_neighbor(
 
     Returns ``distance`` (N,) in metres (not squared) and ``index`` (N,) into ``reference``.
     """
-    from scipy.spatial import cKDTree
+    from avatarbench.geometry import kd_tree
 
     q = check_points(queries, "queries")
     r = check_points(reference, "reference")
@@ -169,7 +169,7 @@ def nearest_neighbor(
         raise ValueError("reference point set is empty")
     if len(q) == 0:
         return np.zeros(0), np.zeros(0, dtype=np.int64)
-    dist, idx = cKDTree(r).query(q, k=1, workers=-1)
+    dist, idx = kd_tree(r).query(q, k=1, workers=-1)
     return np.asarray(dist, dtype=np.float64), np.asarray(idx, dtype=np.int64)
 
 
