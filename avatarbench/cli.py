@@ -505,6 +505,19 @@ def cmd_methods(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from avatarbench.benchmarks import metrics_speed, neural_speed
 
+    if args.target == "device":
+        from avatarbench.benchmarks import device_check
+
+        if args.no_scores and args.no_timings:
+            raise CommandError("--no-scores and --no-timings together leave nothing to check")
+        methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
+        try:
+            return device_check.main(args.device, out=args.out, preset=args.preset or ("smoke" if args.quick else "paper"),
+                                     methods=methods, steps=args.steps, reference=args.reference,
+                                     tolerances=args.tolerances, scores=not args.no_scores,
+                                     timings=not args.no_timings, suite=args.suite)
+        except (KeyError, RuntimeError) as exc:  # an unknown method, no CUDA device
+            raise CommandError(str(exc).strip("'\"")) from None
     bench = {"metrics": metrics_speed, "neural": neural_speed}[args.target]
     return bench.main(repeats=args.repeats, quick=args.quick)
 
@@ -771,11 +784,28 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_data)
 
     b = sub.add_parser("bench", help="speed benchmarks against named peer libraries")
-    b.add_argument("target", choices=["metrics", "neural"],
+    b.add_argument("target", choices=["metrics", "neural", "device"],
                    help="metrics: metric kernels vs trimesh / scipy; neural: SDF training step with and without "
-                        "denormals, coarse-to-fine grid vs every sample, VTK vs libigl marching cubes")
+                        "denormals, coarse-to-fine grid vs every sample, VTK vs libigl marching cubes; device: the "
+                        "ci suite's scores on --device against the CPU and the learned methods' projected "
+                        "schedule times (docs/performance.md#device-check)")
     b.add_argument("--repeats", type=int, default=5, help="timed repeats per case (median shown)")
-    b.add_argument("--quick", action="store_true", help="smaller meshes and fewer points")
+    b.add_argument("--quick", action="store_true",
+                   help="smaller meshes and fewer points; device: the methods' smoke presets")
+    b.add_argument("--device", default="cpu", help="device: the device to check (cuda, cuda:1, cpu; default cpu)")
+    b.add_argument("--out", default="device-check",
+                   help="device: folder for device-check.json / .md and the check's stores (default ./device-check)")
+    b.add_argument("--preset", help="device: the preset to time (default paper; smoke with --quick)")
+    b.add_argument("--methods", help="device: comma-separated methods to time (default: every learned avatar "
+                                     "method and lvd)")
+    b.add_argument("--steps", type=int, help="device: steps of a key counted in steps (default 20 on a GPU, 4 on "
+                                             "the CPU; twice that for the second point)")
+    b.add_argument("--suite", default="ci", help="device: the suite whose scores are compared (default ci)")
+    b.add_argument("--reference", help="device: a store of that suite run on the CPU (default: run it now)")
+    b.add_argument("--tolerances", default=".ci/baseline.json",
+                   help="device: gate baseline whose tolerances apply (default .ci/baseline.json if present)")
+    b.add_argument("--no-scores", action="store_true", help="device: skip the ci score comparison")
+    b.add_argument("--no-timings", action="store_true", help="device: skip the timing projections")
     b.set_defaults(func=cmd_bench)
 
     g = sub.add_parser("gate", help="compare a run's tables with a stored baseline (exit 1 on a regression, "

@@ -246,7 +246,10 @@ def run_cell(cell: Cell, dataset_locator: dict, results_dir: str, suite_name: st
     from avatarbench.methods.registry import get_method
     from avatarbench.metrics.protocols import get_protocol
 
+    from avatarbench.benchmarks.determinism import deterministic_cuda
+
     flush_denormals()  # a worker process: before its first torch operation
+    deterministic_cuda(device)
     store = ResultsStore(results_dir)
     store.remove_stale_temporaries(cell.key)  # left by an earlier worker of this cell that was killed
     started = datetime.now(timezone.utc)

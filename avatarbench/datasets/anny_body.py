@@ -156,7 +156,7 @@ class AnnyBody(BodyModel):
         the shaped rest mesh as ``v_template``, zero shape and pose blend shapes, and a
         minimum-norm joint regressor that reproduces the joints exactly."""
         shape = self.default_shape() if shape is None else torch.as_tensor(shape, dtype=torch.float64).reshape(1, -1)
-        verts, joints = (t[0].detach().numpy() for t in self.rest_state(shape))
+        verts, joints = (t[0].detach().cpu().numpy() for t in self.rest_state(shape))
         regressor = part_joint_regressor(verts, joints, self.skinning_weights)
         return write_smpl_layout(
             path, v_template=verts, shapedirs=np.zeros((self.n_vertices, 3, 1)),

@@ -144,7 +144,7 @@ class BodyModel(ABC):
         if shape.shape[0] != b:
             raise BodyModelError(f"batch sizes differ: shape {shape.shape[0]}, rotations {b}")
         if transl is None:
-            transl = torch.zeros(b, 3, dtype=torch.float64)
+            transl = torch.zeros(b, 3, dtype=torch.float64, device=rotations.device)
         transl = torch.as_tensor(transl, dtype=torch.float64)
         if transl.ndim == 1:
             transl = transl[None].expand(b, -1)

@@ -26,7 +26,12 @@ import torch
 
 __all__ = ["BodyParams", "fit_to_vertices", "fit_to_vertices_official", "fit_to_scan", "fit_displacements",
            "chamfer_squared", "shape_codec",
-           "initial_params", "uniform_laplacian"]
+           "initial_params", "uniform_laplacian", "BODY_FIT_DEVICE"]
+
+# Where methods run their body fits, whatever their own device: the body models keep their
+# tensors on the CPU (Anny's model is built once per topology and shared by the process), so a
+# fit's parameters live there too. A CUDA method hands its converged vertices over as numpy.
+BODY_FIT_DEVICE = "cpu"
 
 
 @dataclass(frozen=True)
@@ -58,9 +63,10 @@ def initial_params(body, centre: np.ndarray | None = None) -> BodyParams:
     ``centre`` (metres; default: where the model puts it)."""
     shape = body.default_shape()[0]
     posed = body.pose(shape[None], torch.zeros(1, 24, 3, dtype=torch.float64))
-    v = posed.vertices[0].numpy()
+    v = posed.vertices[0].detach().cpu().numpy()
     transl = np.zeros(3) if centre is None else np.asarray(centre, dtype=np.float64) - v.mean(0)
-    return BodyParams(shape.numpy(), np.zeros((24, 3)), transl, v + transl, posed.joints[0].numpy() + transl)
+    return BodyParams(shape.detach().cpu().numpy(), np.zeros((24, 3)), transl, v + transl,
+                      posed.joints[0].detach().cpu().numpy() + transl)
 
 
 def chamfer_squared(a: torch.Tensor, b: torch.Tensor, chunk: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
@@ -123,6 +129,7 @@ def fit_to_vertices(body, target: np.ndarray, *, init: BodyParams | None = None,
 
 def fit_to_vertices_official(body, target: np.ndarray, *, init: BodyParams | None = None, pose_prior=None,
                              steps: int = 500, lr: float = 0.1, shape_weight: float = 0.01, prior_weight: float = 1e-8,
+                             unit_m: float | None = None, scale_init: float = 1.0,
                              device: str = "cpu") -> BodyParams:
     """LVD's official fit of the body model to its converged vertices (``test_LVD_3Dscans.py``
     of enriccorona/LVD): Adam over shape, pose, translation and a scale s, the learning rate
@@ -131,9 +138,13 @@ def fit_to_vertices_official(body, target: np.ndarray, *, init: BodyParams | Non
         mean |target - (c + s (V(shape, pose) + t - c))|   (L1 over every coordinate)
         + prior_weight x E_prior(pose) + shape_weight x mean (shape - default shape)^2
 
-    from the default shape at rest, centred on the target (or from ``init``), with s = 1.
-    Distances are in the official code's normalised units (the target's height / 1.5), so the
-    two weights mean what they mean there; the scale acts about the target's centroid c (the
+    from the default shape at rest, centred on the target (or from ``init``), with s = 1. The
+    scale is optimised as q = ``scale_init`` x s, as the official parameter starting at
+    ``scale_init`` (1 for scans, 90 for images, which map metres to render units): Adam's
+    step is a fixed size in the parameter, so this sets how fast s may move (lr / scale_init).
+    Distances are in the official code's units, so the two weights mean what they mean there:
+    ``unit_m`` metres (the image variant's render units), or by default the scan script's
+    normalised units (the target's height / 1.5); the scale acts about the target's centroid c (the
     official normalised frame's origin). E_prior is ``pose_prior``'s max-mixture energy
     (`avatarbench.methods.pose_prior.PoseMixture.penalty`; None: no pose prior). The body's
     shape vector stands for SMPL's betas (the default shape for beta = 0). The returned
@@ -151,16 +162,21 @@ def fit_to_vertices_official(body, target: np.ndarray, *, init: BodyParams | Non
     z = encode(torch.tensor(init.shape[None], dtype=torch.float64, device=dev)).detach().requires_grad_(True)
     rot = torch.tensor(init.rotations[None], dtype=torch.float64, device=dev, requires_grad=True)
     transl = torch.tensor(init.transl[None], dtype=torch.float64, device=dev, requires_grad=True)
-    scale = torch.ones(1, dtype=torch.float64, device=dev, requires_grad=True)
+    if not scale_init > 0:
+        raise ValueError(f"scale_init must be positive, got {scale_init}")
+    q = torch.full((1,), float(scale_init), dtype=torch.float64, device=dev, requires_grad=True)
     t = torch.as_tensor(target, dtype=torch.float64, device=dev)
     centre = t.mean(0)
-    unit = float(np.ptp(target[:, 1])) / 1.5 or 1.0  # the official normalisation: height -> 1.5
+    if unit_m is not None and not unit_m > 0:
+        raise ValueError(f"unit_m must be positive, got {unit_m}")
+    # the scan script's normalisation: height -> 1.5
+    unit = float(unit_m) if unit_m is not None else float(np.ptp(target[:, 1])) / 1.5 or 1.0
 
     def vertices():
         posed = body.pose(decode(z), rot, transl)
-        return centre + scale * (posed.vertices[0] - centre), posed
+        return centre + q / scale_init * (posed.vertices[0] - centre), posed
 
-    opt = torch.optim.Adam([z, rot, transl, scale], lr=lr)
+    opt = torch.optim.Adam([z, rot, transl, q], lr=lr)
     for i in range(steps):
         v, _ = vertices()
         loss = (v - t).abs().mean() / unit + shape_weight * (decode(z) - default).square().mean()
@@ -173,7 +189,7 @@ def fit_to_vertices_official(body, target: np.ndarray, *, init: BodyParams | Non
             group["lr"] = lr * (steps - i) / steps
     with torch.no_grad():
         v, posed = vertices()
-        joints = centre + scale * (posed.joints[0] - centre)
+        joints = centre + q / scale_init * (posed.joints[0] - centre)
         final = float((v - t).abs().mean())
     return BodyParams(decode(z)[0].detach().cpu().numpy(), rot[0].detach().cpu().numpy(),
                       transl[0].detach().cpu().numpy(), v.cpu().numpy(), joints.cpu().numpy(), final_loss=final)

@@ -43,14 +43,15 @@ class ChamferFit(Method):
         """Nothing is learned: each scan is fitted on its own in `predict`."""
 
     def predict(self, query: ScanQuery) -> Registration:
-        from avatarbench.methods.body_fitting import fit_displacements, fit_to_scan
+        from avatarbench.methods.body_fitting import BODY_FIT_DEVICE, fit_displacements, fit_to_scan
         from avatarbench.datasets.scan import check_scan, subsample_points
 
         if query.body is None:
             raise ValueError("chamfer-fit: the query carries no body model to fit")
         scan = subsample_points(check_scan(query.scan_points), self.params.fit_scan_points,
                                 np.random.default_rng(self.seed))
-        fit = fit_to_scan(query.body, scan, steps=self.params.fit_scan_steps, device=self.device)
-        d = fit_displacements(fit, query.body.faces, scan, steps=self.params.displacement_steps, device=self.device)
+        fit = fit_to_scan(query.body, scan, steps=self.params.fit_scan_steps, device=BODY_FIT_DEVICE)
+        d = fit_displacements(fit, query.body.faces, scan, steps=self.params.displacement_steps,
+                              device=BODY_FIT_DEVICE)
         return Registration({"body": Mesh(fit.vertices, query.body.faces, name="chamfer-fit body"),
                              "body+d": Mesh(d.vertices, query.body.faces, name="chamfer-fit body+D")})

@@ -85,6 +85,17 @@ class VertexDescentParameters:
     near_points_around: NearPoints = training("scan")
     uniform_extent: float = training(1.0)
     adam_beta1: float = training(0.9)
+    # targets clamped at this value in normalised units instead of ``clip_share`` of the height
+    # (the official image network's absolute clamp); 0: ``clip_share``
+    clip_absolute: float = training(0.0)
+    # the official code's body fit as a stage of its own ("official", beside "body"): Adam steps,
+    # learning rate and shape weight (`body_fitting.fit_to_vertices_official`); 0 steps: no such
+    # stage. Its pose prior is a mixture of this many Gaussians fitted to the training poses in
+    # `prepare`
+    official_fit_steps: int = inference(0)
+    official_fit_lr: float = inference(0.1)
+    official_shape_weight: float = inference(0.01)
+    pose_prior_components: int = training(8)
 
     def __post_init__(self):
         from avatarbench.datasets.augmentation import check_augmentation
@@ -93,10 +104,24 @@ class VertexDescentParameters:
         self._check_training_points()
 
     def _check_training_points(self) -> None:
-        if not 0.0 < self.uniform_extent <= 1.0:
-            raise ValueError(f"uniform_extent must be in (0, 1] (normalised units), got {self.uniform_extent}")
+        # beyond 1 the uniform points leave the input (the official image loader's +-130 units
+        # around an image of +-102.4): they read zero features there
+        if not 0.0 < self.uniform_extent <= 2.0:
+            raise ValueError(f"uniform_extent must be in (0, 2] (normalised units), got {self.uniform_extent}")
         if not 0.0 <= self.adam_beta1 < 1.0:
             raise ValueError(f"adam_beta1 must be in [0, 1), got {self.adam_beta1}")
+        if not self.clip_absolute >= 0.0 or not self.official_shape_weight >= 0.0:  # also rejects NaN
+            raise ValueError(f"clip_absolute and official_shape_weight must be >= 0, got {self.clip_absolute}, "
+                             f"{self.official_shape_weight}")
+
+    def clip_threshold(self, heights: np.ndarray) -> float:
+        """The clamp of a training example's targets: ``clip_absolute`` when set, else
+        ``clip_share`` of the 1-99 percentile extent of ``heights`` (its surface's vertical
+        coordinates, normalised units)."""
+        if self.clip_absolute > 0:
+            return float(self.clip_absolute)
+        lo, hi = np.percentile(heights, [1, 99])
+        return float(self.clip_share * (hi - lo))
 
 
 @parameters
@@ -119,12 +144,6 @@ class LVDParameters(VertexDescentParameters):
     displacement_steps: int = inference()
     fit_target_weight: float = inference(0.0)
     augment_yaw_step_deg: float = training(0.0)
-    # the official code's body fit as a stage of its own ("official", beside "body"): Adam steps
-    # and learning rate (`body_fitting.fit_to_vertices_official`); 0 steps: no such stage. Its
-    # pose prior is a mixture of this many Gaussians fitted to the training poses in `prepare`
-    official_fit_steps: int = inference(0)
-    official_fit_lr: float = inference(0.1)
-    pose_prior_components: int = training(8)
     # the voxel input and the network: the paper's text (IF-Net over a truncated distance grid of
     # a fixed cube) or the official code's (`scan_box`, `scan_grid`, `LVD._build`)
     voxel_input: VoxelInput = training("truncated-distance")
@@ -197,8 +216,7 @@ class ScanExample:
             self._grid = lambda: grid(scan, box)
         self.surface = box.normalise(scan).astype(np.float32)
         self.vertices = box.normalise(body_vertices).astype(np.float32)
-        lo, hi = np.percentile(self.surface[:, 1], [1, 99])
-        self.clip = float(p.clip_share * (hi - lo))  # 18% of the scan's vertical size
+        self.clip = p.clip_threshold(self.surface[:, 1])  # `paper`: 18% of the scan's vertical size
 
     @property
     def grid(self) -> np.ndarray:
@@ -282,6 +300,9 @@ class VertexDescentMethod(Method):
 
     Parameters = VertexDescentParameters
     params: VertexDescentParameters
+    pose_prior = None  # `pose_prior.PoseMixture` of the training poses, from `prepare`
+    # the official fit's scale parameter starts here (`test_LVD_3Dscans.py:158`: 1)
+    official_scale_init = 1.0
 
     def __init__(self, seed: int = 0, device: str = "cpu", **params: Any):
         import torch
@@ -345,12 +366,17 @@ class VertexDescentMethod(Method):
     def prepared_state(self) -> dict:
         import torch
 
-        return {"encoder": self.encoder.state_dict(), "field": self.field.state_dict(),
-                "faces": torch.from_numpy(np.asarray(self.faces)),
-                "n_vertices": self.field.n_vertices, "losses": self.losses}
+        state = {"encoder": self.encoder.state_dict(), "field": self.field.state_dict(),
+                 "faces": torch.from_numpy(np.asarray(self.faces)),
+                 "n_vertices": self.field.n_vertices, "losses": self.losses}
+        if self.pose_prior is not None:
+            state["pose_prior"] = self.pose_prior.to_state()
+        return state
 
     def load_prepared_state(self, state: dict) -> None:
         import torch
+
+        from avatarbench.methods.pose_prior import PoseMixture
 
         self.faces = torch.as_tensor(state["faces"]).cpu().numpy()
         self.losses = list(state.get("losses", []))
@@ -359,11 +385,39 @@ class VertexDescentMethod(Method):
         self.field.load_state_dict(state["field"])
         self.encoder.eval()
         self.field.eval()
+        self.pose_prior = PoseMixture.from_state(state["pose_prior"]) if "pose_prior" in state else None
+
+    def _fit_pose_prior(self, frames: list) -> None:
+        """The official fit's pose prior: a Gaussian mixture of ``pose_prior_components``
+        fitted by EM to the training frames' poses (`pose_prior.fit_pose_mixture`)."""
+        from avatarbench.methods.pose_prior import fit_pose_mixture
+
+        # fewer training frames than components (a tiny test set): one component per frame at most
+        self.pose_prior = fit_pose_mixture(np.stack([f.pose for f in frames]),
+                                           min(self.params.pose_prior_components, len(frames)), seed=self.seed)
+
+    def _official_fit(self, body, vertices: np.ndarray, unit_m: float | None = None) -> Mesh:
+        """The official code's fit of the body to the converged vertices (world, metres; Adam,
+        L1 in units of ``unit_m`` metres, scale, pose prior, shape term; no scan term:
+        `body_fitting.fit_to_vertices_official`)."""
+        from avatarbench.methods.body_fitting import BODY_FIT_DEVICE, fit_to_vertices_official
+
+        name = self.spec.name
+        if body is None:
+            raise ValueError(f"{name}: a body fit needs the query's body model")
+        if self.pose_prior is None:
+            raise ValueError(f"{name}: the official fit needs the pose prior that prepare fits; this checkpoint was "
+                             "written without one (run the suite again with --overwrite to retrain it)")
+        p = self.params
+        fit = fit_to_vertices_official(body, vertices, pose_prior=self.pose_prior, steps=p.official_fit_steps,
+                                       lr=p.official_fit_lr, shape_weight=p.official_shape_weight, unit_m=unit_m,
+                                       scale_init=self.official_scale_init, device=BODY_FIT_DEVICE)
+        return Mesh(fit.vertices, body.faces, name=f"{name} official fit")
 
     @property
     def registration_stages(self) -> tuple[str, ...]:
         stages = ("forward", "body", "body+d")[:FITS.index(self.params.fit) + 1]
-        return stages + (("official",) if getattr(self.params, "official_fit_steps", 0) > 0 else ())
+        return stages + (("official",) if self.params.official_fit_steps > 0 else ())
 
     def fit(self, subject) -> None:
         """Registration learns everything in `prepare`; nothing is fitted per subject."""
@@ -426,19 +480,6 @@ class LVD(VertexDescentMethod):
     )
     Parameters = LVDParameters
     params: LVDParameters
-    pose_prior = None  # `pose_prior.PoseMixture` of the training poses, from `prepare`
-
-    def prepared_state(self) -> dict:
-        state = super().prepared_state()
-        if self.pose_prior is not None:
-            state["pose_prior"] = self.pose_prior.to_state()
-        return state
-
-    def load_prepared_state(self, state: dict) -> None:
-        from avatarbench.methods.pose_prior import PoseMixture
-
-        super().load_prepared_state(state)
-        self.pose_prior = PoseMixture.from_state(state["pose_prior"]) if "pose_prior" in state else None
 
     def _build(self, n_vertices: int) -> None:
         """``network: ifnet``: IF-Net's blocks and the 3-layer MLP (the paper's text);
@@ -483,11 +524,7 @@ class LVD(VertexDescentMethod):
             return self.encoder.features(self.encoder(grids), pts)
 
         self._train_field(examples, features)
-        from avatarbench.methods.pose_prior import fit_pose_mixture
-
-        # fewer training frames than components (a tiny test set): one component per frame at most
-        self.pose_prior = fit_pose_mixture(np.stack([f.pose for f in frames]), min(p.pose_prior_components, len(frames)),
-                                           seed=self.seed)
+        self._fit_pose_prior(frames)
 
     def _augmented_scans(self, train: TrainData, frames: list) -> _ScanDraws:
         """Every training scan with ``augment_variants`` pose / shape variants
@@ -532,33 +569,20 @@ class LVD(VertexDescentMethod):
             stages["official"] = self._official_fit(query.body, forward)
         return Registration(stages, trace=trace, uncertainty=uncertainty, init_spread_m=init_spread)
 
-    def _official_fit(self, body, vertices: np.ndarray) -> Mesh:
-        """The official code's fit of the body to the converged vertices (Adam, L1, scale, pose
-        prior, shape term; no scan term: `body_fitting.fit_to_vertices_official`)."""
-        from avatarbench.methods.body_fitting import fit_to_vertices_official
-
-        if body is None:
-            raise ValueError("lvd: a body fit needs the query's body model")
-        if self.pose_prior is None:
-            raise ValueError("lvd: the official fit needs the pose prior that prepare fits; this checkpoint was "
-                             "written without one (run the suite again with --overwrite to retrain it)")
-        fit = fit_to_vertices_official(body, vertices, pose_prior=self.pose_prior, steps=self.params.official_fit_steps,
-                                       lr=self.params.official_fit_lr, device=self.device)
-        return Mesh(fit.vertices, body.faces, name="lvd official fit")
-
     def _fit_body(self, body, vertices: np.ndarray, scan: np.ndarray, rng: np.random.Generator) -> dict[str, Mesh]:
-        from avatarbench.methods.body_fitting import fit_displacements, fit_to_scan, fit_to_vertices
+        from avatarbench.methods.body_fitting import BODY_FIT_DEVICE, fit_displacements, fit_to_scan, fit_to_vertices
 
         if body is None:
             raise ValueError("lvd: a body fit needs the query's body model")
         sub = subsample_points(scan, self.params.fit_scan_points, rng)
-        fit = fit_to_vertices(body, vertices, steps=self.params.fit_vertices_steps, device=self.device)
+        fit = fit_to_vertices(body, vertices, steps=self.params.fit_vertices_steps, device=BODY_FIT_DEVICE)
         pull = self.params.fit_target_weight
         fit = fit_to_scan(body, sub, init=fit, target=vertices if pull > 0 else None, target_weight=pull,
-                          steps=self.params.fit_scan_steps, device=self.device)
+                          steps=self.params.fit_scan_steps, device=BODY_FIT_DEVICE)
         out = {"body": Mesh(fit.vertices, body.faces, name="lvd body fit")}
         if self.params.fit == "body+d":
-            d = fit_displacements(fit, body.faces, sub, steps=self.params.displacement_steps, device=self.device)
+            d = fit_displacements(fit, body.faces, sub, steps=self.params.displacement_steps,
+                                  device=BODY_FIT_DEVICE)
             out["body+d"] = Mesh(d.vertices, body.faces, name="lvd body+D fit")
         return out
 

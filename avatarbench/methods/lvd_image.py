@@ -12,8 +12,14 @@
   of one drawn variant. The yaw augmentation of the voxel variant is here the several views
   of every frame (training views are drawn from all sides).
 * ``predict``: the descent from one point (the image centre at the crop's depth), as the voxel
-  variant, then optionally (``fit: body``) the body model fitted to the converged vertices.
-  The per-vertex uncertainty of Eq. 3 and the spread over random initialisations come with it.
+  variant, then optionally (``fit: body``) the body model fitted to the converged vertices, and
+  with ``official_fit_steps`` > 0 the official test script's fit as the ``official`` stage
+  (`body_fitting.fit_to_vertices_official` in the official render units). The per-vertex
+  uncertainty of Eq. 3 and the spread over random initialisations come with it.
+
+``network: official`` swaps the encoder for the official code's (`nn.hourglass.PIFuHourglass`);
+its other facts are preset values (``methods/presets/lvd.yaml``, the ``official`` preset),
+translated from the official render units by `OFFICIAL_HALF_IMAGE_UNITS`.
 """
 from __future__ import annotations
 
@@ -30,13 +36,20 @@ from avatarbench.methods.params import inference, parameters, training
 from avatarbench.methods.presets import load_presets
 from avatarbench.methods.queries import ImageQuery
 
-__all__ = ["LVDImage", "LVDImageParameters", "ViewExample", "image_tensor", "check_view"]
+__all__ = ["LVDImage", "LVDImageParameters", "ViewExample", "image_tensor", "check_view", "OFFICIAL_HALF_IMAGE_UNITS"]
+
+# Half the image's width in the official code's render units: it projects a point p to pixel
+# p / 0.2 + 512 of 1024 (`networks/LVD_images.py:30`), so the image spans +-102.4 units. Our
+# view's normalised frame spans +-1 across the image, so one official unit is 1 / 102.4 of it.
+OFFICIAL_HALF_IMAGE_UNITS = 102.4
+Network = Literal["hourglass", "official"]
 
 
 @parameters
 class LVDImageParameters(VertexDescentParameters):
     """`VertexDescentParameters` plus the input size and the stacked hourglass (training
-    keys); the only fit is the body model's to the converged vertices. Of the augmentation
+    keys); the fits are the body model's to the converged vertices (``fit: body``) and the
+    official script's (``official_fit_steps``); there is no scan to refine on. Of the augmentation
     keys only ``augment_variants`` and ``augment_pose_noise_rad`` exist here: the yaw
     augmentation is the several training views of every frame (and of every variant)."""
 
@@ -45,12 +58,21 @@ class LVDImageParameters(VertexDescentParameters):
     n_stacks: int = training()
     depth: int = training()
     fit: Literal["none", "body"] = inference()
+    # the encoder: `nn.hourglass.StackedHourglass` (residual blocks, max pooling, nearest
+    # upsampling) or the official code's `PIFuHourglass`; the point's coordinates enter the MLP
+    # times ``point_scale`` (the official 102.4 / 50: it reads its points / 50)
+    network: Network = training("hourglass")
+    point_scale: float = training(1.0)
 
     def __post_init__(self):
         super().__post_init__()  # the augmentation keys
         levels = 2 ** (self.depth + 1)
         if self.image_size % levels:
             raise ValueError(f"image_size {self.image_size} must be divisible by 2^(depth + 1) = {levels}")
+        if self.network == "official" and self.channels % 16:
+            raise ValueError(f"network 'official' needs channels divisible by 16, got {self.channels}")
+        if not self.point_scale > 0:
+            raise ValueError(f"point_scale must be positive, got {self.point_scale}")
 
 
 def check_view(view) -> None:
@@ -84,8 +106,7 @@ class ViewExample:
         self.image = image_tensor(view, p.image_size)
         self.surface = view.to_view(frame.clothed.vertices).astype(np.float32)
         self.vertices = view.to_view(frame.body.vertices).astype(np.float32)
-        lo, hi = np.percentile(self.surface[:, 1], [1, 99])
-        self.clip = float(p.clip_share * (hi - lo))  # 18% of the body's vertical size
+        self.clip = p.clip_threshold(self.surface[:, 1])  # `paper`: 18% of the body's vertical size
         self.projection = view.projection()
 
 
@@ -101,14 +122,18 @@ class LVDImage(VertexDescentMethod):
     )
     Parameters = LVDImageParameters
     params: LVDImageParameters
+    # the official image fit's scale starts at 90 (`test_LVD_images.py:141`): metres to render units
+    official_scale_init = 90.0
 
     def _build(self, n_vertices: int) -> None:
-        from avatarbench.methods.nn.hourglass import StackedHourglass
+        from avatarbench.methods.nn.hourglass import PIFuHourglass, StackedHourglass
         from avatarbench.methods.nn.vertex_descent import DisplacementField
 
-        self.encoder = StackedHourglass(4, self.params.channels, self.params.n_stacks, self.params.depth
-                                        ).to(self.torch_device)
-        self.field = DisplacementField(self.encoder.feature_size, n_vertices, self.params.width).to(self.torch_device)
+        p = self.params
+        encoder = PIFuHourglass if p.network == "official" else StackedHourglass
+        self.encoder = encoder(4, p.channels, p.n_stacks, p.depth).to(self.torch_device)
+        self.field = DisplacementField(self.encoder.feature_size, n_vertices, p.width, point_scale=p.point_scale
+                                       ).to(self.torch_device)
 
     def _start(self, body, n: int, rng: np.random.Generator, half_size: float) -> np.ndarray:
         start = super()._start(body, n, rng, half_size)
@@ -155,6 +180,7 @@ class LVDImage(VertexDescentMethod):
                 return [e for views, c in zip(per_source, chosen) for e in views[c]]
 
             self._train_field(draw, features)
+        self._fit_pose_prior(frames)
 
     def _variant_views(self, train: TrainData, frames: list) -> list[list[list[ViewExample]]]:
         """Per training frame, per variant (0: the frame; then its ``augment_variants`` pose /
@@ -195,10 +221,14 @@ class LVDImage(VertexDescentMethod):
         forward = view.to_world(v)
         stages = {"forward": Mesh(forward, self.faces, name="lvd-image forward")}
         if self.params.fit == "body":
-            from avatarbench.methods.body_fitting import fit_to_vertices
+            from avatarbench.methods.body_fitting import BODY_FIT_DEVICE, fit_to_vertices
 
             if query.body is None:
                 raise ValueError("lvd-image: a body fit needs the query's body model")
-            fit = fit_to_vertices(query.body, forward, steps=self.params.fit_vertices_steps, device=self.device)
+            fit = fit_to_vertices(query.body, forward, steps=self.params.fit_vertices_steps,
+                                  device=BODY_FIT_DEVICE)
             stages["body"] = Mesh(fit.vertices, query.body.faces, name="lvd-image body fit")
+        if self.params.official_fit_steps > 0:
+            stages["official"] = self._official_fit(query.body, forward,
+                                                    unit_m=view.half_size_m / OFFICIAL_HALF_IMAGE_UNITS)
         return Registration(stages, trace=trace, uncertainty=uncertainty, init_spread_m=init_spread)

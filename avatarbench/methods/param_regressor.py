@@ -119,7 +119,9 @@ class ParamRegressor(Method):
         shape = self.decode_shape(out[:, :s])
         mats = rotation_6d_to_matrix(out[:, s:s + 144].reshape(-1, 24, 6))
         rotations = torch.cat([torch.zeros_like(mats[:, :1, :, 0]), rotation_matrix_to_axis_angle(mats[:, 1:])], 1)
-        posed = self.body.pose(shape, rotations).vertices - self.rest_centre
+        # the body model keeps its tensors on the CPU (`body_fitting.BODY_FIT_DEVICE`): the
+        # network's outputs go there and the posed vertices come back, gradients included
+        posed = self.body.pose(shape.cpu(), rotations.cpu()).vertices.to(out.device) - self.rest_centre
         # the root rotation, relative to the camera, turns the body about the rest centre
         v = torch.einsum("bij,bvj->bvi", mats[:, 0], posed) * torch.as_tensor(FRONTAL, device=posed.device)
         return v / half_size + out[:, None, s + 144:]

@@ -222,6 +222,9 @@ CANONICAL_INFERENCE = {"finetune_epochs", "finetune_lr", "reprojection_threshold
 AUGMENTATION = {"augment_variants", "augment_pose_noise_rad", "near_points_around", "uniform_extent", "adam_beta1"}
 VERTEX_DESCENT_INFERENCE = {"init", "tolerance_m", "max_iterations", "fit", "fit_vertices_steps",
                             "uncertainty_samples", "uncertainty_sigma_m", "spread_inits"}
+# both LVD variants: the official absolute clamp and the pose prior are trained, the official fit is not
+OFFICIAL_TRAINING = {"clip_absolute", "pose_prior_components"}
+OFFICIAL_FIT = {"official_fit_steps", "official_fit_lr", "official_shape_weight"}
 
 
 def test_training_keys_are_what_prepare_reads():
@@ -239,15 +242,15 @@ def test_training_keys_are_what_prepare_reads():
     assert set(get_method("lvd").prepare_keys) == {
         "grid_resolution", "truncation", "scan_half_size_m", "encoder_channels", "displacement", "width", "epochs",
         "decay_epochs", "batch", "lr", "points_per_scan", "near_surface_share", "near_surface_sigma", "clip_share"
-    } | AUGMENTATION | {"augment_yaw_step_deg", "voxel_input", "scan_height", "grid_extent", "network",
-                        "pose_prior_components"}
-    assert set(inference_keys(get_method("lvd"))) == VERTEX_DESCENT_INFERENCE | {
-        "fit_scan_steps", "fit_scan_points", "displacement_steps", "fit_target_weight", "official_fit_steps",
-        "official_fit_lr"}
+    } | AUGMENTATION | OFFICIAL_TRAINING | {"augment_yaw_step_deg", "voxel_input", "scan_height", "grid_extent",
+                                            "network"}
+    assert set(inference_keys(get_method("lvd"))) == VERTEX_DESCENT_INFERENCE | OFFICIAL_FIT | {
+        "fit_scan_steps", "fit_scan_points", "displacement_steps", "fit_target_weight"}
     assert set(get_method("lvd-image").prepare_keys) == {
         "image_size", "channels", "n_stacks", "depth", "width", "epochs", "decay_epochs", "batch", "lr",
-        "points_per_scan", "near_surface_share", "near_surface_sigma", "clip_share"} | AUGMENTATION
-    assert set(inference_keys(get_method("lvd-image"))) == VERTEX_DESCENT_INFERENCE
+        "points_per_scan", "near_surface_share", "near_surface_sigma", "clip_share", "network", "point_scale"
+    } | AUGMENTATION | OFFICIAL_TRAINING
+    assert set(inference_keys(get_method("lvd-image"))) == VERTEX_DESCENT_INFERENCE | OFFICIAL_FIT
     regressor = get_method("param-regressor")
     assert set(regressor.prepare_keys) == set(regressor.spec.presets["paper"]) and not inference_keys(regressor)
     assert training_keys(ToyParameters) == Toy.prepare_keys == ("width", "lr", "channels")

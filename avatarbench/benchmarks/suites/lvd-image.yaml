@@ -32,6 +32,14 @@ tables:
     metrics: [v2v_mm, v2s_mm]
     where: {split: test, stage: forward}
     average: true
+  - name: image-official
+    title: "LVD (image) with the official test script's body fit (Adam, L1, scale, pose prior): V2V and V2S (mm) per viewing angle"
+    rows: method
+    columns: view
+    column_order: [0, 90, 180, 270, avg]
+    metrics: [v2v_mm, v2s_mm]
+    where: {split: test, stage: official}
+    average: true
   - name: image-convergence
     title: "LVD (image) convergence: vertex error (cm) after each iteration, all vertices and by body region, and seconds since the image arrived"
     rows: iteration

@@ -7,6 +7,11 @@ query point is described by the bilinear samples of every stack's map at the poi
 projection (LVD: 4 stacks of 256 channels, F = 1024). The point's own coordinates, its depth
 included, are appended by the displacement field.
 
+`PIFuHourglass` is the official code's filter instead (PIFu's ``HGFilter``, which LVD's
+image network builds as ``HGFilter(4, 2, 4, 256, 'group', 'no_down', False)``): three-conv
+blocks whose outputs are concatenated, average pooling down and bicubic upsampling in each
+hourglass, and a linear 1x1 convolution giving every stack's output map.
+
 Image coordinates follow ``grid_sample(align_corners=False)``: pixel u of a W-pixel row has its
 centre at (2u + 1) / W - 1, the same at every resolution of the pyramid.
 """
@@ -15,7 +20,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["StackedHourglass", "group_norm", "sample_pixels", "project_points"]
+__all__ = ["StackedHourglass", "PIFuHourglass", "group_norm", "sample_pixels", "project_points"]
 
 
 def group_norm(channels: int) -> nn.GroupNorm:
@@ -40,19 +45,34 @@ class _Residual(nn.Module):
 
 
 class _Hourglass(nn.Module):
-    """One hourglass of ``depth`` levels: a residual branch at this scale plus a max-pooled
-    branch recursing one level down and upsampled back (nearest)."""
+    """One hourglass of ``depth`` levels: a block at this scale plus a pooled branch (block, the
+    next level or a block, block) upsampled back. ``averaging``: PIFu's (average pooling,
+    bicubic upsampling with aligned corners); else max pooling and nearest upsampling."""
 
-    def __init__(self, depth: int, channels: int):
+    def __init__(self, depth: int, channels: int, block: type[nn.Module], averaging: bool = False):
         super().__init__()
-        self.skip = _Residual(channels, channels)
-        self.down = _Residual(channels, channels)
-        self.inner = _Hourglass(depth - 1, channels) if depth > 1 else _Residual(channels, channels)
-        self.up = _Residual(channels, channels)
+        self.averaging = averaging
+        self.skip = block(channels, channels)
+        self.down = block(channels, channels)
+        self.inner = _Hourglass(depth - 1, channels, block, averaging) if depth > 1 else block(channels, channels)
+        self.up = block(channels, channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        low = self.up(self.inner(self.down(nn.functional.max_pool2d(x, 2))))
-        return self.skip(x) + nn.functional.interpolate(low, size=x.shape[-2:], mode="nearest")
+        f = nn.functional
+        pooled = f.avg_pool2d(x, 2, stride=2) if self.averaging else f.max_pool2d(x, 2)
+        low = self.up(self.inner(self.down(pooled)))
+        if self.averaging:
+            return self.skip(x) + f.interpolate(low, scale_factor=2, mode="bicubic", align_corners=True)
+        return self.skip(x) + f.interpolate(low, size=x.shape[-2:], mode="nearest")
+
+
+def _check_size(images: torch.Tensor, depth: int) -> torch.Tensor:
+    """``images``, or a clear error where a stride-2 stem and ``depth`` poolings do not divide them."""
+    need = 2 ** (depth + 1)
+    if images.shape[-1] % need or images.shape[-2] % need:
+        raise ValueError(f"image size {tuple(images.shape[-2:])} must be divisible by {need} "
+                         f"(stride-2 stem and {depth} hourglass levels)")
+    return images
 
 
 class StackedHourglass(nn.Module):
@@ -66,7 +86,7 @@ class StackedHourglass(nn.Module):
         self.depth = depth
         self.stem = nn.Sequential(nn.Conv2d(in_channels, channels // 2, 7, stride=2, padding=3),
                                   group_norm(channels // 2), nn.ReLU(inplace=True), _Residual(channels // 2, channels))
-        self.stacks = nn.ModuleList(_Hourglass(depth, channels) for _ in range(n_stacks))
+        self.stacks = nn.ModuleList(_Hourglass(depth, channels, _Residual) for _ in range(n_stacks))
         self.heads = nn.ModuleList(nn.Sequential(_Residual(channels, channels), nn.Conv2d(channels, channels, 1),
                                                  group_norm(channels), nn.ReLU(inplace=True))
                                    for _ in range(n_stacks))
@@ -74,17 +94,91 @@ class StackedHourglass(nn.Module):
         self.feature_size = channels * n_stacks
 
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
-        need = 2 ** (self.depth + 1)
-        if images.shape[-1] % need or images.shape[-2] % need:
-            raise ValueError(f"image size {tuple(images.shape[-2:])} must be divisible by {need} "
-                             f"(stride-2 stem and {self.depth} hourglass levels)")
-        x = self.stem(images)
+        x = self.stem(_check_size(images, self.depth))
         maps = []
         for i, (hourglass, head) in enumerate(zip(self.stacks, self.heads)):
             feature = head(hourglass(x))
             maps.append(feature)
             if i < len(self.merges):
                 x = x + self.merges[i](feature)  # the next stack refines this one's features
+        return maps
+
+
+def _pifu_norm(channels: int) -> nn.GroupNorm:
+    """PIFu's group norm: 32 groups; narrower test-sized networks fall back to `group_norm`."""
+    return nn.GroupNorm(32, channels) if channels % 32 == 0 else group_norm(channels)
+
+
+class _ThreeConvBlock(nn.Module):
+    """PIFu's ``ConvBlock``: three pre-activated (norm, ReLU) bias-free 3x3 convolutions of
+    c_out / 2, c_out / 4 and c_out / 4 channels, their outputs concatenated (c_out), plus the
+    input, through a pre-activated bias-free 1x1 convolution where the widths differ."""
+
+    def __init__(self, c_in: int, c_out: int):
+        super().__init__()
+        if c_out % 4:
+            raise ValueError(f"a three-conv block needs c_out divisible by 4, got {c_out}")
+        widths = (c_in, c_out // 2, c_out // 4, c_out // 4)
+        self.stages = nn.ModuleList(
+            nn.Sequential(_pifu_norm(a), nn.ReLU(inplace=False), nn.Conv2d(a, b, 3, padding=1, bias=False))
+            for a, b in zip(widths[:-1], widths[1:]))
+        self.skip = nn.Identity() if c_in == c_out else nn.Sequential(
+            _pifu_norm(c_in), nn.ReLU(inplace=False), nn.Conv2d(c_in, c_out, 1, bias=False))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        outs, h = [], x
+        for stage in self.stages:
+            h = stage(h)
+            outs.append(h)
+        return torch.cat(outs, dim=1) + self.skip(x)
+
+
+class PIFuHourglass(nn.Module):
+    """The official LVD image filter (PIFu's ``HGFilter`` with group norm, no extra
+    downsampling, linear outputs). ``forward(images (B, C_in, H, W))`` -> the ``n_stacks``
+    output maps (B, channels, H/2, W/2).
+
+    A stride-2 7x7 stem of channels / 4, then blocks to channels / 2, channels / 2 and
+    channels (64, 128, 128, 256 at the official 256); per stack an hourglass, a block, a 1x1
+    convolution with norm and ReLU, and a linear 1x1 convolution whose output is the stack's
+    map; between stacks the next input is the previous one plus 1x1 maps of both. Conv
+    weights start from N(0, 0.02) and biases from 0 (the official ``init_weights``)."""
+
+    def __init__(self, in_channels: int = 4, channels: int = 256, n_stacks: int = 4, depth: int = 2):
+        super().__init__()
+        if n_stacks < 1 or depth < 1:
+            raise ValueError(f"need n_stacks >= 1 and depth >= 1, got {n_stacks}, {depth}")
+        if channels % 16:
+            raise ValueError(f"the official filter needs channels divisible by 16, got {channels}")
+        self.depth = depth
+        quarter, half = channels // 4, channels // 2
+        self.stem = nn.Sequential(nn.Conv2d(in_channels, quarter, 7, stride=2, padding=3), _pifu_norm(quarter),
+                                  nn.ReLU(inplace=False), _ThreeConvBlock(quarter, half),
+                                  _ThreeConvBlock(half, half), _ThreeConvBlock(half, channels))
+        self.stacks = nn.ModuleList(_Hourglass(depth, channels, _ThreeConvBlock, averaging=True)
+                                    for _ in range(n_stacks))
+        self.heads = nn.ModuleList(nn.Sequential(_ThreeConvBlock(channels, channels), nn.Conv2d(channels, channels, 1),
+                                                 _pifu_norm(channels), nn.ReLU(inplace=False))
+                                   for _ in range(n_stacks))
+        self.outputs = nn.ModuleList(nn.Conv2d(channels, channels, 1) for _ in range(n_stacks))
+        self.merge_heads = nn.ModuleList(nn.Conv2d(channels, channels, 1) for _ in range(n_stacks - 1))
+        self.merge_outputs = nn.ModuleList(nn.Conv2d(channels, channels, 1) for _ in range(n_stacks - 1))
+        self.feature_size = channels * n_stacks
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.normal_(m.weight, 0.0, 0.02)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+
+    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+        x = self.stem(_check_size(images, self.depth))
+        maps = []
+        for i, (hourglass, head, output) in enumerate(zip(self.stacks, self.heads, self.outputs)):
+            h = head(hourglass(x))
+            out = output(h)
+            maps.append(out)
+            if i < len(self.merge_heads):
+                x = x + self.merge_heads[i](h) + self.merge_outputs[i](out)
         return maps
 
 

@@ -33,17 +33,21 @@ class DisplacementField(nn.Module):
 
     ``hidden``: the widths of the hidden layers (ReLU). The paper's text: 3 layers, (width,
     width); the official code (networks/LVD_voxels.py:33-38): 6, (2048, 4096, 4096, 4096,
-    4096), `official_widths`. ``forward`` gives every vertex's displacement at every point
+    4096), `official_widths`. ``point_scale``: the point's coordinates enter the MLP multiplied
+    by it (the official image network reads its points / 50). ``forward`` gives every vertex's displacement at every point
     (training); `diagonal` gives vertex i's displacement at point i only, without forming the
     N x N x 3 product."""
 
-    def __init__(self, in_features: int, n_vertices: int, width: int = 512, hidden: tuple[int, ...] | None = None):
+    def __init__(self, in_features: int, n_vertices: int, width: int = 512, hidden: tuple[int, ...] | None = None,
+                 point_scale: float = 1.0):
         super().__init__()
         wn = nn.utils.parametrizations.weight_norm
         hidden = tuple(hidden) if hidden is not None else (width, width)
         if not hidden or min(hidden) < 1:
             raise ValueError(f"hidden widths must be positive, got {hidden}")
-        self.n_vertices = n_vertices
+        if not point_scale > 0:
+            raise ValueError(f"point_scale must be positive, got {point_scale}")
+        self.n_vertices, self.point_scale = n_vertices, float(point_scale)
         layers, prev = [], in_features + 3
         for w in hidden:
             layers += [wn(nn.Linear(prev, w)), nn.ReLU(inplace=True)]
@@ -59,14 +63,14 @@ class DisplacementField(nn.Module):
 
     def forward(self, features: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         """(B, M, N, 3) for features (B, M, F) at points (B, M, 3)."""
-        h = self.hidden(torch.cat([features, points], dim=-1))
+        h = self.hidden(torch.cat([features, points * self.point_scale], dim=-1))
         return self.out(h).unflatten(-1, (self.n_vertices, 3))
 
     def diagonal(self, features: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         """(B, N, 3): vertex i's displacement at points[:, i] (M = N)."""
         if points.shape[1] != self.n_vertices:
             raise ValueError(f"diagonal needs one point per vertex ({self.n_vertices}), got {points.shape[1]}")
-        h = self.hidden(torch.cat([features, points], dim=-1))  # (B, N, W)
+        h = self.hidden(torch.cat([features, points * self.point_scale], dim=-1))  # (B, N, W)
         w = self.out.weight.view(self.n_vertices, 3, -1)  # rows 3i..3i+2 are vertex i's
         return torch.einsum("bnw,ncw->bnc", h, w) + self.out.bias.view(self.n_vertices, 3)
 

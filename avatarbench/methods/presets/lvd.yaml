@@ -72,6 +72,7 @@
 #   pose_prior_components                           that stage's pose prior: a Gaussian mixture of this many
 #                                                   components (SMPLify's 8) fitted by EM to the training poses in
 #                                                   prepare (SMPLify's own mixture is licence-bound)
+#   official_shape_weight, clip_absolute            as lvd-image's below (defaults 0.01, the scan script's, and 0)
 #
 # `official`: LVD's official code (enriccorona/LVD) where it differs from the paper's text:
 # models/LVD_voxels_SMPL.py:61 (network: hidden_dim 2048, 7 input channels, +-0.8), :87-94 and
@@ -246,7 +247,30 @@ chamfer-fit:
 #   augment_variants, augment_pose_noise_rad   as lvd's; the variants are rendered from as many
 #                              yaws as the frames. There is no yaw key: the yaw augmentation is
 #                              the several training views of every frame (drawn from all sides)
-# the other keys as lvd's.
+#   network                    hourglass (default: residual blocks, max pooling, nearest upsampling,
+#                              group-normed ReLU outputs) | official (PIFu's HGFilter as the official
+#                              code builds it: three-conv blocks, average pooling, bicubic upsampling,
+#                              linear outputs, N(0, 0.02) conv init; `nn.hourglass.PIFuHourglass`)
+#   point_scale                the point's coordinates enter the MLP times this (default 1)
+#   clip_absolute              targets clamped at this value (normalised units) instead of clip_share of
+#                              the body's height; 0 (the default): clip_share
+#   official_shape_weight      the official stage's weight of the squared shape offset (default 0.01, the
+#                              scan script's; the image script's 0.02)
+# the other keys as lvd's. The official stage's distances are in the official render units: 1 /
+# 102.4 of the half image (`lvd_image.OFFICIAL_HALF_IMAGE_UNITS`), its scale starts at 90.
+#
+# `official`: the official code (enriccorona/LVD ac3f535) where it differs from the paper's text,
+# in the view's normalised frame, where the image spans +-1 and the official +-102.4 units
+# (networks/LVD_images.py:30): networks/LVD_images.py:16-20 (HGFilter(4, 2, 4 channels, 256,
+# 'group', 'no_down', linear outputs); the 3-layer weight-normalised head 1027, 512, 512),
+# :33 (points / 50: point_scale 102.4 / 50), data/images_SMPL.py:45-49, 97-106 (500 uniform points
+# in +-130 units and 1,200 around distinct body vertices with sigma 0.8 units: 1,700 points,
+# share 12 / 17, sigma 0.8 / 102.4, extent 130 / 102.4), models/LVD_images_wmask_SMPL.py:182-190
+# (L1 on targets clamped at 30 units: clip_absolute 30 / 102.4), options/train_options.py:16
+# (beta1 0.5), the README's image command (README.md:99: lr 1e-3, batch 2, 500 + 500 epochs),
+# test_LVD_images.py:75-83 (5 iterations from the origin) and :88-111 (the official fit, shape
+# weight 0.02). The projection stays the views' pinhole camera (the official renders are
+# orthographic; these views are not). GPU only.
 lvd-image:
   paper:
     image_size: 256
@@ -272,6 +296,40 @@ lvd-image:
     spread_inits: 1000
     augment_variants: 5
     augment_pose_noise_rad: 0.1
+  official:
+    image_size: 256
+    network: official
+    channels: 256
+    n_stacks: 4
+    depth: 2
+    width: 512
+    point_scale: 2.048
+    epochs: 500
+    decay_epochs: 500
+    batch: 2
+    lr: 1.0e-3
+    adam_beta1: 0.5
+    points_per_scan: 1700
+    near_surface_share: 0.7058823529411765
+    near_surface_sigma: 0.0078125
+    near_points_around: body
+    uniform_extent: 1.26953125
+    clip_share: 0.18
+    clip_absolute: 0.29296875
+    init: origin
+    tolerance_m: 0.0
+    max_iterations: 5
+    fit: body
+    fit_vertices_steps: 500
+    uncertainty_samples: 16
+    uncertainty_sigma_m: 0.05
+    spread_inits: 1000
+    augment_variants: 5
+    augment_pose_noise_rad: 0.1
+    official_fit_steps: 500
+    official_fit_lr: 0.1
+    official_shape_weight: 0.02
+    pose_prior_components: 8
   cpu:
     image_size: 64
     channels: 32
@@ -296,6 +354,10 @@ lvd-image:
     spread_inits: 32
     augment_variants: 0
     augment_pose_noise_rad: 0.0
+    official_fit_steps: 500
+    official_fit_lr: 0.1
+    official_shape_weight: 0.02
+    pose_prior_components: 8
   smoke:
     image_size: 32
     channels: 16
