@@ -61,7 +61,7 @@ def test_the_official_filter_has_pifus_blocks_and_linear_outputs_for_every_stack
     assert norms and all(n.num_groups == 32 for n in norms)
     weights = torch.cat([m.weight.detach().flatten() for m in paper_size.modules() if isinstance(m, torch.nn.Conv2d)])
     assert float(weights.std()) == pytest.approx(0.02, rel=0.02)  # the official N(0, 0.02) init
-    assert all(float(m.bias.abs().max()) == 0 for m in paper_size.modules()
+    assert all(float(m.bias.detach().abs().max()) == 0 for m in paper_size.modules()
                if isinstance(m, torch.nn.Conv2d) and m.bias is not None)
 
     small = PIFuHourglass(4, 32, n_stacks=3, depth=2)
