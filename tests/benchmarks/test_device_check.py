@@ -115,7 +115,9 @@ def test_the_cpu_check_runs_end_to_end_from_the_cli(score_stores, tmp_path):
     assert {("siren", "prepare"), ("siren", "fit"), ("lvd", "prepare"), ("lvd", "predict")} <= set(stages)
     siren_fit = stages[("siren", "fit")]
     assert set(siren_fit["per_unit_s"]) == {"finetune_epochs"}
-    assert siren_fit["projected_s"] >= siren_fit["base_s"] * 0.5  # the full schedule is no shorter than one epoch's share
+    # the full schedule (its epochs times the target's frames over these) is at least the one epoch run here
+    assert siren_fit["full_values"]["finetune_epochs"] * siren_fit["data_ratio"]["finetune_epochs"] >= 1
+    assert siren_fit["projected_s"] >= siren_fit["base_s"] - 1e-9
     assert all(t["projected_s"] > 0 for t in report["timings"])
     md = (out / "device-check.md").read_text()
     assert "| siren | fit |" in md and "Projected times" in md and "| chamfer_cm |" in md
