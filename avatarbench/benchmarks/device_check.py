@@ -46,11 +46,11 @@ DEFAULT_METHODS = ("metaavatar", "mlp", "posenc", "siren", "nasa", "leap", "scan
 # what the papers report, beside the projections (MetaAvatar Sup. Sec. 4 and its timing table:
 # a V100; LVD Sup. Fig. 1 and Sec. 5: a GTX 1080 Ti)
 PAPER_TIMES = {
-    "metaavatar": "fine-tuning 0.64-3.7 h per subject / cloth type on a V100 (256 epochs, all frames)",
-    "nasa": "more than 10 h per model (200k iterations)",
-    "scanimate": "more than 10 h, up to 30 h per model (its neural SDF alone 1000 epochs)",
-    "leap": "two days on all training and fine-tuning data",
-    "lvd": "the descent converges in about 1 s on voxels (0.1 s on images) on a GTX 1080 Ti",
+    ("metaavatar", "fit"): "fine-tuning 0.64-3.7 h per subject / cloth type on a V100 (256 epochs, all frames)",
+    ("nasa", "fit"): "more than 10 h per model (200k iterations)",
+    ("scanimate", "fit"): "more than 10 h, up to 30 h per model (its neural SDF alone 1000 epochs)",
+    ("leap", "prepare"): "two days on all training and fine-tuning data",
+    ("lvd", "predict"): "the descent converges in about 1 s on voxels (0.1 s on images) on a GTX 1080 Ti",
 }
 
 # what a schedule key times, for the report
@@ -230,8 +230,9 @@ def _timing_suite(methods: list[tuple[str, str, str, dict]], stride: int) -> str
 
 
 def time_methods(names: list[str], *, preset: str, device: str, out: Path, steps: int,
-                 progress: bool = True) -> tuple[list[StageProjection], list[dict]]:
-    """Run the timing cells (`timing_plan` per method) and project every stage."""
+                 progress: bool = True) -> tuple[list[StageProjection], list[dict], list[str]]:
+    """Run the timing cells (`timing_plan` per method) and project every stage; also the
+    cells that failed in a stage and those that trained but had no surface to score."""
     from avatarbench.benchmarks.runner import expand_cells, run_suite
     from avatarbench.benchmarks.suite import load_suite_text
     from avatarbench.benchmarks.tasks import task_for
@@ -253,13 +254,17 @@ def time_methods(names: list[str], *, preset: str, device: str, out: Path, steps
     run_suite(suite, results_dir=store_dir, device=device, progress=progress)
     dataset = open_dataset(suite.dataset, base_dir=suite.base_dir, progress=False)
     store = ResultsStore(store_dir)
-    cells_failed = []
+    cells_failed, no_surface = [], []
 
     def stage_seconds(label: str) -> dict[str, float]:
         cell = expand_cells(suite, dataset, [label])[0]
         runs = store.read_cell("runs", cell.key)
         if len(runs) and runs["status"].iloc[0] != "ok":
-            cells_failed.append({"cell": label, "error": str(runs["error"].iloc[0]).splitlines()[0]})
+            error = str(runs["error"].iloc[0]).splitlines()[0]
+            if error.startswith("FailedPrediction"):  # it trained; its few steps left no surface to score
+                no_surface.append(label)
+            else:
+                cells_failed.append({"cell": label, "error": error})
         timings = store.read_cell("timings", cell.key)
         return {str(r.stage): float(r.wall_s) for r in timings.itertuples()}
 
@@ -293,7 +298,7 @@ def time_methods(names: list[str], *, preset: str, device: str, out: Path, steps
         if "predict" in at_base:
             projections.append(StageProjection(name, "predict", at_base["predict"], projected_s=at_base["predict"],
                                                note="all queries of the base cell, as run"))
-    return projections, cells_failed
+    return projections, cells_failed, no_surface
 
 
 # ----------------------------------------------------------------------------------- report
@@ -337,12 +342,15 @@ def to_markdown(report: dict) -> str:
                               f"{' x ' + format(t['data_ratio'][k], '.3g') if t['data_ratio'][k] != 1 else ''}) "
                               f"{t['per_unit_s'][k]:.3g} s" for k in t["per_unit_s"]) or "-"
             note = f" ({t['note']})" if t["note"] else ""
-            paper = PAPER_TIMES.get(t["method"], "-") if t["stage"] != "predict" or t["method"] == "lvd" else "-"
+            paper = PAPER_TIMES.get((t["method"], t["stage"]), "-")
             lines.append(f"| {t['method']} | {t['stage']} | {_seconds_text(t['base_s'])} | {units} | "
                          f"{_seconds_text(t['projected_s'])}{note} | {paper} |")
         if report.get("failed_cells"):
             lines += ["", "Failed timing cells: " + "; ".join(f"{c['cell']} ({c['error']})"
                                                               for c in report["failed_cells"])]
+        if report.get("no_surface_cells"):
+            lines += ["", "No surface to score after the short schedule (their stages are timed; a method trained "
+                          "from scratch need not form one in a few steps): " + ", ".join(report["no_surface_cells"])]
         lines.append("")
     return "\n".join(lines)
 
@@ -385,10 +393,10 @@ def run_device_check(device: str = "cpu", *, out: str | Path, preset: str = "pap
         report.update(scores=compare_scores(device_store, Path(reference), tol, suite=str(suite)),
                       reference=str(reference), tolerances_from=source, suite=scored.name)
     if timings:
-        projections, failed = time_methods(names, preset=preset, device=device, out=out, steps=steps,
-                                           progress=progress)
+        projections, failed, no_surface = time_methods(names, preset=preset, device=device, out=out, steps=steps,
+                                                       progress=progress)
         report["timings"] = [asdict(p) for p in projections]
-        report["failed_cells"] = failed
+        report["failed_cells"], report["no_surface_cells"] = failed, no_surface
     report["wall_s"] = time.perf_counter() - started
     atomic_write_bytes(out / "device-check.json", json.dumps(report, indent=1, default=float).encode())
     atomic_write_bytes(out / "device-check.md", to_markdown(report).encode())
@@ -397,7 +405,8 @@ def run_device_check(device: str = "cpu", *, out: str | Path, preset: str = "pap
 
 def main(device: str = "cpu", out: str = "device-check", **kwargs) -> int:
     """The CLI's entry: run the check, print its Markdown; exit 1 if a score differs by more
-    than its tolerance or a timing cell failed."""
+    than its tolerance or a timing cell failed in a stage (one that only had no surface to
+    score after its few steps does not count)."""
     report = run_device_check(device, out=out, **kwargs)
     print(to_markdown(report))
     print(f"wrote {Path(out) / 'device-check.json'} and {Path(out) / 'device-check.md'}", file=sys.stderr)
