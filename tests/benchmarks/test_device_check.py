@@ -45,17 +45,19 @@ def test_a_stage_projects_linearly_in_each_key():
 def test_the_timing_plan_cuts_every_schedule_key_but_validation_intervals():
     cls = get_method("metaavatar")
     base, plan = timing_plan(cls, "paper", steps=5)
-    paper = cls.spec.presets["paper"]
     assert "static_eval_every" not in plan and "skinning_eval_every" not in plan
     assert {"static_iterations", "meta_epochs", "finetune_epochs"} <= set(plan)
+    # the full values are the paper's schedule: 256 fine-tuning epochs (MetaAvatar Sup. Sec. 4)
+    assert plan["finetune_epochs"][2] == 256 and plan["static_iterations"][2] == 160000
     for key, (low, high, full) in plan.items():
-        assert full == paper.get(key, full) and base[key] == low and low < high <= max(full, 2)
+        assert base[key] == low and low < high <= max(full, 2)
         if "epoch" in key:
             assert (low, high) == (1, 2)
         else:
             assert (low, high) == (5, 10)
     lvd_base, lvd_plan = timing_plan(get_method("lvd"), "paper", steps=5)
     assert set(lvd_plan) == {"epochs", "decay_epochs"} and lvd_base == {"epochs": 1, "decay_epochs": 1}
+    assert lvd_plan["epochs"] == (1, 2, 500)  # the supplementary's 500 + 500 epochs
 
 
 @pytest.fixture(scope="module")

@@ -20,8 +20,9 @@ def test_the_hierarchical_softmax_splits_mass_down_the_tree():
     # zero logits: the root keeps half; its three children share the other half, each keeps half of its sixth
     assert float(w[0, 0]) == pytest.approx(0.5) and float(w[0, 1]) == pytest.approx(1 / 12)
     assert float(w[0, 4]) == pytest.approx(1 / 24)  # knee: half of what the hip passed on
-    leaves = [10, 11, 15, 22, 23]  # feet, head, hands keep all they receive
-    assert float(w[0, 10]) == pytest.approx(float(w[0, 7]))  # ankle passes half, foot keeps it
+    # feet, head and hands keep all they receive: half of what their parent got, as much as it keeps
+    for leaf in (10, 11, 15, 22, 23):
+        assert float(w[0, leaf]) == pytest.approx(float(w[0, SMPL_PARENTS[leaf]])) and float(w[0, leaf]) > 0
     rng = np.random.default_rng(0)
     logits = torch.as_tensor(rng.normal(0, 3, (100, 25)))
     w = hierarchical_softmax(logits, SMPL_PARENTS)
@@ -32,7 +33,6 @@ def test_the_hierarchical_softmax_splits_mass_down_the_tree():
     assert float(hierarchical_softmax(closed, SMPL_PARENTS)[0, 0]) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="needs 25 logits"):
         hierarchical_softmax(torch.zeros(1, 24), SMPL_PARENTS)
-    assert all(i in range(24) for i in leaves)
 
 
 def test_broyden_solves_a_linear_system_in_one_step_and_a_cubic_to_tolerance():
