@@ -24,6 +24,7 @@ BUILTIN_METHODS: dict[str, str] = {
     "nasa": "avatarbench.methods.nasa:NASA",
     "leap": "avatarbench.methods.leap:LEAP",
     "scanimate": "avatarbench.methods.scanimate:SCANimate",
+    "snarf": "avatarbench.methods.snarf:SNARF",
     "lvd": "avatarbench.methods.lvd:LVD",
     "chamfer-fit": "avatarbench.methods.chamfer_fit:ChamferFit",
     "lvd-image": "avatarbench.methods.lvd_image:LVDImage",

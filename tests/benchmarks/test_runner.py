@@ -811,7 +811,7 @@ def test_the_suite_owns_every_implicit_methods_extraction(tmp_path):
     from avatarbench.benchmarks.suite import suite_entries
     from avatarbench.methods.params import EXTRACTION_KEYS, ParameterError, owns_extraction
 
-    implicit = {"metaavatar", "mlp", "posenc", "siren", "nasa", "leap", "scanimate", "gt-remeshed"}
+    implicit = {"metaavatar", "mlp", "posenc", "siren", "nasa", "leap", "scanimate", "snarf", "gt-remeshed"}
     assert {name for name in method_table() if owns_extraction(get_method(name))} == implicit
     for name in implicit:  # no preset sets the grid
         for values in get_method(name).spec.presets.values():
@@ -900,7 +900,7 @@ def test_the_suite_sets_the_priors_of_every_method_that_learns_skinning(tmp_path
     from avatarbench.benchmarks.suite import suite_entries
     from avatarbench.methods.params import PRIOR_KEYS, ParameterError, learns_skinning
 
-    learners = {"metaavatar", "mlp", "posenc", "siren", "leap", "scanimate"}
+    learners = {"metaavatar", "mlp", "posenc", "siren", "leap", "scanimate", "snarf"}
     assert {name for name in method_table() if learns_skinning(get_method(name))} == learners
     for name in learners:
         for values in get_method(name).spec.presets.values():

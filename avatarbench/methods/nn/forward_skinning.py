@@ -28,8 +28,10 @@ from typing import Callable, Sequence
 import torch
 from torch import nn
 
+from avatarbench.methods.nn.skinning import with_body_prior
+
 __all__ = ["hierarchical_softmax", "hierarchical_logits", "ImplicitNetwork", "nerf_encoding", "blend_skinning",
-           "broyden", "BroydenResult", "ForwardSkinning", "aggregate_occupancy"]
+           "broyden", "BroydenResult", "ForwardSkinning", "aggregate_occupancy", "BodyWeightsGrid"]
 
 
 def hierarchical_logits(parents: Sequence[int]) -> int:
@@ -100,11 +102,13 @@ class ImplicitNetwork(nn.Module):
     output. ``geometric_init``: IDR's initialisation in SNARF's sign (the last layer's weights
     drawn around -sqrt(pi / width), its bias ``bias``), so an occupancy logit starts as
     ``bias`` minus about |x| (positive inside a sphere of radius ~``bias``); ``weight_norm`` on
-    every layer."""
+    every layer. ``zero_last``: the output layer starts at zero (its weight norm and bias), so a
+    network that corrects a prior starts as the prior."""
 
     def __init__(self, d_out: int, width: int, depth: int, *, n_frequencies: int = 0,
                  skip_layers: Sequence[int] = (), cond_layers: Sequence[int] = (), cond_dim: int = 0,
-                 geometric_init: bool = False, bias: float = 1.0, weight_norm: bool = True):
+                 geometric_init: bool = False, bias: float = 1.0, weight_norm: bool = True,
+                 zero_last: bool = False):
         super().__init__()
         self.n_frequencies = n_frequencies
         d_in = 3 * (2 * n_frequencies + 1)
@@ -131,6 +135,10 @@ class ImplicitNetwork(nn.Module):
                             lin.weight[:, -(d_in - 3):] = 0.0
             if weight_norm:
                 lin = nn.utils.parametrizations.weight_norm(lin)
+            if zero_last and i == last:
+                with torch.no_grad():  # weight = g v / |v|: g = 0 zeroes it and still has a gradient
+                    (lin.parametrizations.weight.original0 if weight_norm else lin.weight).zero_()
+                    lin.bias.zero_()
             self.layers.append(lin)
         self.activation = nn.Softplus(beta=100)
 
@@ -242,19 +250,27 @@ class ForwardSkinning(nn.Module):
 
     ``field``: points (B, N, 3) -> logits (B, N, K) (an `ImplicitNetwork`), turned into weights
     by `hierarchical_softmax` along ``parents`` (``softmax: hierarchical``) or a plain softmax,
-    after multiplying by ``logit_scale`` (SNARF: 20)."""
+    after multiplying by ``logit_scale`` (SNARF: 20). ``prior``: a module of canonical points
+    (B, N, 3) -> weights (B, N, J) (`BodyWeightsGrid`) whose weights the field corrects,
+    softmax(logits + log prior) (`avatarbench.methods.nn.skinning.with_body_prior`; plain
+    softmax only: the prior already holds the tree's structure)."""
 
     def __init__(self, field: nn.Module, parents: Sequence[int], *, softmax: str = "hierarchical",
-                 logit_scale: float = 20.0, max_steps: int = 50, tolerance: float = 1e-5, divergence: float = 1.0):
+                 logit_scale: float = 20.0, max_steps: int = 50, tolerance: float = 1e-5, divergence: float = 1.0,
+                 prior: nn.Module | None = None):
         super().__init__()
         if softmax not in ("hierarchical", "plain"):
             raise ValueError(f"softmax must be 'hierarchical' or 'plain', got {softmax!r}")
-        self.field, self.parents, self.softmax = field, tuple(parents), softmax
+        if prior is not None and softmax != "plain":
+            raise ValueError("a skinning prior is corrected through a plain softmax (softmax='plain')")
+        self.field, self.parents, self.softmax, self.prior = field, tuple(parents), softmax, prior
         self.logit_scale, self.max_steps, self.tolerance, self.divergence = logit_scale, max_steps, tolerance, divergence
 
     def weights(self, xc: torch.Tensor) -> torch.Tensor:
         """(B, N, J) skinning weights at canonical points (B, N, 3)."""
         logits = self.logit_scale * self.field(xc)
+        if self.prior is not None:
+            return with_body_prior(logits, self.prior(xc))
         if self.softmax == "hierarchical":
             return hierarchical_softmax(logits, self.parents)
         return torch.softmax(logits, dim=-1)
@@ -313,6 +329,51 @@ class ForwardSkinning(nn.Module):
             j_inv = torch.linalg.inv(self.jacobian(xc, tfs)).detach()
             xc = xc - torch.einsum("bmkl,bml->bmk", j_inv, xd_at - xd_at.detach())
         return xc.reshape(b, n, n_init, 3), valid
+
+
+class BodyWeightsGrid(nn.Module):
+    """Skinning weights read from a regular grid by trilinear interpolation: points (B, N, 3)
+    -> (B, N, J), differentiable in the points, the border's values outside the box.
+
+    ``values`` (J, Z, Y, X): the weights at the nodes ``lo + (i, j, k) * step`` (x fastest in
+    memory is the last axis, as `torch.nn.functional.grid_sample` reads (x, y, z) coordinates
+    against (W, H, D)); ``lo``, ``hi`` (3,) the first and last nodes. A Broyden step evaluates
+    the weights at every active point, so the body prior is tabulated once here instead of
+    searched for the closest body point at each step."""
+
+    def __init__(self, values: torch.Tensor, lo: Sequence[float], hi: Sequence[float]):
+        super().__init__()
+        if values.ndim != 4:
+            raise ValueError(f"values must be (J, Z, Y, X), got shape {tuple(values.shape)}")
+        self.register_buffer("values", values.float()[None].contiguous())
+        self.register_buffer("lo", torch.as_tensor(lo, dtype=torch.float32))
+        self.register_buffer("hi", torch.as_tensor(hi, dtype=torch.float32))
+        if not bool((self.hi > self.lo).all()):
+            raise ValueError(f"the grid's box must have hi > lo, got {list(lo)} .. {list(hi)}")
+
+    @classmethod
+    def from_function(cls, weights_of: Callable, lo, hi, spacing: float) -> "BodyWeightsGrid":
+        """Tabulate ``weights_of(points (M, 3) float64 ndarray) -> (M, J)`` (a
+        `avatarbench.methods.nn.skinning.BodyWeightsPrior`) on nodes ``spacing`` apart from
+        ``lo`` to at least ``hi``."""
+        import numpy as np
+
+        lo = np.asarray(lo, dtype=np.float64)
+        counts = np.maximum(np.ceil((np.asarray(hi, dtype=np.float64) - lo) / spacing - 1e-6).astype(int) + 1, 2)
+        hi = lo + (counts - 1) * spacing
+        axes = [np.linspace(lo[k], hi[k], counts[k]) for k in range(3)]
+        z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
+        nodes = np.stack([x, y, z], -1).reshape(-1, 3)
+        w = np.asarray(weights_of(nodes))
+        values = torch.as_tensor(w.T.reshape(w.shape[1], counts[2], counts[1], counts[0]))
+        return cls(values, lo, hi)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, n, _ = x.shape
+        g = 2 * (x - self.lo) / (self.hi - self.lo) - 1
+        out = nn.functional.grid_sample(self.values, g.reshape(1, 1, 1, b * n, 3).to(self.values.dtype),
+                                        mode="bilinear", padding_mode="border", align_corners=True)
+        return out.reshape(-1, b * n).T.reshape(b, n, -1).to(x.dtype)
 
 
 def _blend_by_batch(x: torch.Tensor, w: torch.Tensor, tfs: torch.Tensor, batch_of: torch.Tensor) -> torch.Tensor:
