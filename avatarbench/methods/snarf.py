@@ -9,8 +9,8 @@ correspondence, found by Broyden's method from one start per bone
 body with the hips spread 30 degrees (``canonical_hip_deg``), so the legs do not touch.
 
 * ``fit``: from the subject's posed clothed meshes (as NASA here: registered meshes turned
-  into occupancy), once per frame: ``pool_surface`` surface samples moved by N(0,
-  ``near_sigma_m``) and ``pool_uniform`` points uniform in a cube of half size
+  into occupancy), once per frame: ``pool_surface`` mesh vertices (drawn with replacement, as
+  the official loader draws them) moved by N(0, ``near_sigma_m``) and ``pool_uniform`` points uniform in a cube of half size
   ``uniform_half_m`` about the mesh's centre, labelled by `avatarbench.metrics.volume.inside`.
   Then ``steps`` Adam steps on ``batch`` frames of ``n_surface`` + ``n_uniform`` points each:
   BCE of the aggregated occupancy (SNARF's soft blend of the converged roots' probabilities,
@@ -23,6 +23,11 @@ body with the hips spread 30 degrees (``canonical_hip_deg``), so the legs do not
   every bone, the largest valid occupancy); ``canonical`` (SNARF's ``fast_mode``) extracts the
   canonical occupancy conditioned on the query pose on the same grid spacing in the canonical
   box and forward-skins the mesh's vertices with the learned weights.
+
+With the suite's ``skinning_body_prior`` (the fairness rule of every method that learns
+skinning) the field's 24 outputs correct the canonical body's closest-point weights through a
+plain softmax, starting exactly at them (`BodyWeightsGrid`); without it the field is SNARF's,
+from scratch through the hierarchical softmax.
 """
 from __future__ import annotations
 
