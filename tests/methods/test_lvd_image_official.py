@@ -67,7 +67,7 @@ def test_the_official_filter_has_pifus_blocks_and_linear_outputs_for_every_stack
     small = PIFuHourglass(4, 32, n_stacks=3, depth=2)
     maps = small(torch.rand(2, 4, 32, 32))
     assert len(maps) == 3 and all(m.shape == (2, 32, 16, 16) for m in maps)
-    assert all(float(m.min()) < 0 < float(m.max()) for m in maps)  # linear outputs, not ReLU'd
+    assert all(float(m.detach().min()) < 0 < float(m.detach().max()) for m in maps)  # linear outputs, not ReLU'd
     ours = StackedHourglass(4, 32, n_stacks=3, depth=2)(torch.rand(2, 4, 32, 32))
     assert all(float(m.min()) >= 0 for m in ours)  # the default hourglass's outputs are
     with pytest.raises(ValueError, match="divisible by 8"):
