@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from typing import Callable, Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -335,9 +336,9 @@ class BodyWeightsGrid(nn.Module):
     """Skinning weights read from a regular grid by trilinear interpolation: points (B, N, 3)
     -> (B, N, J), differentiable in the points, the border's values outside the box.
 
-    ``values`` (J, Z, Y, X): the weights at the nodes ``lo + (i, j, k) * step`` (x fastest in
-    memory is the last axis, as `torch.nn.functional.grid_sample` reads (x, y, z) coordinates
-    against (W, H, D)); ``lo``, ``hi`` (3,) the first and last nodes. A Broyden step evaluates
+    ``values`` (J, Z, Y, X): the weights at the nodes ``lo + (i, j, k) * step``, x on the last
+    axis, since `torch.nn.functional.grid_sample` reads (x, y, z) coordinates against (W, H, D);
+    ``lo``, ``hi`` (3,) the first and last nodes. A Broyden step evaluates
     the weights at every active point, so the body prior is tabulated once here instead of
     searched for the closest body point at each step."""
 
@@ -356,8 +357,6 @@ class BodyWeightsGrid(nn.Module):
         """Tabulate ``weights_of(points (M, 3) float64 ndarray) -> (M, J)`` (a
         `avatarbench.methods.nn.skinning.BodyWeightsPrior`) on nodes ``spacing`` apart from
         ``lo`` to at least ``hi``."""
-        import numpy as np
-
         lo = np.asarray(lo, dtype=np.float64)
         counts = np.maximum(np.ceil((np.asarray(hi, dtype=np.float64) - lo) / spacing - 1e-6).astype(int) + 1, 2)
         hi = lo + (counts - 1) * spacing
