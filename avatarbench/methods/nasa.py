@@ -193,10 +193,9 @@ class NASA(Method):
             optimiser.step()
         self.model = model.eval()
         self.final_loss = float(loss.detach())
-        # how far the clothing reached past the body: the extraction box grows by it
-        reach = [np.maximum(f.body.bounds()[0] - f.clothed.bounds()[0], f.clothed.bounds()[1] - f.body.bounds()[1])
-                 for f in frames]
-        self._reach = np.maximum(np.max(reach, axis=0), 0.0)
+        from avatarbench.methods.nn.extraction import clothing_reach
+
+        self._reach = clothing_reach(frames)  # the extraction box grows by it
         self._subject = subject
 
     # ----- prediction ------------------------------------------------------------------------

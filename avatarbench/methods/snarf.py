@@ -274,10 +274,9 @@ class SNARF(Method):
             self.losses.append(float(loss.detach()))
         self.skinning.eval()
         self.occupancy_net.eval()
-        # how far the clothing reached past the body: the extraction box grows by it
-        reach = [np.maximum(f.body.bounds()[0] - f.clothed.bounds()[0], f.clothed.bounds()[1] - f.body.bounds()[1])
-                 for f in frames]
-        self._reach = np.maximum(np.max(reach, axis=0), 0.0)
+        from avatarbench.methods.nn.extraction import clothing_reach
+
+        self._reach = clothing_reach(frames)  # the extraction box grows by it
         self._subject = subject
         self._canonical_body = canonical_body
 

@@ -292,3 +292,19 @@ def test_skinning_networks_with_a_body_prior_start_as_the_prior():
     torch.testing.assert_close(w_inv, (prior + 1e-4) / (prior + 1e-4).sum(-1, keepdim=True), atol=1e-6, rtol=0)
     # without a prior, from scratch: not the prior
     assert not torch.allclose(SkinningField(32, 2, 8)(points, torch.randn(2, 8)), prior, atol=0.05)
+
+
+def test_the_clothing_reach_is_the_largest_overhang_per_axis_and_side():
+    from types import SimpleNamespace
+
+    from avatarbench.geometry import Mesh
+    from avatarbench.methods.nn.extraction import clothing_reach
+
+    def box(lo, hi):  # a mesh's bounds are its vertices' min and max: two corners suffice
+        return Mesh(np.array([lo, hi], dtype=float), np.zeros((0, 3), dtype=int))
+
+    body = box([0, 0, 0], [1, 2, 1])
+    frames = [SimpleNamespace(body=body, clothed=box([-0.1, 0.0, 0.2], [1.0, 2.3, 1.0])),
+              SimpleNamespace(body=body, clothed=box([0.0, -0.05, 0.0], [1.2, 2.0, 0.9]))]
+    # x: 0.1 past the low side in frame 1, 0.2 past the high side in frame 2; y: 0.3 (frame 1); z: never past (0)
+    assert np.allclose(clothing_reach(frames), [0.2, 0.3, 0.0])

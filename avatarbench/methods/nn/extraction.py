@@ -23,7 +23,7 @@ import torch
 
 from avatarbench.geometry import Mesh
 
-__all__ = ["extract_mesh", "evaluate_grid", "grid_box", "marching_cubes", "select_components", "lattice_spacing",
+__all__ = ["extract_mesh", "evaluate_grid", "grid_box", "clothing_reach", "marching_cubes", "select_components", "lattice_spacing",
            "ExtractionError", "COMPONENT_POLICIES"]
 
 # what `select_components` keeps of a marching-cubes surface
@@ -42,6 +42,15 @@ def _eval_points(sdf: Callable[[torch.Tensor], torch.Tensor], points: np.ndarray
             x = torch.as_tensor(points[s:s + batch], dtype=torch.float32, device=device)
             out[s:s + batch] = sdf(x).reshape(-1).double().cpu().numpy()
     return out
+
+
+def clothing_reach(frames) -> np.ndarray:
+    """(3,) how far the frames' clothed meshes reached past their bodies along each axis, the
+    largest over frames and both sides (0 where the clothing stays inside): what an extraction
+    box around a query's posed body grows by."""
+    reach = [np.maximum(f.body.bounds()[0] - f.clothed.bounds()[0], f.clothed.bounds()[1] - f.body.bounds()[1])
+             for f in frames]
+    return np.maximum(np.max(reach, axis=0), 0.0)
 
 
 def grid_box(lo, hi, spacing: float, coarse: int = 1) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int]]:
