@@ -9,7 +9,7 @@ correspondence, found by Broyden's method from one start per bone
 body with the hips spread 30 degrees (``canonical_hip_deg``), so the legs do not touch.
 
 * ``fit``: from the subject's posed clothed meshes (as NASA here: registered meshes turned
-  into occupancy), once per frame: ``pool_surface`` mesh vertices (drawn with replacement, as
+  into occupancy), once per frame, when a step first draws it: ``pool_surface`` mesh vertices (drawn with replacement, as
   the official loader draws them) moved by N(0, ``near_sigma_m``) and ``pool_uniform`` points uniform in a cube of half size
   ``uniform_half_m`` about the mesh's centre, labelled by `avatarbench.metrics.volume.inside`.
   Then ``steps`` Adam steps on ``batch`` frames of ``n_surface`` + ``n_uniform`` points each:
@@ -226,10 +226,14 @@ class SNARF(Method):
                                                   p.prior_spacing_m)
         self._build(prior)
         self._tfs_c_inv = np.linalg.inv(tfs_c)
-        rng = np.random.default_rng([self.seed, 0])
-        pools = [self._frame_pools(f, rng) for f in progress(frames, "snarf: occupancy labels")]
         as_t = lambda a, dt=torch.float32: torch.as_tensor(np.stack(a), dtype=dt, device=dev)  # noqa: E731
-        points, labels = as_t([q[0] for q in pools]), as_t([q[1] for q in pools])
+        n_frames, n_pool = len(frames), p.pool_surface + p.pool_uniform
+        # A frame's pool is labelled when a step first draws it, from its own generator: the
+        # same labels as labelling every frame first, at the cost of the frames the schedule
+        # reaches (a short schedule draws few of them).
+        points = torch.empty(n_frames, n_pool, 3, device=dev)
+        labels = torch.empty(n_frames, n_pool, device=dev)
+        labelled = np.zeros(n_frames, dtype=bool)
         tfs = as_t([f.bone_transforms @ self._tfs_c_inv for f in frames])  # canonical -> posed
         cond = as_t([self._condition(f.pose) for f in frames])
         joints = torch.as_tensor(joints_c, dtype=torch.float32, device=dev)
@@ -239,11 +243,15 @@ class SNARF(Method):
         params = list(self.skinning.parameters()) + list(self.occupancy_net.parameters())
         optimiser = torch.optim.Adam(params, lr=p.lr)
         gen = torch.Generator().manual_seed(self.seed)
-        n_frames = len(frames)
         regularised_steps = math.ceil(p.regulariser_epochs * n_frames / p.batch)
         self.losses = []
         for step in progress(range(p.steps), "snarf fit"):
-            fi = torch.randint(n_frames, (p.batch,), generator=gen).to(dev)
+            fi = torch.randint(n_frames, (p.batch,), generator=gen)
+            for i in fi.unique().tolist():
+                if not labelled[i]:
+                    x_i, y_i = self._frame_pools(frames[i], np.random.default_rng([self.seed, 0, i]))
+                    points[i], labels[i], labelled[i] = torch.as_tensor(x_i), torch.as_tensor(y_i), True
+            fi = fi.to(dev)
             si = torch.randint(p.pool_surface, (p.batch, p.n_surface), generator=gen)
             ui = p.pool_surface + torch.randint(p.pool_uniform, (p.batch, p.n_uniform), generator=gen)
             idx = torch.cat([si, ui], 1).to(dev)
@@ -272,6 +280,7 @@ class SNARF(Method):
                 torch.nn.utils.clip_grad_norm_(params, p.grad_clip)
             optimiser.step()
             self.losses.append(float(loss.detach()))
+        self.labelled_frames = int(labelled.sum())
         self.skinning.eval()
         self.occupancy_net.eval()
         from avatarbench.methods.nn.extraction import clothing_reach

@@ -504,14 +504,15 @@ def test_shipped_suites_load_and_name_known_methods_and_presets():
         suite = load_suite(name)
         for m in suite.methods:
             assert m["preset"] in get_method(m["name"]).spec.presets, (name, m)
-    assert {m["name"] for m in load_suite("smoke").methods} >= {"metaavatar", "mlp", "posenc", "siren", "body-lbs"}
+    assert {m["name"] for m in load_suite("smoke").methods} >= {"metaavatar", "mlp", "posenc", "siren", "snarf",
+                                                               "body-lbs"}
     assert load_suite("metaavatar").budgets == ("all", "every-2", "every-5", "every-10", "every-20", "one-per-sequence")
     assert [t.source for t in load_suite("metaavatar").tables][-1] == "timings"
     # the CPU-scale comparison: every avatar method of the paper's at its `cpu` preset
     cpu = load_suite("metaavatar-cpu")
     assert {m["name"]: m["preset"] for m in cpu.methods if get_method(m["name"]).spec.ranked
             and get_method(m["name"]).spec.status != "reference"} == dict.fromkeys(
-        ["metaavatar", "mlp", "posenc", "siren", "nasa", "leap", "scanimate"], "cpu")
+        ["metaavatar", "mlp", "posenc", "siren", "nasa", "leap", "scanimate", "snarf"], "cpu")
     assert cpu.eval_frame_stride == 3 and cpu.dataset == load_suite("metaavatar").dataset
     assert {m["name"] for m in load_suite("smoke").methods} >= {"lvd", "chamfer-fit"}
     reg = load_suite("lvd-registration")
@@ -890,7 +891,7 @@ def test_test_subjects_runs_the_cells_of_those_held_out_subjects_only(tmp_path):
         load_suite(path)
     # the quality-against-compute suite: every learned method at four factors on two subjects
     compute = load_suite("metaavatar-compute")
-    learned = ["metaavatar", "siren", "posenc", "mlp", "nasa", "leap", "scanimate"]
+    learned = ["metaavatar", "siren", "posenc", "mlp", "nasa", "leap", "scanimate", "snarf"]
     assert {n: sorted(m["compute"] for m in compute.methods if m["name"] == n) for n in learned} == \
         dict.fromkeys(learned, [0.25, 0.5, 1.0, 2.0])
     assert compute.test_subjects == ("subject10", "subject13") and compute.tables[0].plot == "compute"

@@ -285,7 +285,7 @@ def test_the_fit_time_note_names_the_learned_rows_outside_the_compute_policys_ba
     entries = {e.label: e for e in suite_entries(load_suite("metaavatar-compute"))}
     held = {label for label, e in entries.items() if e.scheduled and e.compute == 1}
     assert held == {"metaavatar (compute=1)", "siren (compute=1)", "posenc (compute=1)", "mlp (compute=1)",
-                    "nasa (compute=1)", "leap (compute=1)", "scanimate (compute=1)"}
+                    "nasa (compute=1)", "leap (compute=1)", "scanimate (compute=1)", "snarf (compute=1)"}
     assert entries["gt-remeshed"].scheduled is False
 
 

@@ -118,6 +118,21 @@ def fitted(tiny):
 
 
 @pytest.mark.slow
+def test_a_short_schedule_labels_only_the_frames_it_draws(tiny):
+    subject = _subject(tiny)
+    assert len(subject.frames) >= 4
+    params = {**SNARF.spec.presets["smoke"], "skinning_body_prior": True, "steps": 2, "batch": 1}
+    m = SNARF(seed=0, **params)
+    m.fit(subject)
+    assert 1 <= m.labelled_frames <= 2
+    # a longer schedule labels more frames and its first steps are the short run's: the frames
+    # it labels later do not change what the first steps drew
+    longer = SNARF(seed=0, **{**params, "steps": 12})
+    longer.fit(subject)
+    assert longer.labelled_frames > m.labelled_frames and longer.losses[:2] == m.losses
+
+
+@pytest.mark.slow
 def test_snarf_passes_the_contract_check(data_dir, tiny):
     from avatarbench.testing import check_method
 

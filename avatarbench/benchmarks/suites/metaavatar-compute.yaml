@@ -1,5 +1,5 @@
-# Quality against compute (issue 32): every learned avatar method of MetaAvatar's comparison at
-# a quarter, half, one and two times its `cpu` schedule (a suite entry's `compute` scales every
+# Quality against compute (issue 32): every learned avatar method of MetaAvatar's comparison, and
+# SNARF, at a quarter, half, one and two times its `cpu` schedule (a suite entry's `compute` scales every
 # stage's length, learning-rate milestones and validation cadence with it:
 # `avatarbench.methods.params.scale_schedule`), on two of the default data's four held-out
 # subjects (the loose coat and the long-sleeved longlong), fine-tuning on every frame. The
@@ -47,6 +47,10 @@ methods:
   - {name: scanimate, preset: cpu, compute: 0.5}
   - {name: scanimate, preset: cpu, compute: 1}
   - {name: scanimate, preset: cpu, compute: 2}
+  - {name: snarf, preset: cpu, compute: 0.25}
+  - {name: snarf, preset: cpu, compute: 0.5}
+  - {name: snarf, preset: cpu, compute: 1}
+  - {name: snarf, preset: cpu, compute: 2}
   # the Chamfer floor of the grid (the ground truth on the same cells), unranked
   - {name: gt-remeshed, preset: cpu}
 budgets: [all]

@@ -1,6 +1,7 @@
 # MetaAvatar's comparison (main paper Sec. 5.1 and 5.2) at a scale two CPU cores finish in one
 # sitting: MetaAvatar, its MLP / PosEnc / SIREN ablations, the NASA-, LEAP- and SCANimate-style
-# baselines and the reference baselines, at their `cpu` presets, on synthetic-cape `default`
+# baselines, SNARF (the later forward-skinning baseline) and the reference baselines, at their
+# `cpu` presets, on synthetic-cape `default`
 # (10 training subjects, 4 held-out subjects in coat, baggy, shortshort and longlong). The `cpu`
 # presets are far smaller than the papers' schedules: this tests the ordering of the methods on
 # more than one subject, it is not a reproduction of the paper's numbers. Each learned method's
@@ -10,7 +11,7 @@
 # one per sequence: 20 frames per action). Every third query frame of each split is scored.
 # `gt-remeshed` is the Chamfer floor of that extraction spacing (docs/results/metaavatar.md).
 name: metaavatar-cpu
-description: MetaAvatar vs its ablations, NASA-, LEAP- and SCANimate-style baselines and reference baselines at CPU scale, by data budget.
+description: MetaAvatar vs its ablations, NASA-, LEAP- and SCANimate-style baselines, SNARF and reference baselines at CPU scale, by data budget.
 dataset: {name: synthetic-cape, preset: default, seed: 0}
 protocol: metaavatar-cape-v1
 # every implicit-surface method meshes its surface on cubic cells of this side in world units,
@@ -27,6 +28,7 @@ methods:
   - {name: nasa, preset: cpu}
   - {name: leap, preset: cpu}
   - {name: scanimate, preset: cpu}
+  - {name: snarf, preset: cpu}
   - {name: body-lbs, preset: paper}
   - {name: nearest-frame, preset: paper}
   - {name: gt-oracle, preset: paper}

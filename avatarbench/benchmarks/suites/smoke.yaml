@@ -1,5 +1,5 @@
-# The smoke benchmark: reference baselines, MetaAvatar with its three ablations and the NASA-,
-# LEAP- and SCANimate-style baselines (smoke presets: sized for two CPU cores) on the smoke
+# The smoke benchmark: reference baselines, MetaAvatar with its three ablations, the NASA-,
+# LEAP- and SCANimate-style baselines and SNARF (smoke presets: sized for two CPU cores) on the smoke
 # synthetic-cape data, under MetaAvatar's CAPE protocol; and body registration of simulated
 # scans of the same frames (LVD's voxel variant and Chamfer fitting without correspondences)
 # under LVD's, every eighth frame of the held-out subject. The MetaAvatar family's shared
@@ -7,7 +7,7 @@
 # fits on every fine-tuning frame only (the data-budget study is in `metaavatar-cpu`) and
 # scores every second query frame of each split.
 name: smoke
-description: Reference baselines, MetaAvatar, its MLP / PosEnc / SIREN ablations, NASA, LEAP and SCANimate, and LVD registration vs Chamfer fitting, on synthetic-cape smoke.
+description: Reference baselines, MetaAvatar, its MLP / PosEnc / SIREN ablations, NASA, LEAP, SCANimate and SNARF, and LVD registration vs Chamfer fitting, on synthetic-cape smoke.
 # The smoke data are the copy shipped with the package (`source: shipped`), the same bytes on
 # every machine, so the tables below reproduce to the digit (docs/reproducibility.md).
 dataset: {name: synthetic-cape, preset: smoke, seed: 0, source: shipped}
@@ -29,6 +29,7 @@ methods:
   - {name: nasa, preset: smoke}
   - {name: leap, preset: smoke}
   - {name: scanimate, preset: smoke}
+  - {name: snarf, preset: smoke}
   - {name: lvd, preset: smoke}
   - {name: chamfer-fit, preset: smoke}
 registration: {protocol: lvd-registration-v1, frame_stride: 8}

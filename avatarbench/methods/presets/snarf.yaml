@@ -112,8 +112,8 @@ snarf:
     grad_clip: 0.1
     n_surface: 500
     n_uniform: 62
-    pool_surface: 20000
-    pool_uniform: 5000
+    pool_surface: 4096
+    pool_uniform: 1024
     near_sigma_m: 0.01
     uniform_half_m: 1.8
     bone_points: 5
