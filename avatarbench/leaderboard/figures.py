@@ -26,6 +26,8 @@ _DASHES = ("-", "-.", ":")
 # references (sanity baselines, oracles) are context, not competitors: grey, dashed, labelled
 # where their line ends instead of in the legend
 REFERENCE_COLOR = "0.45"
+# a compute plot draws a distance on a log axis when its values span more than this factor
+LOG_SPAN = 10.0
 
 
 def is_reference(name: str) -> bool:
@@ -334,7 +336,9 @@ def compute_figure(aggregated: pd.DataFrame, runs: pd.DataFrame, fit_seconds: di
     method through its entries in order of seconds (ann-benchmarks' quality-against-speed
     view), log seconds, the methods in ``row_order`` (the table's); a reference row
     (`is_reference`: the grid's floor, an oracle) is a grey dashed level across the plot,
-    labelled at its right end."""
+    labelled at its right end. A distance (a metric with a unit) whose plotted values span
+    more than ``LOG_SPAN`` times is drawn on a log axis too, so that one method far behind does
+    not flatten the others' curves."""
     curve = _in_order(compute_curve(aggregated, runs, fit_seconds, metric, column), "row", row_order)
     # the curve's ``method`` is the registered name: a reference is drawn as a level, below
     curve_methods = curve[~curve["method"].map(is_reference).astype(bool)]
@@ -352,9 +356,13 @@ def compute_figure(aggregated: pd.DataFrame, runs: pd.DataFrame, fit_seconds: di
             ax.axhline(float(value), color=REFERENCE_COLOR, linestyle="--", linewidth=1.2)
             label_line_end(ax, 1.0, float(value), row, axes_x=True)
     ax.set_xscale("log")
-    _plain_log_ticks(ax)
+    _plain_log_ticks(ax.xaxis)
     ax.set_xlabel("fitting seconds per cell (median)")
     unit = metric_info(metric).unit
+    values = curve_methods["value"].to_numpy(dtype=float)
+    if unit and (values > 0).all() and values.max() > LOG_SPAN * values.min():
+        ax.set_yscale("log")
+        _plain_log_ticks(ax.yaxis)
     label = f"{metric} [{unit}]" if unit else metric
     return finish_figure(fig, ax, f"{label} {metric_info(metric).arrow} {column}", spec.title, title_size=9)
 
@@ -365,14 +373,14 @@ def compute_plot(aggregated: pd.DataFrame, runs: pd.DataFrame, fit_seconds: dict
     return figure_png(compute_figure(aggregated, runs, fit_seconds, spec, metric, column, row_order))
 
 
-def _plain_log_ticks(ax) -> None:
-    """Ticks at 1, 2 and 5 times the powers of ten of a log x axis, written as plain numbers
-    (10, 20, 50 rather than 10^1, 2 x 10^1)."""
+def _plain_log_ticks(axis) -> None:
+    """Ticks at 1, 2 and 5 times the powers of ten of a log ``axis`` (``ax.xaxis`` or
+    ``ax.yaxis``), written as plain numbers (10, 20, 50 rather than 10^1, 2 x 10^1)."""
     from matplotlib.ticker import LogLocator, NullFormatter, StrMethodFormatter
 
-    ax.xaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
-    ax.xaxis.set_major_formatter(StrMethodFormatter("{x:g}"))
-    ax.xaxis.set_minor_formatter(NullFormatter())
+    axis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    axis.set_major_formatter(StrMethodFormatter("{x:g}"))
+    axis.set_minor_formatter(NullFormatter())
 
 
 def table_plots(spec: TableSpec, rows: pd.DataFrame, runs: pd.DataFrame, *, aggregated: pd.DataFrame | None = None,

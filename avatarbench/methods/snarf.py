@@ -9,8 +9,9 @@ correspondence, found by Broyden's method from one start per bone
 body with the hips spread 30 degrees (``canonical_hip_deg``), so the legs do not touch.
 
 * ``fit``: from the subject's posed clothed meshes (as NASA here: registered meshes turned
-  into occupancy), once per frame, when a step first draws it: ``pool_surface`` mesh vertices (drawn with replacement, as
-  the official loader draws them) moved by N(0, ``near_sigma_m``) and ``pool_uniform`` points uniform in a cube of half size
+  into occupancy), once per frame, when a step first draws it: ``pool_surface`` mesh
+  vertices (drawn with replacement, as the official loader draws them) moved by N(0,
+  ``near_sigma_m``) and ``pool_uniform`` points uniform in a cube of half size
   ``uniform_half_m`` about the mesh's centre, labelled by `avatarbench.metrics.volume.inside`.
   Then ``steps`` Adam steps on ``batch`` frames of ``n_surface`` + ``n_uniform`` points each:
   BCE of the aggregated occupancy (SNARF's soft blend of the converged roots' probabilities,

@@ -321,6 +321,15 @@ def test_the_compute_plot_draws_each_entry_at_its_fitting_seconds_one_line_per_m
     ordered.canvas.draw()
     labels = [t.get_text() for t in ordered.axes[0].get_xticklabels() if t.get_text()]
     assert labels and all(re.fullmatch(r"\d+(\.\d+)?", t) for t in labels)  # 10, 20, 50: no 10^1, 2x10^1
+    assert ordered.axes[0].get_yscale() == "linear"  # 1.5-3 cm: one decade is not spanned
     plt.close(ordered)
+    # one method 20x behind the others: the distances go on a log axis, with plain ticks
+    far = agg.assign(mean=[30.0 if row == "leap" else mean for row, mean in zip(agg["row"], agg["mean"])])
+    wide = compute_figure(far, runs, seconds, spec, "chamfer_cm", "interpolation")
+    wide.canvas.draw()
+    assert wide.axes[0].get_yscale() == "log"
+    ticks = [t.get_text() for t in wide.axes[0].get_yticklabels() if t.get_text()]
+    assert ticks and all(re.fullmatch(r"\d+(\.\d+)?", t) for t in ticks)
+    plt.close(wide)
     with pytest.raises(ValueError, match="no 'chamfer_cm' values with fitting seconds"):
         compute_plot(agg, runs, {}, spec, "chamfer_cm", "interpolation")

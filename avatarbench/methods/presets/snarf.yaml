@@ -25,12 +25,14 @@
 # `metaavatar-cpu`). A SNARF step runs Broyden on every point from every start bone and two
 # autograd Jacobians, so the per-step point counts are cut to 2 frames of 500 + 62 points and the
 # networks narrowed (skinning 4 x 64, occupancy 6 x 128): 0.3-0.35 s a step on 2 cores (the tiny
-# test data, 2026-12-24), hence 25 steps (`smoke`) and 40 (`cpu`; on the default data's 102
-# frames its fit took 18.8 s alone, 29-46 s as a suite's cell: not yet explained). That is
-# far too few for SNARF to learn a surface (docs/methods/snarf.md, "Measured": on subject10
-# Chamfer 4.2 cm at 40 steps, 1.3 cm at 640 steps and 223 s), so `snarf` is not yet in those
-# suites. The mesh is extracted in the canonical space and forward-skinned (the official fast
-# mode, README.md:58), since a posed-space grid needs a root search at every grid point.
+# test data, 2026-12-24), hence 25 steps (`smoke`: 12.9 s on the smoke subject) and 40 (`cpu`:
+# 20.5-25 s a subject of the default data, inside the policy's band). Each frame's pool of
+# labelled points (4,096 + 1,024) is made when a step first draws the frame. That is far too
+# few steps for SNARF to learn a surface (docs/methods/snarf.md, "Measured": on subject10
+# Chamfer 4.2 cm at 40 steps, 1.3 cm at 640 steps and 223 s): its rows in those suites are
+# blobs, which docs/results/metaavatar.md explains. The mesh is extracted in the canonical
+# space and forward-skinned (the official fast mode, README.md:58), since a posed-space grid
+# needs a root search at every grid point.
 #
 # Keys:
 #   skin_width, skin_depth, softmax, logit_scale   the skinning field (hierarchical | plain softmax)
