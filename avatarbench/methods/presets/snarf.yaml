@@ -25,7 +25,7 @@
 # `metaavatar-cpu`). A SNARF step runs Broyden on every point from every start bone and two
 # autograd Jacobians, so the per-step point counts are cut to 2 frames of 500 + 62 points and the
 # networks narrowed (skinning 4 x 64, occupancy 6 x 128): 0.3-0.35 s a step on 2 cores (the tiny
-# test data, 2026-12-24), hence 25 steps (`smoke`: 12.9 s on the smoke subject) and 40 (`cpu`:
+# test data, 2026-12-24), hence 25 steps (`smoke`: 7.9 s on the smoke subject in the suite) and 40 (`cpu`:
 # 20.5-25 s a subject of the default data, inside the policy's band). Each frame's pool of
 # labelled points (4,096 + 1,024) is made when a step first draws the frame. That is far too
 # few steps for SNARF to learn a surface (docs/methods/snarf.md, "Measured": on subject10
