@@ -40,17 +40,18 @@ import numpy as np
 __all__ = ["DEFAULT_METHODS", "PAPER_TIMES", "StageProjection", "device_environment", "compare_scores",
            "timing_plan", "project_stage", "run_device_check", "main"]
 
-# the learned methods the check times, in the order the issue names them
-DEFAULT_METHODS = ("metaavatar", "mlp", "posenc", "siren", "nasa", "leap", "scanimate", "lvd")
+# the learned methods the check times: MetaAvatar's family and baselines, LVD, then SNARF
+DEFAULT_METHODS = ("metaavatar", "mlp", "posenc", "siren", "nasa", "leap", "scanimate", "lvd", "snarf")
 
 # what the papers report, beside the projections (MetaAvatar Sup. Sec. 4 and its timing table:
-# a V100; LVD Sup. Fig. 1 and Sec. 5: a GTX 1080 Ti)
+# a V100; LVD Sup. Fig. 1 and Sec. 5: a GTX 1080 Ti; SNARF's README)
 PAPER_TIMES = {
     ("metaavatar", "fit"): "fine-tuning 0.64-3.7 h per subject / cloth type on a V100 (256 epochs, all frames)",
     ("nasa", "fit"): "more than 10 h per model (200k iterations)",
     ("scanimate", "fit"): "more than 10 h, up to 30 h per model (its neural SDF alone 1000 epochs)",
     ("leap", "prepare"): "two days on all training and fine-tuning data",
     ("lvd", "predict"): "the descent converges in about 1 s on voxels (0.1 s on images) on a GTX 1080 Ti",
+    ("snarf", "fit"): "about a day per model on CAPE on an RTX 2080 Ti (100k steps; xuchen-ethz/snarf README.md:118)",
 }
 
 # what a schedule key times, for the report

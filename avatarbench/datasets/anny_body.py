@@ -66,13 +66,19 @@ PART_BONES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 }
 
 
+# torch's thread count while Anny builds and reads its cache (see `_load_anny`)
+ANNY_BUILD_THREADS = 2
+
+
 def anny_cache_dir() -> Path:
-    """Where Anny keeps its cache: ``ANNY_CACHE_DIR`` if set, else under the toolkit's cache."""
+    """Where Anny keeps its cache: ``ANNY_CACHE_DIR`` if set, else under the toolkit's cache,
+    in a folder named for the thread count it is built with (`_load_anny`), so a cache built
+    before that rule is not read."""
     env = os.environ.get("ANNY_CACHE_DIR")
     if env:
         return Path(env)
     root = os.environ.get("AVATARBENCH_CACHE") or Path.home() / ".cache" / "avatarbench"
-    return Path(root) / "anny"
+    return Path(root) / f"anny-threads{ANNY_BUILD_THREADS}"
 
 
 def sample_adult_shapes(n: int, seed: int = 0, spread: str = "moderate") -> torch.Tensor:
@@ -233,9 +239,20 @@ def _load_anny(topology: str):
     import anny.paths
 
     anny.paths.set_anny_cache_path(cache)
+    import torch
+
+    # The compact topologies' blendshape basis comes from an SVD whose singular vectors, within
+    # nearly repeated singular values, depend on LAPACK's thread count (one thread gives
+    # another basis of the same span; the bodies then differ by 1e-16 m, which the cloth
+    # simulation grows to centimetres). The cache is therefore built, and read, with a fixed
+    # count, the one the shipped data were made with.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(ANNY_BUILD_THREADS)
     try:
         model = anny.Anny(topology=topology)
     except Exception as exc:
         raise BodyModelError(f"cannot build Anny topology {topology!r}: {type(exc).__name__}: {exc}") from exc
+    finally:
+        torch.set_num_threads(threads)
     _MODELS[topology] = model
     return model

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from avatarbench.benchmarks.device_check import compare_scores, project_stage, timing_plan
+from avatarbench.benchmarks.device_check import DEFAULT_METHODS, PAPER_TIMES, compare_scores, project_stage, timing_plan
 from avatarbench.methods.registry import get_method
 
 # two reference baselines on the shipped smoke data: no training, so the comparison runs in seconds
@@ -58,6 +58,9 @@ def test_the_timing_plan_cuts_every_schedule_key_but_validation_intervals():
     lvd_base, lvd_plan = timing_plan(get_method("lvd"), "paper", steps=5)
     assert set(lvd_plan) == {"epochs", "decay_epochs"} and lvd_base == {"epochs": 1, "decay_epochs": 1}
     assert lvd_plan["epochs"] == (1, 2, 500)  # the supplementary's 500 + 500 epochs
+    snarf_base, snarf_plan = timing_plan(get_method("snarf"), "paper", steps=5)
+    assert snarf_plan == {"steps": (5, 10, 100000)} and snarf_base == {"steps": 5}  # cape.yaml's max_steps
+    assert "snarf" in DEFAULT_METHODS and ("snarf", "fit") in PAPER_TIMES
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,7 @@ MICRO = {"frames_per_action": 3, "interpolation_every": 3, "interpolation_offset
 # OpenBLAS's and NumPy's oldest code paths, MKL limited to SSE4.2; and one thread or two.
 VARIANTS = {
     "two threads": {"OMP_NUM_THREADS": "2"},
-    "one thread": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
+    "one thread": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "ANNY_CACHE_DIR": None},  # builds its own cache
     "older CPU": {"ATEN_CPU_CAPABILITY": "default", "OPENBLAS_CORETYPE": "Sandybridge",
                   "NPY_DISABLE_CPU_FEATURES": "AVX2 FMA3 AVX512F", "MKL_ENABLE_INSTRUCTIONS": "SSE4_2"},
 }
@@ -66,6 +66,8 @@ def test_generation_is_bit_identical_across_threads_cpu_dispatch_and_processes(t
     sets = [arg for k, v in MICRO.items() for arg in ("--set", f"{k}={json.dumps(v)}")]
     procs = {}
     for name, env in VARIANTS.items():  # each in a fresh process of its own, all at once
+        # None: a fresh Anny cache of the variant's own, so the cache's build is compared too
+        env = {k: str(tmp_path / f"anny-{name.replace(' ', '-')}") if v is None else v for k, v in env.items()}
         procs[name] = subprocess.Popen(
             [sys.executable, "-m", "avatarbench.cli", "data", "synth", "--quiet", "--data-dir",
              str(tmp_path / name.replace(" ", "-")), *sets],
